@@ -1,0 +1,46 @@
+# The two commands of the README: `make demo` and `make test`. Both set up what they need.
+SHELL := /bin/bash
+VENV  := .venv
+PY    := $(VENV)/bin/python
+PIP   := $(VENV)/bin/pip
+export CARGO_TARGET_DIR ?= $(CURDIR)/target
+export MUJOCO_GL ?= egl
+
+.PHONY: setup test test-rust test-python lint demo bench clean-venv
+
+# Python venv with the trainer, sim and dev extras; the native module built in place.
+$(VENV)/.deps-stamp: pyproject.toml
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q "numpy>=1.24" "torch>=2.2" "safetensors>=0.4" "tqdm>=4.60" "matplotlib>=3.7" \
+	  "mcap>=1.1" "mujoco>=3.1" "gymnasium>=0.29" "imageio>=2.30" "pytest>=8" "maturin>=1.9,<2" \
+	  "iceoryx2==0.10.0"
+	touch $@
+
+$(VENV)/.engine-stamp: $(VENV)/.deps-stamp $(shell find crates src -name '*.rs' -o -name Cargo.toml 2>/dev/null) Cargo.toml Cargo.lock
+	VIRTUAL_ENV=$(CURDIR)/$(VENV) PATH=$(CURDIR)/$(VENV)/bin:$$PATH maturin develop --release -q
+	touch $@
+
+setup: $(VENV)/.engine-stamp
+
+lint:
+	cargo fmt --all --check
+	cargo clippy --all-targets -q -- -D warnings
+
+test-rust:
+	cargo test -q
+
+test-python: setup
+	$(PY) -m pytest -q tests/python
+
+# Everything: formatting, lints, Rust tests, pytest (slow tests are out of the default run).
+test: lint test-rust test-python
+
+# The end-to-end demo (see README).
+demo: setup
+	@echo "The end-to-end demo (record -> train -> serve -> evaluate) lands with the demo issue."
+	@echo "For now: one gated TTT-MLP layer carrying a cue through 256 steps in the Rust core."
+	cargo run -q --release -p ttt-core --example ttt_demo
+
+bench:
+	cargo bench --bench ttt_step

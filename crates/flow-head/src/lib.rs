@@ -1,0 +1,1 @@
+//! Flow-matching action head of RoboTTT (see docs/architecture.md).

@@ -1,0 +1,1 @@
+//! Robot I/O of RoboTTT (see docs/architecture.md).

@@ -1,0 +1,1 @@
+//! Numeric core of RoboTTT (see docs/architecture.md).
