@@ -1,0 +1,1 @@
+"""MuJoCo bimanual YAM station (DESIGN.md §7)."""
