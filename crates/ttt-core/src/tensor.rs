@@ -1,0 +1,286 @@
+//! Row-major matrices over faer, and the `Real` scalar trait (f32 / f64).
+//!
+//! Convention: a token sequence is a [`Matrix`] of shape `[n, width]`, one token per row,
+//! rows contiguous (the layout of a PyTorch tensor). Products go through faer views
+//! ([`Matrix::as_ref`]) with [`faer::Par::Seq`]: the matrices here are small, and
+//! sequential beats rayon at these sizes (../shared/FACTS.md).
+
+use std::fmt::Debug;
+
+use faer::{Accum, MatMut, MatRef, Par};
+
+use crate::error::{Error, Result};
+
+/// A real scalar the numerics are generic over: `f32` in the engine, `f64` in gradient tests.
+pub trait Real: faer::traits::RealField + Copy + Debug + Default + Send + Sync + 'static {
+    /// Converts from f64 (rounding for f32).
+    fn from_f64(x: f64) -> Self;
+    /// Converts to f64.
+    fn to_f64(self) -> f64;
+    /// Square root.
+    fn sqrt(self) -> Self;
+    /// e^x.
+    fn exp(self) -> Self;
+    /// Hyperbolic tangent.
+    fn tanh(self) -> Self;
+    /// Natural log of 1 + x.
+    fn ln_1p(self) -> Self;
+    /// True when neither NaN nor infinite.
+    fn finite(self) -> bool;
+}
+
+macro_rules! impl_real {
+    ($t:ty) => {
+        impl Real for $t {
+            #[inline]
+            fn from_f64(x: f64) -> Self {
+                x as $t
+            }
+            #[inline]
+            fn to_f64(self) -> f64 {
+                self as f64
+            }
+            #[inline]
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
+            }
+            #[inline]
+            fn exp(self) -> Self {
+                <$t>::exp(self)
+            }
+            #[inline]
+            fn tanh(self) -> Self {
+                <$t>::tanh(self)
+            }
+            #[inline]
+            fn ln_1p(self) -> Self {
+                <$t>::ln_1p(self)
+            }
+            #[inline]
+            fn finite(self) -> bool {
+                <$t>::is_finite(self)
+            }
+        }
+    };
+}
+impl_real!(f32);
+impl_real!(f64);
+
+/// A dense row-major matrix: `rows × cols`, element `(i, j)` at `data[i * cols + j]`.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct Matrix<T = f32> {
+    data: Vec<T>,
+    rows: usize,
+    cols: usize,
+}
+
+impl<T: Real> Matrix<T> {
+    /// A zero matrix.
+    pub fn zeros(rows: usize, cols: usize) -> Self {
+        Self {
+            data: vec![T::zero_impl(); rows * cols],
+            rows,
+            cols,
+        }
+    }
+
+    /// Wraps row-major `data`; errors unless `data.len() == rows * cols`.
+    pub fn from_vec(rows: usize, cols: usize, data: Vec<T>) -> Result<Self> {
+        if data.len() != rows * cols {
+            return Err(Error::Shape {
+                op: "Matrix::from_vec".into(),
+                expected: format!("{} values for [{rows}, {cols}]", rows * cols),
+                got: format!("{} values", data.len()),
+            });
+        }
+        Ok(Self { data, rows, cols })
+    }
+
+    /// Builds element `(i, j)` as `f(i, j)`.
+    pub fn from_fn(rows: usize, cols: usize, mut f: impl FnMut(usize, usize) -> T) -> Self {
+        let mut data = Vec::with_capacity(rows * cols);
+        for i in 0..rows {
+            for j in 0..cols {
+                data.push(f(i, j));
+            }
+        }
+        Self { data, rows, cols }
+    }
+
+    /// Number of rows (tokens).
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Number of columns (width).
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// `[rows, cols]`.
+    pub fn shape(&self) -> [usize; 2] {
+        [self.rows, self.cols]
+    }
+
+    /// The row-major data.
+    pub fn data(&self) -> &[T] {
+        &self.data
+    }
+
+    /// The row-major data, mutable.
+    pub fn data_mut(&mut self) -> &mut [T] {
+        &mut self.data
+    }
+
+    /// Consumes the matrix into its row-major data.
+    pub fn into_vec(self) -> Vec<T> {
+        self.data
+    }
+
+    /// Row `i` (panics if `i >= rows`, like slice indexing).
+    pub fn row(&self, i: usize) -> &[T] {
+        &self.data[i * self.cols..(i + 1) * self.cols]
+    }
+
+    /// Row `i`, mutable.
+    pub fn row_mut(&mut self, i: usize) -> &mut [T] {
+        let c = self.cols;
+        &mut self.data[i * c..(i + 1) * c]
+    }
+
+    /// Element `(i, j)`.
+    pub fn at(&self, i: usize, j: usize) -> T {
+        self.data[i * self.cols + j]
+    }
+
+    /// Reshapes in place to `[rows, cols]` and zeroes, reusing the allocation when it fits.
+    pub fn reset_zeros(&mut self, rows: usize, cols: usize) {
+        self.data.clear();
+        self.data.resize(rows * cols, T::zero_impl());
+        self.rows = rows;
+        self.cols = cols;
+    }
+
+    /// A faer view.
+    pub fn as_ref(&self) -> MatRef<'_, T> {
+        MatRef::from_row_major_slice(&self.data, self.rows, self.cols)
+    }
+
+    /// A mutable faer view.
+    pub fn as_mut(&mut self) -> MatMut<'_, T> {
+        MatMut::from_row_major_slice_mut(&mut self.data, self.rows, self.cols)
+    }
+
+    /// Columns `start .. start + width` of every row (e.g. one attention head).
+    pub fn cols_view(&self, start: usize, width: usize) -> MatRef<'_, T> {
+        self.as_ref().subcols(start, width)
+    }
+
+    /// `self @ rhs`.
+    ///
+    /// # Shapes: self [m, k], rhs [k, n] → [m, n]
+    pub fn matmul(&self, rhs: &Matrix<T>) -> Result<Matrix<T>> {
+        if self.cols != rhs.rows {
+            return Err(Error::Shape {
+                op: "matmul".into(),
+                expected: format!("rhs [{}, _]", self.cols),
+                got: format!("lhs {:?}, rhs {:?}", self.shape(), rhs.shape()),
+            });
+        }
+        let mut out = Matrix::zeros(self.rows, rhs.cols);
+        gemm(
+            out.as_mut(),
+            Accum::Replace,
+            self.as_ref(),
+            rhs.as_ref(),
+            T::one_impl(),
+        );
+        Ok(out)
+    }
+
+    /// The transpose, materialised.
+    ///
+    /// # Shapes: self [m, n] → [n, m]
+    pub fn transpose(&self) -> Matrix<T> {
+        Matrix::from_fn(self.cols, self.rows, |i, j| self.at(j, i))
+    }
+
+    /// Converts every element (e.g. f32 → f64 for tests).
+    pub fn cast<U: Real>(&self) -> Matrix<U> {
+        Matrix {
+            data: self.data.iter().map(|&x| U::from_f64(x.to_f64())).collect(),
+            rows: self.rows,
+            cols: self.cols,
+        }
+    }
+
+    /// Largest absolute elementwise difference, or an error if the shapes differ.
+    pub fn max_abs_diff(&self, other: &Matrix<T>) -> Result<f64> {
+        if self.shape() != other.shape() {
+            return Err(Error::shape(
+                "max_abs_diff",
+                format!("{:?}", self.shape()),
+                &other.shape(),
+            ));
+        }
+        Ok(self
+            .data
+            .iter()
+            .zip(&other.data)
+            .map(|(a, b)| (a.to_f64() - b.to_f64()).abs())
+            .fold(0.0, f64::max))
+    }
+}
+
+/// `dst = alpha · lhs · rhs` (`Accum::Replace`) or `dst += alpha · lhs · rhs` (`Accum::Add`),
+/// sequential. Shapes must agree (callers check them; faer asserts).
+///
+/// # Shapes: dst [m, n], lhs [m, k], rhs [k, n]
+#[inline]
+pub fn gemm<T: Real>(
+    dst: MatMut<'_, T>,
+    accum: Accum,
+    lhs: MatRef<'_, T>,
+    rhs: MatRef<'_, T>,
+    alpha: T,
+) {
+    faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
+}
+
+/// Checks that `x` is `[_, cols]` and has at least one row.
+#[allow(dead_code)]
+pub(crate) fn check_width<T: Real>(op: &str, x: &Matrix<T>, cols: usize) -> Result<()> {
+    if x.cols() != cols || x.rows() == 0 {
+        return Err(Error::shape(op, format!("[n >= 1, {cols}]"), &x.shape()));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matmul_matches_naive_and_checks_shapes() {
+        let a = Matrix::<f64>::from_fn(3, 4, |i, j| (i * 4 + j) as f64 * 0.5 - 2.0);
+        let b = Matrix::<f64>::from_fn(4, 2, |i, j| (i as f64) - (j as f64) * 1.5);
+        let c = a.matmul(&b).unwrap();
+        for i in 0..3 {
+            for j in 0..2 {
+                let naive: f64 = (0..4).map(|k| a.at(i, k) * b.at(k, j)).sum();
+                assert!((c.at(i, j) - naive).abs() < 1e-12);
+            }
+        }
+        assert!(matches!(a.matmul(&a), Err(Error::Shape { .. })));
+        assert!(Matrix::<f32>::from_vec(2, 2, vec![0.0; 3]).is_err());
+        assert_eq!(a.transpose().at(3, 1), a.at(1, 3));
+    }
+
+    #[test]
+    fn cols_view_selects_a_head() {
+        let a = Matrix::<f32>::from_fn(2, 6, |i, j| (i * 10 + j) as f32);
+        let h = a.cols_view(2, 2);
+        assert_eq!(h.nrows(), 2);
+        assert_eq!(h[(1, 1)], 13.0);
+    }
+}
