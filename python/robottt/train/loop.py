@@ -1,0 +1,289 @@
+"""The training loop (DESIGN §4), top to bottom: data → model → optimizer → windows → checkpoint.
+
+One optimizer step per window batch: sample B windows of T steps, draw τ and noise per
+step (sequence action forcing), run TBPTT over segments of S steps with gradient
+accumulation (robottt.train.tbptt), sum gradients over ranks, clip, AdamW step with the
+learning rate of :func:`robottt.train.schedule.lr_at`. See docs/training.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import torch
+
+from robottt.data.episode import Episode
+from robottt.data.windows import WindowSampler, normalization_stats
+from robottt.train import distributed as dist_util
+from robottt.train.batch import n_supervised, to_batch, to_device
+from robottt.train.checkpoint import load_checkpoint, save_checkpoint
+from robottt.train.forcing import sample_forcing
+from robottt.train.metrics import MetricsLog, plot_loss, read_jsonl
+from robottt.train.schedule import lr_at
+from robottt.train.tbptt import train_window
+
+SYNTHETIC_TASKS = ("cue-memory",)
+
+
+@dataclass
+class TrainConfig:
+    """Arguments of one training run (the CLI flags of ``python -m robottt.train``)."""
+
+    out: str
+    data: Optional[str] = None
+    synthetic: Optional[str] = None
+    synthetic_episodes: int = 256
+    config: str = "tiny"
+    mixer: str = "ttt_mlp"
+    config_overrides: dict = field(default_factory=dict)
+    context: int = 32
+    segment: int = 32
+    steps: int = 1000
+    batch_size: int = 8
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.1
+    warmup: int = 50
+    weight_decay: float = 0.01
+    betas: tuple = (0.9, 0.95)
+    grad_clip: float = 1.0
+    shared_tau: bool = False
+    std_floor: float = 1e-2
+    seed: int = 0
+    device: str = "auto"
+    amp: bool = True
+    threads: int = 2
+    resume: bool = False
+    ckpt_every: int = 200
+    stop_after: Optional[int] = None
+    progress: bool = True
+    export: bool = True
+
+    def __post_init__(self) -> None:
+        problems = []
+        if (self.data is None) == (self.synthetic is None):
+            problems.append("give exactly one of data (a directory of *.mcap) and synthetic")
+        if self.synthetic is not None and self.synthetic not in SYNTHETIC_TASKS:
+            problems.append(f"synthetic must be one of {SYNTHETIC_TASKS}, got {self.synthetic!r}")
+        for name in ("context", "segment", "steps", "batch_size", "synthetic_episodes", "threads"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.warmup < 0:
+            problems.append(f"warmup must be >= 0, got {self.warmup}")
+        if self.ckpt_every < 0:
+            problems.append(f"ckpt_every must be >= 0 (0: only at the end), got {self.ckpt_every}")
+        if not self.lr > 0:
+            problems.append(f"lr must be > 0, got {self.lr}")
+        if not self.grad_clip >= 0:
+            problems.append(f"grad_clip must be >= 0 (0: off), got {self.grad_clip}")
+        if self.stop_after is not None and self.stop_after < 1:
+            problems.append(f"stop_after must be >= 1, got {self.stop_after}")
+        self.betas = tuple(self.betas)
+        if problems:
+            raise ValueError("invalid training arguments: " + "; ".join(problems))
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+
+# Recipe arguments that must match when resuming: changing them mid-run changes the run.
+_RESUME_MUST_MATCH = ("config", "mixer", "context", "segment", "batch_size", "shared_tau", "seed", "synthetic")
+
+
+def load_episodes(cfg: TrainConfig, image_size: int, n_cams: int, state_dim: int, action_dim: int) -> List[Episode]:
+    """The dataset: a directory of MCAP logs, or a synthetic task shaped for the preset."""
+    if cfg.synthetic == "cue-memory":
+        from robottt.data.synthetic import cue_memory_dataset
+
+        episodes, _ = cue_memory_dataset(
+            cfg.synthetic_episodes, cfg.context, seed=cfg.seed, image_size=image_size,
+            n_cams=n_cams, state_dim=state_dim, action_dim=action_dim,
+        )
+        return episodes
+    from robottt.data.dataset import load_episode_dir
+
+    return load_episode_dir(cfg.data)
+
+
+def data_overrides(episodes: List[Episode]) -> dict:
+    """Config fields the dataset fixes: cameras, image size, state and action dims."""
+    ep = episodes[0]
+    _, n_cams, h, w, _ = ep.images.shape
+    if h != w:
+        raise ValueError(f"the model takes square images; the dataset's are {h}×{w}")
+    return dict(n_cams=int(n_cams), image_size=int(h), state_dim=ep.state_dim, action_dim=ep.action_dim)
+
+
+def make_optimizer(policy: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW; weight decay on matrices (dim ≥ 2), none on biases, norms, gates, vectors."""
+    decay, no_decay = [], []
+    for _, p in sorted(policy.named_parameters(), key=lambda kv: kv[0]):
+        if p.requires_grad:
+            (decay if p.dim() >= 2 else no_decay).append(p)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=1e-8)
+
+
+def _common_instruction(episodes: List[Episode]) -> Optional[str]:
+    instr = {ep.instruction for ep in episodes}
+    return instr.pop() if len(instr) == 1 else None
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Run (or resume) a training run; returns a summary (final loss, step, paths, time)."""
+    from robottt.model import PolicyConfig, RoboTTTPolicy, tokenize
+
+    info = dist_util.init_distributed(cfg.device)
+    try:
+        return _train(cfg, info, PolicyConfig, RoboTTTPolicy, tokenize)
+    finally:
+        dist_util.shutdown(info)
+
+
+def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dict:
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    ckpt_path = out / "ckpt.pt"
+    if cfg.batch_size % info.world_size != 0:
+        raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {info.world_size} ranks")
+    resume = load_checkpoint(ckpt_path) if cfg.resume and ckpt_path.exists() else None
+    if cfg.resume and resume is None and info.is_main:
+        print(f"robottt.train: --resume given but {ckpt_path} does not exist; starting fresh")
+    if resume is not None:
+        saved = resume["train_args"]
+        diff = [f"{k}: checkpoint {saved.get(k)!r}, now {getattr(cfg, k)!r}"
+                for k in _RESUME_MUST_MATCH if saved.get(k) != getattr(cfg, k)]
+        if diff:
+            raise ValueError("cannot resume with different recipe arguments: " + "; ".join(diff))
+
+    # ---- data and model config
+    preset = PolicyConfig.preset(cfg.config, mixer=cfg.mixer, **cfg.config_overrides)
+    episodes = load_episodes(cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim)
+    if resume is not None:
+        policy_cfg = PolicyConfig.from_dict(resume["config"])
+        normalization = resume["normalization"]
+    else:
+        policy_cfg = PolicyConfig.preset(cfg.config, **{**dict(mixer=cfg.mixer), **cfg.config_overrides,
+                                                        **data_overrides(episodes)})
+        normalization = normalization_stats(episodes, std_floor=cfg.std_floor)
+    mismatch = {k: v for k, v in data_overrides(episodes).items() if getattr(policy_cfg, k) != v}
+    if mismatch:
+        raise ValueError(f"the dataset does not fit the checkpoint's config: {mismatch}")
+    sampler = WindowSampler(episodes, cfg.context, policy_cfg.horizon)
+
+    # ---- model, optimizer, RNGs
+    torch.manual_seed(cfg.seed)
+    policy = RoboTTTPolicy(policy_cfg, normalization=normalization).to(info.device)
+    optimizer = make_optimizer(policy, cfg)
+    data_rng = np.random.default_rng(cfg.seed)
+    forcing_gen = torch.Generator().manual_seed(cfg.seed + 1)
+    step = 0
+    if resume is not None:
+        policy.load_state_dict(resume["model"])
+        optimizer.load_state_dict(resume["optimizer"])
+        step = int(resume["step"])
+        data_rng.bit_generator.state = resume["rng"]["data"]
+        forcing_gen.set_state(resume["rng"]["forcing"])
+        torch.set_rng_state(resume["rng"]["torch"])
+    dist_util.broadcast_module(policy, info)
+    policy.train()
+
+    use_amp = cfg.amp and info.device.type == "cuda"
+    # bf16 autocast on GPU; the policy keeps its fast-weight state in float32 (DESIGN §4).
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if use_amp else None
+    local_b = cfg.batch_size // info.world_size
+    rows = slice(info.rank * local_b, (info.rank + 1) * local_b)
+    metrics = MetricsLog(out, resume_step=step if resume is not None else None) if info.is_main else None
+    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, step + cfg.stop_after)
+    bar = None
+    if cfg.progress and info.is_main:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=step, desc="train", dynamic_ncols=True)
+
+    def payload(at_step: int) -> dict:
+        return {
+            "model": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+            "optimizer": optimizer.state_dict(),
+            "step": at_step,
+            "config": policy_cfg.to_dict(),
+            "normalization": normalization,
+            "camera_names": list(episodes[0].camera_names),
+            "instruction": _common_instruction(episodes),
+            "train_args": cfg.to_dict(),
+            "rng": {"data": data_rng.bit_generator.state, "forcing": forcing_gen.get_state(),
+                    "torch": torch.get_rng_state()},
+        }
+
+    t_start = time.perf_counter()
+    t_last, last_loss = t_start, float("nan")
+    while step < end:
+        lr = lr_at(step, base_lr=cfg.lr, warmup_steps=cfg.warmup, total_steps=cfg.steps,
+                   min_lr_ratio=cfg.min_lr_ratio)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+
+        # Every rank draws the same global batch and keeps its rows: the data (and τ, noise)
+        # of a step do not depend on the number of ranks.
+        windows = sampler.sample(cfg.batch_size, data_rng)
+        tau, noise = sample_forcing(cfg.batch_size, cfg.context, policy_cfg.horizon, policy_cfg.action_dim,
+                                    shared=cfg.shared_tau, generator=forcing_gen)
+        batch = to_batch(windows, max_lang_tokens=policy_cfg.max_lang_tokens, tokenize=tokenize, rows=rows)
+        batch["tau"], batch["noise"] = tau[rows], noise[rows]
+        batch = to_device(batch, info.device)
+        n_total = int(dist_util.all_reduce_sum(torch.tensor(float(n_supervised(batch))), info).item())
+
+        optimizer.zero_grad(set_to_none=True)
+        res = train_window(policy, batch, segment=cfg.segment, n_supervised_total=n_total,
+                           shared_tau=cfg.shared_tau, autocast=autocast)
+        dist_util.all_reduce_grads(policy, info)
+        params = [p for p in policy.parameters() if p.grad is not None]
+        if cfg.grad_clip > 0:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+        else:
+            grad_norm = float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params]))) if params else 0.0
+        if not math.isfinite(grad_norm):
+            raise FloatingPointError(f"step {step}: gradient norm is {grad_norm}; stopping (lower --lr?)")
+        optimizer.step()
+        step += 1
+
+        loss = float(dist_util.all_reduce_sum(torch.tensor(res["loss"], dtype=torch.float64), info).item())
+        last_loss = loss
+        now = time.perf_counter()
+        sps = 1.0 / max(1e-9, now - t_last)
+        t_last = now
+        if info.is_main:
+            metrics.write({"step": step, "loss": loss, "lr": lr, "grad_norm": grad_norm, "n_supervised": n_total,
+                           "steps_per_s": sps, "elapsed_s": now - t_start})
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", steps_s=f"{sps:.2f}")
+            if cfg.ckpt_every and step % cfg.ckpt_every == 0 and step < end:
+                save_checkpoint(ckpt_path, payload(step))
+    if bar is not None:
+        bar.close()
+
+    summary = {"step": step, "final_loss": last_loss, "seconds": time.perf_counter() - t_start,
+               "ckpt": str(ckpt_path), "out": str(out)}
+    if info.is_main:
+        save_checkpoint(ckpt_path, payload(step))
+        records = read_jsonl(out / "metrics.jsonl")
+        if records:
+            plot_loss(records, out / "loss.png", title=f"{policy_cfg.name} {policy_cfg.mixer} T={cfg.context} S={cfg.segment}")
+        if cfg.export:
+            from robottt.export import export_checkpoint
+
+            export_checkpoint(ckpt_path, out / "model.safetensors")
+            summary["safetensors"] = str(out / "model.safetensors")
+        with open(out / "summary.json", "w") as f:
+            json.dump(summary, f, indent=2)
+    return summary
