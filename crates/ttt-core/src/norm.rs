@@ -129,6 +129,11 @@ impl RmsNorm {
         self.weight.len()
     }
 
+    /// The weight `[dim]`.
+    pub fn weight(&self) -> &[f32] {
+        &self.weight
+    }
+
     /// Normalises one row in place (`row.len() == dim`, checked by callers).
     #[inline]
     pub fn apply_row(&self, row: &mut [f32]) {
