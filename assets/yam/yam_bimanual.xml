@@ -48,7 +48,7 @@
                   <inertial pos="0 0 -0.024" mass="0.553" fullinertia="0.000667287 0.000315026 0.000803878 0 0 0"/>
                   <geom class="arm" type="box" size="0.035 0.056 0.022" pos="0 0 -0.024" rgba="0.15 0.15 0.15 1"/>
                   <site name="left_ee" pos="0 0 -0.0967" size="0.006" rgba="1 1 0 0.5" group="4"/>
-                  <camera name="left_wrist" pos="0 0.075 -0.01" xyaxes="1 0 0 0 0.939373 -0.342898" fovy="75"/>
+                  <camera name="left_wrist" pos="0 0.095 0.01" xyaxes="1 0 0 0 0.825336 -0.564642" fovy="60"/>
                   <body name="left_tip_left" pos="-0.024 0.0445 -0.0567" gravcomp="1">
                     <joint name="left_finger_left" type="slide" axis="0 1 0" range="-0.047 0.0" armature="0.01"/>
                     <inertial pos="0 0 -0.0225" mass="0.07" fullinertia="1.26525e-05 1.41458e-05 3.17333e-06 0 0 0"/>
@@ -94,7 +94,7 @@
                   <inertial pos="0 0 -0.024" mass="0.553" fullinertia="0.000667287 0.000315026 0.000803878 0 0 0"/>
                   <geom class="arm" type="box" size="0.035 0.056 0.022" pos="0 0 -0.024" rgba="0.15 0.15 0.15 1"/>
                   <site name="right_ee" pos="0 0 -0.0967" size="0.006" rgba="1 1 0 0.5" group="4"/>
-                  <camera name="right_wrist" pos="0 0.075 -0.01" xyaxes="1 0 0 0 0.939373 -0.342898" fovy="75"/>
+                  <camera name="right_wrist" pos="0 0.095 0.01" xyaxes="1 0 0 0 0.825336 -0.564642" fovy="60"/>
                   <body name="right_tip_left" pos="-0.024 0.0445 -0.0567" gravcomp="1">
                     <joint name="right_finger_left" type="slide" axis="0 1 0" range="-0.047 0.0" armature="0.01"/>
                     <inertial pos="0 0 -0.0225" mass="0.07" fullinertia="1.26525e-05 1.41458e-05 3.17333e-06 0 0 0"/>

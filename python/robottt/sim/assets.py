@@ -157,9 +157,9 @@ def _mj_arm(side: str) -> str:
             out.append(f'{ind}  <site name="{p}ee" pos="{_f(yam.EE_XYZ)}" size="0.006" rgba="1 1 0 0.5" group="4"/>\n')
             # Wrist camera on the palm's side, looking along the fingers (-z of the gripper
             # frame), tilted toward the tip.
-            tilt = 0.35
+            tilt = 0.6
             xy = f"1 0 0 0 {math.cos(tilt):.6g} {-math.sin(tilt):.6g}"
-            out.append(f'{ind}  <camera name="{p}wrist" pos="0 0.075 -0.01" xyaxes="{xy}" fovy="75"/>\n')
+            out.append(f'{ind}  <camera name="{p}wrist" pos="0 0.095 0.01" xyaxes="{xy}" fovy="60"/>\n')
             for fj in yam.FINGER_JOINTS:
                 fm = yam.MOTORS[fj.motor]
                 out.append(f'{ind}  <body name="{p}{fj.child}" pos="{_f(fj.xyz)}" gravcomp="1">\n')

@@ -1,0 +1,233 @@
+"""The station's tasks: layouts, cues and subgoals, all drawn from a seed.
+
+A task is an ordered list of subgoals, each done by one arm: ``touch`` a pad, or
+``place`` a part into a socket. The cue (which pads, which order) is shown on the
+table during the cue phase only; afterwards every pad, part and socket looks the same
+whatever the cue was, so the solution needs memory.
+
+The layout (pad, part and socket positions) comes from the seed's layout stream and
+the cue from a separate stream, so ``reset(seed, options={"cue": ...})`` changes the
+cue alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Pad and part geometry (m).
+PAD_RADIUS = 0.035
+PAD_HALF_H = 0.002
+PART_HALF = 0.016
+SOCKET_HALF = 0.028
+
+#: Colors (rgba).
+PAD_DARK = (0.30, 0.30, 0.32, 1.0)
+PAD_LIT = (1.00, 0.85, 0.10, 1.0)
+PART_COLOR = (0.55, 0.55, 0.58, 1.0)
+SOCKET_COLOR = (0.18, 0.18, 0.20, 1.0)
+GO_OFF = (0.25, 0.10, 0.10, 1.0)
+GO_ON = (0.10, 0.90, 0.20, 1.0)
+#: Pair colors of the assemble cue (part and its socket light up together).
+PAIR_COLORS = ((0.95, 0.15, 0.15, 1), (0.15, 0.45, 0.95, 1), (0.15, 0.85, 0.25, 1), (0.95, 0.55, 0.05, 1))
+
+#: Candidate slots on the left arm's half (world x, y); the right half mirrors x.
+PAD_SLOTS_X = (-0.24, -0.12)
+PAD_SLOTS_Y = (-0.18, -0.06, 0.06, 0.18)
+PART_SLOTS_X = (-0.25, -0.17, -0.09)
+PART_SLOTS_Y = (-0.20, -0.10, 0.0, 0.10, 0.20)
+
+MAX_SEQUENCE = 10
+MAX_PARTS = 4
+
+
+def _side_of(x: float) -> str:
+    return "left" if x < 0 else "right"
+
+
+def _slots(xs, ys) -> list:
+    out = []
+    for sign in (1.0, -1.0):  # left half, then the mirrored right half
+        out.extend((sign * x, y) for x in xs for y in ys)
+    return out
+
+
+@dataclass
+class Subgoal:
+    """One step of a task: ``touch`` pad ``pad``, or ``place`` part ``part`` into socket ``socket``."""
+
+    kind: str
+    side: str
+    pad: int = -1
+    part: int = -1
+    socket: int = -1
+
+
+@dataclass
+class Layout:
+    """What one episode's table looks like, and the cue."""
+
+    pads: np.ndarray  # [n_pads, 2] xy
+    parts: np.ndarray  # [n_parts, 2] xy
+    sockets: np.ndarray  # [n_sockets, 2] xy
+    subgoals: list
+    cue_frames: list  # per cue step: {("pad"|"part"|"socket", index): rgba}
+    cue: object = None
+    extra: dict = field(default_factory=dict)
+
+
+class Task:
+    """Base: sizes of the model's object sets, phase lengths, layout sampler."""
+
+    name = ""
+    instruction = ""
+    preroll_instruction = ""
+    n_pads = 0
+    n_parts = 0
+    cue_steps = 0
+    delay_steps = 10
+    act_steps = 40
+
+    def sample(self, layout_rng: np.random.Generator, cue_rng: np.random.Generator, cue=None) -> Layout:
+        raise NotImplementedError
+
+    @property
+    def max_steps(self) -> int:
+        return self.cue_steps + self.delay_steps + self.act_steps
+
+
+class ReachCued(Task):
+    """A lit pad shows which of ``n_targets`` pads to touch; it goes dark; after a delay, touch it."""
+
+    name = "reach-cued"
+    instruction = "touch the pad that lit up"
+    preroll_instruction = "touch the pad the hand touched"
+
+    def __init__(self, n_targets: int = 4, cue_steps: int = 10, delay_steps: int = 10, act_steps: int = 45) -> None:
+        n_slots = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y) * 2
+        if not 2 <= int(n_targets) <= n_slots:
+            raise ValueError(f"n_targets must be in [2, {n_slots}], got {n_targets}")
+        for k, v in (("cue_steps", cue_steps), ("delay_steps", delay_steps), ("act_steps", act_steps)):
+            if int(v) < 1:
+                raise ValueError(f"{k} must be >= 1, got {v}")
+        self.n_pads = int(n_targets)
+        self.cue_steps, self.delay_steps, self.act_steps = int(cue_steps), int(delay_steps), int(act_steps)
+
+    def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
+        slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
+        pick = layout_rng.choice(len(slots), size=self.n_pads, replace=False)
+        pads = np.array([slots[i] for i in pick], dtype=float)
+        target = int(cue_rng.integers(self.n_pads)) if cue is None else int(cue)
+        if not 0 <= target < self.n_pads:
+            raise ValueError(f"cue must be a pad index in [0, {self.n_pads}), got {cue}")
+        frames = [{("pad", target): PAD_LIT}] * self.cue_steps
+        sub = [Subgoal("touch", _side_of(pads[target, 0]), pad=target)]
+        return Layout(pads, np.zeros((0, 2)), np.zeros((0, 2)), sub, frames, cue=target)
+
+
+class SequenceRecall(Task):
+    """``k`` pads light one after another, then all go dark; touch them in that order.
+
+    Pads on the left half are touched by the left arm, those on the right by the right.
+    """
+
+    name = "sequence-recall"
+    instruction = "touch the pads in the order they lit up"
+    preroll_instruction = "touch the pads in the order the hand touched them"
+
+    def __init__(self, k: int = 3, n_pads: int = 8, on_steps: int = 5, off_steps: int = 2, delay_steps: int = 10) -> None:
+        if not 1 <= int(k) <= MAX_SEQUENCE:
+            raise ValueError(f"k must be in [1, {MAX_SEQUENCE}], got {k}")
+        if int(n_pads) < 2 or int(n_pads) % 2 or int(n_pads) > 2 * len(PAD_SLOTS_X) * len(PAD_SLOTS_Y):
+            raise ValueError(f"n_pads must be even, in [2, 16], got {n_pads}")
+        if int(on_steps) < 1 or int(off_steps) < 0 or int(delay_steps) < 1:
+            raise ValueError("on_steps and delay_steps must be >= 1, off_steps >= 0")
+        self.k, self.n_pads = int(k), int(n_pads)
+        self.on_steps, self.off_steps = int(on_steps), int(off_steps)
+        self.cue_steps = self.k * (self.on_steps + self.off_steps)
+        self.delay_steps = int(delay_steps)
+        self.act_steps = 34 * self.k + 16
+
+    def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
+        per_side = self.n_pads // 2
+        half = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y)
+        slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
+        left = layout_rng.choice(half, size=per_side, replace=False)
+        right = half + layout_rng.choice(half, size=per_side, replace=False)
+        pads = np.array([slots[i] for i in np.concatenate([left, right])], dtype=float)
+        if cue is None:
+            seq = [int(cue_rng.integers(self.n_pads))]
+            while len(seq) < self.k:  # no pad twice in a row
+                nxt = int(cue_rng.integers(self.n_pads - 1))
+                seq.append(nxt if nxt < seq[-1] else nxt + 1)
+        else:
+            seq = [int(c) for c in cue]
+            if len(seq) != self.k or any(not 0 <= c < self.n_pads for c in seq):
+                raise ValueError(f"cue must be {self.k} pad indices in [0, {self.n_pads}), got {cue}")
+            if any(a == b for a, b in zip(seq, seq[1:])):
+                raise ValueError("cue must not repeat a pad twice in a row")
+        frames = []
+        for p in seq:
+            frames += [{("pad", p): PAD_LIT}] * self.on_steps + [{}] * self.off_steps
+        sub = [Subgoal("touch", _side_of(pads[p, 0]), pad=p) for p in seq]
+        return Layout(pads, np.zeros((0, 2)), np.zeros((0, 2)), sub, frames, cue=seq)
+
+
+class Assemble(Task):
+    """``k`` parts into ``k`` sockets, in an order shown at the start (pick and place).
+
+    The cue lights each part together with its socket, one pair after another. Each
+    pair lies on one half of the table and is done by that half's arm; both arms work
+    in one episode. A part is grasped when the closed gripper is at it (a proximity
+    grasp, not contact friction) and counts as placed when released over its socket.
+    """
+
+    name = "assemble"
+    instruction = "put the parts into the sockets in the order shown"
+    preroll_instruction = "put the parts into the sockets as the hand did"
+
+    def __init__(self, k: int = 2, on_steps: int = 8, off_steps: int = 3, delay_steps: int = 10) -> None:
+        if not 1 <= int(k) <= MAX_PARTS:
+            raise ValueError(f"k must be in [1, {MAX_PARTS}], got {k}")
+        if int(on_steps) < 1 or int(off_steps) < 0 or int(delay_steps) < 1:
+            raise ValueError("on_steps and delay_steps must be >= 1, off_steps >= 0")
+        self.k = int(k)
+        self.n_parts = self.k
+        self.on_steps, self.off_steps = int(on_steps), int(off_steps)
+        self.cue_steps = self.k * (self.on_steps + self.off_steps)
+        self.delay_steps = int(delay_steps)
+        self.act_steps = 75 * self.k + 20
+
+    def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
+        half = len(PART_SLOTS_X) * len(PART_SLOTS_Y)
+        slots = _slots(PART_SLOTS_X, PART_SLOTS_Y)
+        sides = layout_rng.integers(2, size=self.k)
+        if self.k >= 2 and sides.min() == sides.max():
+            sides[-1] = 1 - sides[0]  # both arms take part
+        parts, sockets = [], []
+        used = {0: [], 1: []}
+        for s in sides:
+            free = [i for i in range(half) if i not in used[int(s)]]
+            a, b = layout_rng.choice(free, size=2, replace=False)
+            used[int(s)] += [int(a), int(b)]
+            parts.append(slots[int(s) * half + int(a)])
+            sockets.append(slots[int(s) * half + int(b)])
+        parts = np.array(parts, dtype=float)
+        sockets = np.array(sockets, dtype=float)
+        # Pair i is part i into socket i; the cue is the order in which pairs are done.
+        if cue is None:
+            order = [int(i) for i in cue_rng.permutation(self.k)]
+        else:
+            order = [int(c) for c in cue]
+            if sorted(order) != list(range(self.k)):
+                raise ValueError(f"cue must be a permutation of range({self.k}), got {cue}")
+        frames = []
+        for n, i in enumerate(order):
+            color = PAIR_COLORS[n % len(PAIR_COLORS)]
+            frames += [{("part", i): color, ("socket", i): color}] * self.on_steps + [{}] * self.off_steps
+        sub = [Subgoal("place", _side_of(parts[i, 0]), part=i, socket=i) for i in order]
+        return Layout(np.zeros((0, 2)), parts, sockets, sub, frames, cue=order)
+
+
+TASKS = {"reach-cued": ReachCued, "sequence-recall": SequenceRecall, "assemble": Assemble}
