@@ -88,6 +88,9 @@ class KVState:
     v: torch.Tensor
     mask: torch.Tensor
 
+    def tensors(self) -> dict:
+        return {"k": self.k, "v": self.v, "mask": self.mask}
+
     def detach(self) -> "KVState":
         return KVState(self.k.detach(), self.v.detach(), self.mask)
 
