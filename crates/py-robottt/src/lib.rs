@@ -1,9 +1,15 @@
-//! PyO3 bindings: the native module `robottt._engine`. Conversions only.
+//! PyO3 bindings: the native module `robottt._engine`. Conversions and error mapping
+//! only; every piece of logic lives in a core crate. One file per bound core module.
 use pyo3::prelude::*;
+
+mod episode_log;
+mod policy;
 
 /// The native module.
 #[pymodule]
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    policy::register(m)?;
+    episode_log::register(m)?;
     Ok(())
 }
