@@ -46,8 +46,6 @@ TOUCH_HEIGHT = 0.04
 GRASP_DIST = 0.02
 SOCKET_TOL = 0.022
 HAND_HIDDEN = (0.0, 0.0, -0.5)
-#: Extra act-phase steps of the perturbation variant, to redo what was undone.
-PERTURB_EXTRA = 60
 
 
 def _objects_xml(task: T.Task) -> str:
@@ -287,7 +285,7 @@ class StationEnv:
 
     @property
     def max_steps(self) -> int:
-        extra = (self._preroll_max if self.video_preroll else 0) + (PERTURB_EXTRA if self.perturb else 0)
+        extra = (self._preroll_max if self.video_preroll else 0) + (self.task.perturb_steps if self.perturb else 0)
         return self.task.max_steps + extra
 
     @property

@@ -40,6 +40,11 @@ def goal_rule(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
     return target.copy()
 
 
+def _at(pos: np.ndarray, target: np.ndarray) -> bool:
+    """At a grasp or place point: aligned within 1 cm, height within 1.5 cm."""
+    return bool(np.linalg.norm(pos[:2] - target[:2]) < 0.01 and abs(pos[2] - target[2]) < 0.015)
+
+
 def subgoal_target(env, sub, pos: np.ndarray, attached: int, gripper: float) -> tuple[np.ndarray, float, bool]:
     """(goal position, gripper command, at_goal) of an effector working on ``sub``."""
     if sub.kind == "touch":
@@ -53,17 +58,17 @@ def subgoal_target(env, sub, pos: np.ndarray, attached: int, gripper: float) -> 
         xy = env.layout.parts[attached]
         target = np.array([xy[0], xy[1], GRASP_Z + 0.004])
         goal = goal_rule(pos, target)
-        at = np.linalg.norm(pos - target) < 0.012
+        at = _at(pos, target)
         return goal, (1.0 if at else 0.0), at
     if attached != sub.part:
         target = np.array([*env.part_pos(sub.part)[:2], GRASP_Z])
         goal = goal_rule(pos, target)
-        at = np.linalg.norm(pos - target) < 0.012
+        at = _at(pos, target)
         return goal, (0.0 if at else 1.0), at
     xy = env.layout.sockets[sub.socket]
     target = np.array([xy[0], xy[1], GRASP_Z + 0.004])
     goal = goal_rule(pos, target)
-    at = np.linalg.norm(pos - target) < 0.012
+    at = _at(pos, target)
     return goal, (1.0 if at else 0.0), at
 
 
@@ -117,15 +122,20 @@ class Expert:
                 goal, grip, _ = subgoal_target(env, sub, pos, env.attached[side], env.gripper(side))
                 self.last_goal = (side, goal)
                 if np.linalg.norm(goal[:2] - pos[:2]) > 0.03:
-                    # Travel at hover height: joint-space toward the IK solution above the goal.
-                    q = self._travel_pose(ik, side, goal)
+                    # Travel at hover height: a straight line in joint space toward the IK
+                    # solution above the goal, slowing down on arrival (the servo overshoots).
+                    dq = self._travel_pose(ik, side, goal) - base[sl]
+                    big = float(np.abs(dq).max())
+                    cap = min(JOINT_STEP, max(0.02, 0.35 * big))
+                    out[sl] = base[sl] + (dq * (cap / big) if big > cap else dq)
                 else:
                     p_cmd, _ = ik.fk(base[sl])
                     step = goal - p_cmd
                     dist = float(np.linalg.norm(step))
-                    p_des = goal if dist <= EE_STEP else p_cmd + step * (EE_STEP / dist)
+                    cap = min(EE_STEP, max(0.004, 0.5 * dist))
+                    p_des = goal if dist <= cap else p_cmd + step * (cap / dist)
                     q = ik.solve(base[sl], p_des, iters=6)
-                out[sl] = base[sl] + np.clip(q - base[sl], -JOINT_STEP, JOINT_STEP)
+                    out[sl] = base[sl] + np.clip(q - base[sl], -JOINT_STEP, JOINT_STEP)
                 out[7 * k + 6] = grip
             else:
                 if pos[2] < HOVER_Z - 0.02 and env.phase == "act":

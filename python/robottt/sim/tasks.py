@@ -88,6 +88,8 @@ class Task:
     cue_steps = 0
     delay_steps = 10
     act_steps = 40
+    #: Extra act steps of the perturbation variant (to redo what the perturbation undid).
+    perturb_steps = 30
 
     def sample(self, layout_rng: np.random.Generator, cue_rng: np.random.Generator, cue=None) -> Layout:
         raise NotImplementedError
@@ -197,7 +199,8 @@ class Assemble(Task):
         self.on_steps, self.off_steps = int(on_steps), int(off_steps)
         self.cue_steps = self.k * (self.on_steps + self.off_steps)
         self.delay_steps = int(delay_steps)
-        self.act_steps = 75 * self.k + 20
+        self.act_steps = 90 * self.k + 20
+        self.perturb_steps = 100
 
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         half = len(PART_SLOTS_X) * len(PART_SLOTS_Y)

@@ -1,0 +1,238 @@
+"""The station environment: API, determinism, memory, experts, variants, recorder, viewer."""
+
+import time
+
+import numpy as np
+import pytest
+
+from robottt.data import SOURCES, Episode
+from robottt.sim import make, yam
+from robottt.sim.record import record, record_episode
+
+TASKS = [("reach-cued", {"n_targets": 4}), ("sequence-recall", {"k": 3}), ("assemble", {"k": 2})]
+
+
+def _run_expert(env, seed, options=None, limit=10_000):
+    obs, info = env.reset(seed=seed, options=options)
+    out = [(obs, None)]
+    for _ in range(limit):
+        a = env.expert_action()
+        obs, _, term, trunc, info = env.step(a)
+        out.append((obs, a))
+        if term or trunc:
+            return out, info
+    raise AssertionError("episode did not end")
+
+
+def test_observation_layout():
+    env = make("reach-cued", seed=0, cameras=("top",), image_size=48)
+    obs, info = env.reset()
+    assert obs["images"].shape == (1, 48, 48, 3) and obs["images"].dtype == np.uint8
+    assert obs["state"].shape == (14,) and obs["state"].dtype == np.float32
+    np.testing.assert_allclose(obs["state"], yam.home_action(), atol=1e-3)
+    assert obs["is_first"] and not obs["context_only"] and isinstance(obs["instruction"], str)
+    assert {"stage", "success", "stages_completed"} <= set(info)
+    env3 = make("reach-cued", seed=0)
+    assert env3.reset()[0]["images"].shape == (3, 64, 64, 3)
+    assert obs["images"].std() > 5, "the top camera sees an empty frame"
+    obs, *_ = env.step(yam.home_action())
+    assert not obs["is_first"]
+
+
+@pytest.mark.parametrize("bad", [
+    dict(name="nope"), dict(name="reach-cued", cameras=("side",)), dict(name="reach-cued", image_size=4),
+    dict(name="reach-cued", n_targets=1), dict(name="sequence-recall", k=11), dict(name="assemble", k=0),
+    dict(name="reach-cued", k=3),
+])
+def test_bad_arguments_raise(bad):
+    with pytest.raises(ValueError):
+        make(**bad)
+
+
+def test_bad_actions_and_options_raise():
+    env = make("reach-cued", seed=0, cameras=("top",), image_size=32)
+    with pytest.raises(ValueError, match="reset"):
+        env.step(yam.home_action())
+    env.reset()
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(7))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full(14, np.nan))
+    with pytest.raises(ValueError, match="cue"):
+        env.reset(options={"cue": 9})
+    with pytest.raises(ValueError, match="unknown"):
+        env.reset(options={"target": 1})
+
+
+def test_actions_are_clamped_to_the_limits():
+    env = make("reach-cued", seed=0, cameras=("top",), image_size=32)
+    env.reset()
+    _, _, _, _, info = env.step(np.full(14, 10.0))
+    lo, hi = yam.joint_limits()
+    np.testing.assert_allclose(info["applied_action"], hi.astype(np.float32))
+
+
+@pytest.mark.parametrize("name,kw", TASKS)
+def test_same_seed_same_episode(name, kw):
+    a, _ = _run_expert(make(name, seed=0, cameras=("top",), image_size=32, **kw), seed=5)
+    b, _ = _run_expert(make(name, seed=0, cameras=("top",), image_size=32, **kw), seed=5)
+    assert len(a) == len(b)
+    for (oa, aa), (ob, ab) in zip(a, b):
+        np.testing.assert_array_equal(oa["images"], ob["images"])
+        np.testing.assert_array_equal(oa["state"], ob["state"])
+        if aa is not None:
+            np.testing.assert_array_equal(aa, ab)
+    c, _ = _run_expert(make(name, seed=0, cameras=("top",), image_size=32, **kw), seed=6)
+    assert len(c) != len(a) or any(not np.array_equal(x[0]["images"], y[0]["images"]) for x, y in zip(a, c))
+
+
+@pytest.mark.parametrize("name,kw,cues", [
+    ("reach-cued", {"n_targets": 4}, (0, 3)),
+    ("sequence-recall", {"k": 3}, ([0, 5, 2], [7, 1, 4])),
+    ("assemble", {"k": 2}, ([0, 1], [1, 0])),
+])
+def test_cue_is_hidden_after_the_cue_phase(name, kw, cues):
+    """Two episodes differing only in the cue look the same once the cue phase is over."""
+    envs = [make(name, seed=0, image_size=32, **kw) for _ in cues]
+    obs = [e.reset(seed=11, options={"cue": c})[0] for e, c in zip(envs, cues)]
+    cue_differs = False
+    hold = yam.home_action()
+    for t in range(envs[0].task.cue_steps + envs[0].task.delay_steps + 5):
+        same = np.array_equal(obs[0]["images"], obs[1]["images"])
+        if envs[0].phase == "cue":
+            cue_differs |= not same
+        else:
+            assert same, f"step {t} ({envs[0].phase}) reveals the cue"
+            np.testing.assert_array_equal(obs[0]["state"], obs[1]["state"])
+        obs = [e.step(hold)[0] for e in envs]
+    assert cue_differs, "the cue was never visible"
+    assert envs[0].layout.subgoals != envs[1].layout.subgoals
+
+
+@pytest.mark.parametrize("name,kw", TASKS)
+@pytest.mark.parametrize("variant", ["plain", "perturb", "video_preroll", "dagger"])
+def test_expert_succeeds(name, kw, variant):
+    for seed in (0, 1):
+        ep = record_episode(name, seed, variant, image_size=32, **kw)
+        assert ep.success, f"{name}/{variant} seed {seed} failed"
+        n_sub = {"reach-cued": 1, "sequence-recall": kw.get("k"), "assemble": kw.get("k")}[name]
+        assert ep.stages_completed == n_sub
+
+
+def test_wrong_touch_fails():
+    env = make("reach-cued", seed=3, cameras=("top",), image_size=32)
+    env.reset(options={"cue": 0})
+    from robottt.sim.expert import Expert
+
+    wrong = Expert(wrong=True)
+    while True:
+        _, _, term, trunc, info = env.step(wrong.act(env))
+        if term or trunc:
+            break
+    assert not info["success"] and "touched pad" in info["failure"]
+
+
+def test_episode_flags_of_the_variants():
+    pre = record_episode("reach-cued", 0, "video_preroll", image_size=32)
+    ctx = pre.context_only
+    assert ctx[0] and ctx.any() and not ctx.all()
+    assert np.all(pre.state[ctx] == 0) and np.all(pre.action[ctx] == 0)
+    assert np.all(pre.source[ctx] == SOURCES.index("human_video")) and not pre.supervise[ctx].any()
+    # The robot stands still through the whole pre-roll (its frames show only the hand).
+    first_robot = int(np.argmin(ctx))
+    assert np.all(np.diff(np.flatnonzero(ctx)) == 1) and first_robot > 0
+    dag = record_episode("reach-cued", 0, "dagger", image_size=32)
+    src = set(dag.source.tolist())
+    assert {SOURCES.index("policy"), SOURCES.index("correction")} <= src
+    assert np.array_equal(dag.supervise, dag.source == SOURCES.index("correction"))
+    plain = record_episode("reach-cued", 0, "plain", image_size=32)
+    assert np.all(plain.source == SOURCES.index("expert")) and plain.supervise.all()
+    assert plain.is_first[0] and not plain.is_first[1:].any()
+    stages = plain.stage
+    assert stages[0] == 1 and stages.max() == 3 and np.all(np.diff(stages) >= 0)
+
+
+def test_perturb_undoes_progress_in_assemble():
+    env = make("assemble", seed=0, k=2, perturb=True, cameras=("top",), image_size=32)
+    env.reset()
+    seen = []
+    while True:
+        _, _, term, trunc, info = env.step(env.expert_action())
+        seen.append(info["stages_completed"])
+        if term or trunc:
+            break
+    assert info["success"]
+    assert any(b < a for a, b in zip(seen, seen[1:])), "no placed part was taken out"
+
+
+def test_record_writes_one_file_per_episode(tmp_path):
+    got = {}
+
+    def writer(path, episode):
+        assert isinstance(episode, Episode)
+        got[path] = episode
+
+    res = record("reach-cued", 3, tmp_path, seed=4, workers=1, writer=writer, progress=False, image_size=32)
+    assert [r[0] for r in res] == [4, 5, 6]
+    assert sorted(got) == sorted(r[3] for r in res)
+    assert all(e.task == "reach-cued" and e.camera_names == ["top"] for e in got.values())
+    with pytest.raises(ValueError):
+        record("reach-cued", 0, tmp_path, writer=writer)
+
+
+def test_record_without_the_mcap_writer_says_so(tmp_path, monkeypatch):
+    import importlib
+
+    real = importlib.import_module
+
+    def fake(name, *a, **k):
+        if name == "robottt.episode_log":
+            raise ImportError("no module")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(importlib, "import_module", fake)
+    with pytest.raises(RuntimeError, match="episode_log"):
+        record("reach-cued", 1, tmp_path, workers=1, progress=False)
+
+
+def test_viewer_writes_gif_and_png(tmp_path):
+    from robottt.sim import viewer
+
+    ep = record_episode("reach-cued", 0, "video_preroll", cameras=("top", "left_wrist"), image_size=32)
+    tiles = viewer.frames(ep)
+    assert tiles.shape == (len(ep), 32, 64, 3)
+    gif = viewer.to_gif(ep, tmp_path / "ep.gif")
+    png = viewer.to_png_strip(ep, tmp_path / "ep.png", n=5)
+    import imageio.v2 as imageio
+
+    gif_frames = imageio.mimread(gif)
+    # The GIF encoder merges identical consecutive frames (the robot standing still).
+    assert 1 < len(gif_frames) <= len(ep) and gif_frames[0].shape[:2] == (64, 128)
+    assert imageio.imread(png).shape[1] > imageio.imread(png).shape[0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,kw", TASKS)
+@pytest.mark.parametrize("variant", ["plain", "perturb", "video_preroll", "dagger"])
+def test_expert_success_rate(name, kw, variant):
+    ok = sum(record_episode(name, seed, variant, image_size=32, **kw).success for seed in range(100, 140))
+    print(f"{name} {variant}: {ok}/40")
+    assert ok >= 38
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cameras,size", [(("top",), 48), (("top", "left_wrist", "right_wrist"), 64)])
+def test_step_rate_with_rendering(cameras, size):
+    env = make("reach-cued", seed=0, cameras=cameras, image_size=size)
+    env.reset()
+    hold = yam.home_action()
+    n = 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < 3.0:
+        _, _, term, trunc, _ = env.step(hold)
+        n += 1
+        if term or trunc:
+            env.reset()
+    rate = n / (time.perf_counter() - t0)
+    print(f"{len(cameras)} camera(s) {size}x{size}: {rate:.0f} steps/s")
+    assert rate > 30, "slower than real time"
