@@ -11,9 +11,14 @@ torch.set_num_threads(2)
 B, T = 2, 4
 
 
-def make_policy(mixer="ttt_mlp", seed=0, **kw):
+# The tiny preset narrowed further so that the behaviour tests run in seconds on 2 shared
+# cores; the state_dict test also runs on the plain tiny preset.
+SHRINK = dict(d_model=64, n_heads=2, horizon=8, image_size=24, max_lang_tokens=16)
+
+
+def make_policy(mixer="ttt_mlp", seed=0, shrink=True, **kw):
     torch.manual_seed(seed)
-    return RoboTTTPolicy(PolicyConfig.preset("tiny", mixer=mixer, **kw))
+    return RoboTTTPolicy(PolicyConfig.preset("tiny", mixer=mixer, **{**(SHRINK if shrink else {}), **kw}))
 
 
 def make_batch(cfg, B=B, T=T, seed=0):
@@ -133,8 +138,9 @@ def expected_state_dict(cfg):
 
 @pytest.mark.parametrize("mixer", MIXERS)
 @pytest.mark.parametrize("extra", [{}, {"hist_frames": 2, "ttt_use_gate": False}])
-def test_state_dict_names_and_shapes_match_model_md(mixer, extra):
-    p = make_policy(mixer, **extra)
+@pytest.mark.parametrize("shrink", [False, True])
+def test_state_dict_names_and_shapes_match_model_md(mixer, extra, shrink):
+    p = make_policy(mixer, shrink=shrink, **extra)
     got = {k: tuple(v.shape) for k, v in p.state_dict().items()}
     want = expected_state_dict(p.cfg)
     assert sorted(set(got) - set(want)) == [] and sorted(set(want) - set(got)) == []
@@ -366,7 +372,7 @@ def test_step_evaluations_share_w_t_and_the_last_one_advances(mixer):
 
 
 def test_step_returns_physical_units():
-    cfg = PolicyConfig()
+    cfg = PolicyConfig.preset("tiny", **SHRINK)
     mean, std = np.linspace(-1, 1, 14), np.linspace(0.5, 2, 14)
     norm = {"state": {"mean": [0.0] * 14, "std": [1.0] * 14},
             "action": {"mean": mean.tolist(), "std": std.tolist()}}
@@ -378,7 +384,7 @@ def test_step_returns_physical_units():
     for t in range(2):
         a = p_phys.step(obs_at(batch, t))
         b = p_id.step(obs_at(batch, t))
-        assert a.shape == (16, 14) and a.dtype == np.float32
+        assert a.shape == (cfg.horizon, 14) and a.dtype == np.float32
         np.testing.assert_allclose(a, b * std + mean, rtol=1e-5, atol=1e-5)
     assert not np.allclose(a, b)
 
@@ -404,8 +410,10 @@ def test_state_export_round_trips():
     snap = p.inference_state.to_flat_dict()
     assert set(snap) == {f"head.blocks.{i}.temporal.{n}" for i in range(2)
                          for n in ("W1", "b1", "W2", "b2")} | {"vl.history"}
-    assert snap["head.blocks.0.temporal.W1"].shape == (4, 32, 128)
-    assert snap["vl.history"].shape == (1, 1, 48, 48, 3) and snap["vl.history"].dtype == torch.uint8
+    c = p.cfg
+    assert snap["head.blocks.0.temporal.W1"].shape == (c.n_heads, c.head_dim, 4 * c.head_dim)
+    assert snap["vl.history"].shape == (1, 1, c.image_size, c.image_size, 3)
+    assert snap["vl.history"].dtype == torch.uint8
     a = p.step(obs_at(batch, 1))
     p.reset()
     p.inference_state = p.initial_state(1).load_flat_dict(snap)
@@ -420,4 +428,4 @@ def test_obs_errors_name_the_fields():
         p.step({"images": np.zeros((1, 32, 32, 3), np.uint8), "state": np.zeros(3), "instruction": "x"})
     assert "images" in str(e.value) and "state" in str(e.value)
     with pytest.raises(ValueError, match="instruction"):
-        p.step({"images": np.zeros((1, 48, 48, 3), np.uint8), "state": np.zeros(14)})
+        p.step({"images": np.zeros((1, 24, 24, 3), np.uint8), "state": np.zeros(14)})

@@ -200,3 +200,45 @@ def test_interpolation_and_euler_reach_the_data():
     x1 = fm.euler_integrate(lambda x, t: u, eps, 4)
     torch.testing.assert_close(x1, a)
     assert fm.euler_taus(4) == [0.0, 0.25, 0.5, 0.75]
+
+
+# ---- GDN ----------------------------------------------------------------------------
+
+def test_gdn_closed_form_equals_token_loop():
+    from robottt.model.gdn import gated_delta_chunk, gated_delta_sequential
+    from robottt.model.layers import l2norm
+    g = torch.Generator().manual_seed(0)
+    B, nh, n, d = 2, 3, 13, 8
+    q = l2norm(torch.randn(B, nh, n, d, generator=g, dtype=torch.float64))
+    k = l2norm(torch.randn(B, nh, n, d, generator=g, dtype=torch.float64)).requires_grad_()
+    v = torch.randn(B, nh, n, d, generator=g, dtype=torch.float64)
+    alpha = (0.5 + 0.5 * torch.rand(B, nh, n, generator=g, dtype=torch.float64)).requires_grad_()
+    beta = torch.rand(B, nh, n, generator=g, dtype=torch.float64)
+    S0 = torch.randn(B, nh, d, d, generator=g, dtype=torch.float64)
+    o_ref, S_ref = gated_delta_sequential(q, k, v, alpha, beta, S0)
+    o, S = gated_delta_chunk(q, k, v, alpha, beta, S0)
+    torch.testing.assert_close(o, o_ref, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(S, S_ref, rtol=1e-10, atol=1e-10)
+    gr = torch.autograd.grad((o_ref.sum() + S_ref.pow(2).sum()), [k, alpha])
+    gc = torch.autograd.grad((o.sum() + S.pow(2).sum()), [k, alpha])
+    for a, b in zip(gc, gr):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+    # float32, the dtype the model runs in
+    o32, S32 = gated_delta_chunk(*(t.detach().float() for t in (q, k, v, alpha, beta, S0)))
+    torch.testing.assert_close(o32.double(), o_ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(S32.double(), S_ref, rtol=1e-5, atol=1e-5)
+
+
+def test_gdn_forgets_with_its_decay():
+    from robottt.model.gdn import GatedDeltaNet
+    torch.manual_seed(0)
+    fast = GatedDeltaNet(PolicyConfig(d_model=32, n_heads=2, mixer="gdn", gdn_a_init=[1.0, 16.0]))
+    slow = GatedDeltaNet(PolicyConfig(d_model=32, n_heads=2, mixer="gdn"))
+    x = torch.randn(1, 21, 32)
+    s_fast = fast(x, fast.initial_state(1))[1].S
+    s_slow = slow(x, slow.initial_state(1))[1].S
+    # After writing, zero input keeps decaying S (α < 1): the fast init forgets much more.
+    z = torch.zeros(1, 21, 32)
+    kept_fast = fast(z, type(fast.initial_state(1))(s_fast))[1].S.norm() / s_fast.norm()
+    kept_slow = slow(z, type(slow.initial_state(1))(s_slow))[1].S.norm() / s_slow.norm()
+    assert kept_fast < 0.5 * kept_slow and kept_slow > 0.5
