@@ -7,7 +7,7 @@ torch = pytest.importorskip("torch")
 
 from robottt.model import MIXERS, PolicyConfig, RoboTTTPolicy, tokenize_batch  # noqa: E402
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 B, T = 2, 4
 
 
@@ -175,7 +175,9 @@ def test_forward_backward_every_mixer(mixer):
     assert info["n_supervised"] == B * T - 3
     loss.backward()
     grads = {k: v.grad for k, v in p.named_parameters()}
-    assert all(g is not None and torch.isfinite(g).all() for g in grads.values() if g is not None)
+    assert all(torch.isfinite(g).all() for g in grads.values() if g is not None)
+    # Only the context-only embeddings may lack a gradient, and here there is a context step.
+    assert [k for k, g in grads.items() if g is None] == []
     assert grads["head.action_out.weight"].abs().sum() > 0
     if mixer != "none":
         assert grads["head.blocks.0.temporal.o_proj.weight"].abs().sum() > 0
@@ -222,7 +224,7 @@ def test_context_only_steps_advance_state_without_loss(mixer):
     assert info0["n_supervised"] == 0 and loss0.item() == 0.0
     if mixer != "none":
         init, after = flat(p.initial_state(B)), flat(s)
-        assert any(not torch.equal(init[k], after[k]) for k in init) or mixer == "kv_attention"
+        assert any(not torch.equal(init[k], after[k]) for k in init)
         if mixer == "kv_attention":
             assert after["head.blocks.0.temporal.k_cache"].shape[1] == 2 * p.cfg.n_tokens
 

@@ -14,7 +14,7 @@ from robottt.model.state import TTTLinearState, TTTMLPState  # noqa: E402
 from robottt.model.ttt_linear import TTTLinear, ttt_linear_hand_grad  # noqa: E402
 from robottt.model.ttt_mlp import TTTMLP, ttt_mlp_hand_grad  # noqa: E402
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 MODEL_MD = Path(__file__).resolve().parents[2] / "docs" / "model.md"
 
 
