@@ -180,6 +180,23 @@ def test_record_writes_one_file_per_episode(tmp_path):
         record("reach-cued", 0, tmp_path, writer=writer)
 
 
+def _marker_writer(path, episode):
+    # Test-only stand-in for the MCAP writer: records that the episode reached a worker's writer.
+    with open(path + ".done", "w") as f:
+        f.write(f"{episode.task} {episode.seed} {len(episode)} {int(episode.success)}\n")
+
+
+def test_record_in_parallel_workers(tmp_path):
+    res = record("reach-cued", 2, tmp_path, seed=0, workers=2, writer=_marker_writer, progress=False, image_size=32)
+    assert [r[0] for r in res] == [0, 1]
+    for seed, ok, steps, path in res:
+        from pathlib import Path
+
+        assert Path(path + ".done").read_text().split() == ["reach-cued", str(seed), str(steps), str(int(ok))]
+    serial = record_episode("reach-cued", 1, image_size=32)
+    assert res[1][2] == len(serial), "a worker's episode differs from the same seed in-process"
+
+
 def test_record_without_the_mcap_writer_says_so(tmp_path, monkeypatch):
     import importlib
 
