@@ -168,7 +168,9 @@ class RoboTTTPolicy(nn.Module):
             batch: see docs (images, state, actions, lang_tokens, is_first, context_only,
                 supervise, valid; optional tau [B, T] and noise [B, T, H, A]).
             state: the state entering the segment (None: ``initial_state(B)``).
-            shared_tau: draw one τ per sequence instead of one per step.
+            shared_tau: draw one τ per sequence instead of one per step (only when the
+                batch carries no ``tau``; context-only steps always get τ = 0).
+            generator: optional torch.Generator for the τ and noise drawn here.
         Returns:
             (loss, info, state after the segment). loss is the mean per-step MSE(v, u) over
             steps with supervise & valid & ~context_only (0 if there are none).
