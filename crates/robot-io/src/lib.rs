@@ -1,1 +1,7 @@
-//! Robot I/O of RoboTTT (see docs/architecture.md).
+//! Robot I/O of RoboTTT (DESIGN §6): the MCAP episode log ([`log`]), shared by the
+//! simulator, the daemon and the trainer.
+
+pub mod error;
+pub mod log;
+
+pub use error::{Error, Result};
