@@ -32,11 +32,13 @@ GO_ON = (0.10, 0.90, 0.20, 1.0)
 #: Pair colors of the assemble cue (part and its socket light up together).
 PAIR_COLORS = ((0.95, 0.15, 0.15, 1), (0.15, 0.45, 0.95, 1), (0.15, 0.85, 0.25, 1), (0.95, 0.55, 0.05, 1))
 
-#: Candidate slots on the left arm's half (world x, y); the right half mirrors x.
-PAD_SLOTS_X = (-0.24, -0.12)
-PAD_SLOTS_Y = (-0.18, -0.06, 0.06, 0.18)
+#: Candidate slots on the left arm's half (world x, y); the right half mirrors x. The
+#: band |y| < 0.12 lies under the arms in their ready pose, hidden from the top camera,
+#: so nothing that carries a cue is put there.
+PAD_SLOTS_X = (-0.23, -0.11)
+PAD_SLOTS_Y = (-0.25, -0.14, 0.14, 0.25)
 PART_SLOTS_X = (-0.25, -0.17, -0.09)
-PART_SLOTS_Y = (-0.20, -0.10, 0.0, 0.10, 0.20)
+PART_SLOTS_Y = (-0.25, -0.16, 0.16, 0.25)
 
 MAX_SEQUENCE = 10
 MAX_PARTS = 4
