@@ -45,7 +45,7 @@ def _episode(n, source="expert", action=None, n_cams=1, size=8):
 
 
 def test_cue_memory_cue_only_at_step_zero():
-    eps = [cue_memory_episode(c, 12, seed=5) for c in range(N_CUES)]
+    eps = [cue_memory_episode(c, 12, go_steps=4, seed=5) for c in range(N_CUES)]
     firsts = [ep.images[0] for ep in eps]
     for i in range(N_CUES):
         for j in range(i + 1, N_CUES):
@@ -69,7 +69,7 @@ def test_cue_memory_dataset_draws_all_cues_and_validates():
     with pytest.raises(ValueError, match="cue must be"):
         cue_memory_episode(4, 10)
     with pytest.raises(ValueError, match="length"):
-        cue_memory_episode(0, 3)
+        cue_memory_episode(0, 3, go_steps=4)
 
 
 def test_chunk_targets_hold_at_run_end():

@@ -69,7 +69,7 @@ def cue_memory_episode(
     n_cams: int = 1,
     state_dim: int = 14,
     action_dim: int = 14,
-    go_steps: int = 4,
+    go_steps: Optional[int] = None,
     state_noise: float = 0.01,
     rng: Optional[np.random.Generator] = None,
     seed: int = 0,
@@ -80,8 +80,12 @@ def cue_memory_episode(
         cue: which cue, in ``[0, N_CUES)``.
         length: number of control steps (at least ``go_steps + 2``: the cue step, one
             plain step, the go phase).
+        go_steps: length of the go phase (the final steps whose action is the cue's
+            target); None: ``max(1, length // 4)``.
         rng: source of the proprioception noise; ``np.random.default_rng(seed)`` if None.
     """
+    if go_steps is None:
+        go_steps = max(1, length // 4)
     if not 0 <= cue < N_CUES:
         raise ValueError(f"cue must be in [0, {N_CUES}), got {cue}")
     if go_steps < 1:

@@ -21,6 +21,8 @@ def parse_args(argv: Optional[List[str]] = None):
     src.add_argument("--synthetic", choices=SYNTHETIC_TASKS, help="generate a synthetic task instead of --data")
     p.add_argument("--synthetic-episodes", type=int, default=d.synthetic_episodes,
                    help="episodes of the synthetic task (length = --context)")
+    p.add_argument("--synthetic-go-steps", type=int, default=None,
+                   help="cue-memory: final steps whose action is the cue's target (default T // 4)")
     p.add_argument("--out", required=True, help="run directory: ckpt.pt, metrics.jsonl/.csv, loss.png, model.safetensors")
     p.add_argument("--config", default=d.config, help="size preset: tiny, small, base")
     p.add_argument("--mixer", default=d.mixer, help="ttt_mlp, ttt_linear, gdn, kv_attention, none")
@@ -58,7 +60,7 @@ def parse_args(argv: Optional[List[str]] = None):
             overrides[k] = v
     try:
         return TrainConfig(
-            out=a.out, data=a.data, synthetic=a.synthetic, synthetic_episodes=a.synthetic_episodes,
+            out=a.out, data=a.data, synthetic=a.synthetic, synthetic_episodes=a.synthetic_episodes, synthetic_go_steps=a.synthetic_go_steps,
             config=a.config, mixer=a.mixer, config_overrides=overrides, context=a.context, segment=a.segment,
             steps=a.steps, batch_size=a.batch_size, lr=a.lr, min_lr_ratio=a.min_lr_ratio, warmup=a.warmup,
             weight_decay=a.weight_decay, grad_clip=a.grad_clip, shared_tau=a.shared_tau, std_floor=a.std_floor,

@@ -41,6 +41,7 @@ class TrainConfig:
     data: Optional[str] = None
     synthetic: Optional[str] = None
     synthetic_episodes: int = 256
+    synthetic_go_steps: Optional[int] = None
     config: str = "tiny"
     mixer: str = "ttt_mlp"
     config_overrides: dict = field(default_factory=dict)
@@ -106,7 +107,7 @@ def load_episodes(cfg: TrainConfig, image_size: int, n_cams: int, state_dim: int
 
         episodes, _ = cue_memory_dataset(
             cfg.synthetic_episodes, cfg.context, seed=cfg.seed, image_size=image_size,
-            n_cams=n_cams, state_dim=state_dim, action_dim=action_dim,
+            n_cams=n_cams, state_dim=state_dim, action_dim=action_dim, go_steps=cfg.synthetic_go_steps,
         )
         return episodes
     from robottt.data.dataset import load_episode_dir
@@ -131,6 +132,21 @@ def make_optimizer(policy: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Ada
             (decay if p.dim() >= 2 else no_decay).append(p)
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=1e-8)
+
+
+def draw_batch(sampler: WindowSampler, batch_size: int, policy_cfg, data_rng: np.random.Generator,
+               forcing_gen: torch.Generator, tokenize, *, shared_tau: bool, rows: slice = slice(None)) -> dict:
+    """One step's batch: ``batch_size`` windows with τ and noise drawn (sequence action forcing).
+
+    Every rank draws the same global batch and keeps its ``rows``: the data, τ and noise
+    of a step do not depend on the number of ranks.
+    """
+    windows = sampler.sample(batch_size, data_rng)
+    tau, noise = sample_forcing(batch_size, sampler.context, policy_cfg.horizon, policy_cfg.action_dim,
+                                shared=shared_tau, generator=forcing_gen)
+    batch = to_batch(windows, max_lang_tokens=policy_cfg.max_lang_tokens, tokenize=tokenize, rows=rows)
+    batch["tau"], batch["noise"] = tau[rows], noise[rows]
+    return batch
 
 
 def _common_instruction(episodes: List[Episode]) -> Optional[str]:
@@ -232,13 +248,8 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
         for group in optimizer.param_groups:
             group["lr"] = lr
 
-        # Every rank draws the same global batch and keeps its rows: the data (and τ, noise)
-        # of a step do not depend on the number of ranks.
-        windows = sampler.sample(cfg.batch_size, data_rng)
-        tau, noise = sample_forcing(cfg.batch_size, cfg.context, policy_cfg.horizon, policy_cfg.action_dim,
-                                    shared=cfg.shared_tau, generator=forcing_gen)
-        batch = to_batch(windows, max_lang_tokens=policy_cfg.max_lang_tokens, tokenize=tokenize, rows=rows)
-        batch["tau"], batch["noise"] = tau[rows], noise[rows]
+        batch = draw_batch(sampler, cfg.batch_size, policy_cfg, data_rng, forcing_gen, tokenize,
+                           shared_tau=cfg.shared_tau, rows=rows)
         batch = to_device(batch, info.device)
         n_total = int(dist_util.all_reduce_sum(torch.tensor(float(n_supervised(batch))), info).item())
 
