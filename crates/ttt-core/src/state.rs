@@ -65,7 +65,7 @@ impl StateTensor {
 
 /// The growing key/value cache of `kv_attention`: per head `[L, d]`, stored with spare
 /// capacity as `[nh, cap, d]` so appending a step rarely reallocates.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct KvStore {
     n_heads: usize,
     head_dim: usize,
@@ -190,6 +190,17 @@ impl KvStore {
             self.v[dst..dst + len * d].copy_from_slice(&v[h * len * d..(h + 1) * len * d]);
         }
         self.len = len;
+    }
+}
+
+impl PartialEq for KvStore {
+    /// Equal when the cached tokens are (capacity is not compared).
+    fn eq(&self, other: &Self) -> bool {
+        self.n_heads == other.n_heads
+            && self.head_dim == other.head_dim
+            && self.len == other.len
+            && (0..self.n_heads)
+                .all(|h| self.keys(h) == other.keys(h) && self.values(h) == other.values(h))
     }
 }
 
