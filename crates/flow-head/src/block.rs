@@ -1,0 +1,178 @@
+//! One DiT block of the head, `head.blocks.{i}` (DESIGN §3.3):
+//!
+//! ```text
+//! h += SelfAttn(AdaLN_sa(h))
+//! h += CrossAttn(AdaLN_ca(h), VL keys/values)
+//! h += tanh(α) ⊙ Temporal(temporal_norm(h); state)      (absent for mixer `none`)
+//! h += fc2(gelu_tanh(fc1(AdaLN_ffn(h))))
+//! ```
+//! `AdaLN(h) = LN₀(h)·(1 + scale) + shift`; the six (shift, scale) chunks come from
+//! `adaln(silu(c))` in the order sa, ca, ffn ([`crate::TimeCond`] holds them per τ).
+
+use ttt_core::activation::gelu_tanh;
+use ttt_core::{
+    Attention, Gate, KvCache, LayerNorm, Linear, Matrix, Mixer, MixerConfig, MixerKind, MixerState,
+    Pending, TemporalMixer, Weights,
+};
+
+use crate::adaln::modulate_into;
+use crate::config::HeadConfig;
+use crate::error::{Error, Result};
+
+/// The gated temporal branch: `temporal_norm`, the mixer, `gate_alpha`.
+#[derive(Debug, Clone)]
+pub struct TemporalBranch {
+    norm: LayerNorm,
+    mixer: Mixer,
+    gate: Gate,
+}
+
+impl TemporalBranch {
+    /// The mixer.
+    pub fn mixer(&self) -> &Mixer {
+        &self.mixer
+    }
+}
+
+/// Reusable buffers of [`DitBlock::forward`].
+#[derive(Debug, Clone, Default)]
+pub struct BlockScratch {
+    a: Matrix,
+    ff: Matrix,
+    ff_out: Matrix,
+}
+
+/// A DiT block.
+#[derive(Debug, Clone)]
+pub struct DitBlock {
+    d_model: usize,
+    eps: f32,
+    adaln: Linear,
+    self_attn: Attention,
+    cross_attn: Attention,
+    temporal: Option<TemporalBranch>,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl DitBlock {
+    /// Loads `adaln`, `self_attn`, `cross_attn`, `temporal_norm`, `temporal.*`,
+    /// `gate_alpha`, `ffn.fc1/fc2` under `w` (`head.blocks.{i}`); no temporal tensors
+    /// when `mixer.mixer` is `none`.
+    pub fn load(cfg: &HeadConfig, mixer: &MixerConfig, w: &Weights) -> Result<Self> {
+        cfg.check_mixer(mixer)?;
+        let (dm, nh) = (cfg.d_model, cfg.n_heads);
+        let temporal = if mixer.mixer == MixerKind::None {
+            None
+        } else {
+            Some(TemporalBranch {
+                norm: LayerNorm::load(&w.pp("temporal_norm"), dm, cfg.ln_eps)?,
+                mixer: Mixer::load(mixer, &w.pp("temporal"))?,
+                gate: Gate::load(w, dm)?,
+            })
+        };
+        let hidden = cfg.mlp_ratio * dm;
+        Ok(Self {
+            d_model: dm,
+            eps: cfg.ln_eps,
+            adaln: Linear::load(&w.pp("adaln"), dm, 6 * dm, true)?,
+            self_attn: Attention::load(&w.pp("self_attn"), dm, dm, nh, true)?,
+            cross_attn: Attention::load(&w.pp("cross_attn"), dm, dm, nh, true)?,
+            temporal,
+            fc1: Linear::load(&w.pp("ffn.fc1"), dm, hidden, true)?,
+            fc2: Linear::load(&w.pp("ffn.fc2"), hidden, dm, true)?,
+        })
+    }
+
+    /// The temporal branch, if any.
+    pub fn temporal(&self) -> Option<&TemporalBranch> {
+        self.temporal.as_ref()
+    }
+
+    /// The six AdaLN chunks `adaln(silu(c))` for a conditioning `silu(c)`.
+    ///
+    /// # Shapes: c_act [1, D] → [6D]
+    pub fn modulation(&self, c_act: &Matrix) -> Result<Vec<f32>> {
+        Ok(self.adaln.forward(c_act)?.into_vec())
+    }
+
+    /// Cross-attention keys/values of the VL tokens (once per control step).
+    ///
+    /// # Shapes: vl [m, D] → k, v [m, D]
+    pub fn cross_kv(&self, vl: &Matrix) -> Result<KvCache> {
+        Ok(self.cross_attn.kv(vl)?)
+    }
+
+    /// One block in place. `modulation` is [`DitBlock::modulation`] of this evaluation's τ;
+    /// `temporal` is the state entering the step and the evaluation's pending update
+    /// (required iff the block has a temporal branch; the state is not modified).
+    ///
+    /// # Shapes: h [n, D], modulation [6D], cross k/v [m, D] → h [n, D]
+    pub fn forward(
+        &self,
+        h: &mut Matrix,
+        modulation: &[f32],
+        cross: &KvCache,
+        temporal: Option<(&MixerState, &mut Pending)>,
+        s: &mut BlockScratch,
+    ) -> Result<()> {
+        let d = self.d_model;
+        if modulation.len() != 6 * d || h.cols() != d {
+            return Err(Error::Input {
+                field: "block input",
+                expected: format!("h [n, {d}], modulation [{}]", 6 * d),
+                got: format!("h {:?}, modulation [{}]", h.shape(), modulation.len()),
+            });
+        }
+        let chunk = |k: usize| &modulation[k * d..(k + 1) * d];
+        let n = h.rows();
+        // Self-attention.
+        modulate_into(h, 0..n, chunk(0), chunk(1), self.eps, &mut s.a)?;
+        let y = self.self_attn.forward_self(&s.a)?;
+        add_inplace(h, &y);
+        // Cross-attention to the VL tokens.
+        modulate_into(h, 0..n, chunk(2), chunk(3), self.eps, &mut s.a)?;
+        let y = self.cross_attn.forward_cross(&s.a, cross)?;
+        add_inplace(h, &y);
+        // Gated temporal branch.
+        match (&self.temporal, temporal) {
+            (Some(t), Some((state, pending))) => {
+                let x = t.norm.forward(h)?;
+                let out = t.mixer.forward(&x, state, pending)?;
+                t.gate.add_to(h, &out)?;
+            }
+            (None, None) => {}
+            (t, _) => {
+                return Err(Error::Input {
+                    field: "temporal state",
+                    expected: if t.is_some() {
+                        "a state and pending for the temporal branch".into()
+                    } else {
+                        "none (the block has no temporal branch)".into()
+                    },
+                    got: if t.is_some() {
+                        "none".into()
+                    } else {
+                        "a state".into()
+                    },
+                });
+            }
+        }
+        // FFN.
+        modulate_into(h, 0..n, chunk(4), chunk(5), self.eps, &mut s.a)?;
+        self.fc1.forward_into(&s.a, &mut s.ff)?;
+        for v in s.ff.data_mut() {
+            *v = gelu_tanh(*v);
+        }
+        self.fc2.forward_into(&s.ff, &mut s.ff_out)?;
+        add_inplace(h, &s.ff_out);
+        Ok(())
+    }
+}
+
+/// `h += y` (same shapes, checked by the callers' projections).
+fn add_inplace(h: &mut Matrix, y: &Matrix) {
+    for (a, b) in h.data_mut().iter_mut().zip(y.data()) {
+        *a += b;
+    }
+}

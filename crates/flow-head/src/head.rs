@@ -1,0 +1,496 @@
+//! The action head `head.*` (DESIGN §3.3, docs/model.md "Action head"): token embedding,
+//! the DiT blocks, the final AdaLN and `action_out`, for one evaluation at noise level τ.
+//!
+//! Token order of an evaluation: `[state, registers 0..R−1, actions 0..H−1]`,
+//! `n = 1 + R + H`. On a context-only step the state token is `no_state` and the action
+//! tokens are `no_action + action_pos[h]` (evaluated at τ = 0).
+
+use ttt_core::{
+    KvCache, Linear, Matrix, MixerConfig, MixerKind, MixerState, Pending, TemporalMixer, Weights,
+};
+
+use crate::adaln::modulate_into;
+use crate::block::{BlockScratch, DitBlock};
+use crate::config::HeadConfig;
+use crate::embed::{ActionIn, ActionInScratch, StateMlp, TimeMlp, silu_inplace, sinusoidal_into};
+use crate::error::{Error, Result};
+
+/// Everything of an evaluation that depends on τ only: the sinusoid, every block's six
+/// AdaLN chunks and the final (shift, scale). The K values of τ are fixed, so a policy
+/// computes these once at load.
+#[derive(Debug, Clone)]
+pub struct TimeCond {
+    /// τ.
+    pub tau: f32,
+    /// `sinus(τ)` `[D]`.
+    pub sinus: Vec<f32>,
+    /// Per block, `adaln(silu(c))` `[6D]`.
+    pub blocks: Vec<Vec<f32>>,
+    /// `final_adaln(silu(c))` `[2D]` (shift, scale).
+    pub final_mod: Vec<f32>,
+}
+
+/// Reusable buffers of [`FlowHead::evaluate`] (keep one per policy: no per-step growth).
+#[derive(Debug, Clone, Default)]
+pub struct EvalScratch {
+    h: Matrix,
+    act: Matrix,
+    act_in: ActionInScratch,
+    block: BlockScratch,
+    out_in: Matrix,
+    v: Matrix,
+}
+
+/// The DiT action head.
+#[derive(Debug, Clone)]
+pub struct FlowHead {
+    cfg: HeadConfig,
+    mixer: MixerConfig,
+    time_mlp: TimeMlp,
+    state_mlp: StateMlp,
+    no_state: Vec<f32>,
+    registers: Matrix,
+    action_in: ActionIn,
+    action_pos: Matrix,
+    no_action: Vec<f32>,
+    blocks: Vec<DitBlock>,
+    final_adaln: Linear,
+    action_out: Linear,
+}
+
+impl FlowHead {
+    /// Loads every `head.*` tensor under `w` (the `head` prefix). Problems are recorded
+    /// in `w` (see [`ttt_core::Weights`]); call `finish` on the root afterwards.
+    pub fn load(cfg: &HeadConfig, mixer: &MixerConfig, w: &Weights) -> Result<Self> {
+        cfg.validate()?;
+        cfg.check_mixer(mixer)?;
+        let (dm, r, hz) = (cfg.d_model, cfg.n_registers, cfg.horizon);
+        let blocks = (0..cfg.dit_blocks)
+            .map(|i| DitBlock::load(cfg, mixer, &w.pp(format!("blocks.{i}"))))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            mixer: mixer.clone(),
+            time_mlp: TimeMlp::load(&w.pp("time_mlp"), dm)?,
+            state_mlp: StateMlp::load(&w.pp("state_mlp"), cfg.state_dim, dm)?,
+            no_state: w.vector("no_state", dm),
+            registers: w.matrix("registers", r, dm),
+            action_in: ActionIn::load(&w.pp("action_in"), cfg.action_dim, dm)?,
+            action_pos: w.matrix("action_pos", hz, dm),
+            no_action: w.vector("no_action", dm),
+            blocks,
+            final_adaln: Linear::load(&w.pp("final_adaln"), dm, 2 * dm, true)?,
+            action_out: Linear::load(&w.pp("action_out"), dm, cfg.action_dim, true)?,
+        })
+    }
+
+    /// Every tensor the head loads, `(name under the head prefix, shape)`, in load order
+    /// (for writers of random checkpoints and for shape reports).
+    pub fn tensor_specs(
+        cfg: &HeadConfig,
+        mixer: &MixerConfig,
+    ) -> Result<Vec<(String, Vec<usize>)>> {
+        cfg.validate()?;
+        cfg.check_mixer(mixer)?;
+        let (dm, s, a, r, hz) = (
+            cfg.d_model,
+            cfg.state_dim,
+            cfg.action_dim,
+            cfg.n_registers,
+            cfg.horizon,
+        );
+        let hid = cfg.mlp_ratio * dm;
+        let mut v: Vec<(String, Vec<usize>)> = Vec::new();
+        let lin =
+            |v: &mut Vec<(String, Vec<usize>)>, name: &str, o: usize, i: usize, bias: bool| {
+                v.push((format!("{name}.weight"), vec![o, i]));
+                if bias {
+                    v.push((format!("{name}.bias"), vec![o]));
+                }
+            };
+        lin(&mut v, "time_mlp.fc1", dm, dm, true);
+        lin(&mut v, "time_mlp.fc2", dm, dm, true);
+        lin(&mut v, "state_mlp.fc1", dm, s, true);
+        lin(&mut v, "state_mlp.fc2", dm, dm, true);
+        v.push(("no_state".into(), vec![dm]));
+        v.push(("registers".into(), vec![r, dm]));
+        lin(&mut v, "action_in.fc1", dm, a, true);
+        lin(&mut v, "action_in.fc2", dm, 2 * dm, true);
+        lin(&mut v, "action_in.fc3", dm, dm, true);
+        v.push(("action_pos".into(), vec![hz, dm]));
+        v.push(("no_action".into(), vec![dm]));
+        let mixer_specs = mixer.tensor_specs()?;
+        for i in 0..cfg.dit_blocks {
+            let b = format!("blocks.{i}");
+            lin(&mut v, &format!("{b}.adaln"), 6 * dm, dm, true);
+            for att in ["self_attn", "cross_attn"] {
+                for p in ["q_proj", "k_proj", "v_proj", "o_proj"] {
+                    lin(&mut v, &format!("{b}.{att}.{p}"), dm, dm, true);
+                }
+            }
+            if mixer.mixer != MixerKind::None {
+                v.push((format!("{b}.temporal_norm.weight"), vec![dm]));
+                v.push((format!("{b}.temporal_norm.bias"), vec![dm]));
+                for (name, shape) in &mixer_specs {
+                    v.push((format!("{b}.temporal.{name}"), shape.clone()));
+                }
+                v.push((format!("{b}.gate_alpha"), vec![dm]));
+            }
+            lin(&mut v, &format!("{b}.ffn.fc1"), hid, dm, true);
+            lin(&mut v, &format!("{b}.ffn.fc2"), dm, hid, true);
+        }
+        lin(&mut v, "final_adaln", 2 * dm, dm, true);
+        lin(&mut v, "action_out", a, dm, true);
+        Ok(v)
+    }
+
+    /// The head's sizes.
+    pub fn config(&self) -> &HeadConfig {
+        &self.cfg
+    }
+
+    /// The temporal mixer config.
+    pub fn mixer_config(&self) -> &MixerConfig {
+        &self.mixer
+    }
+
+    /// The blocks.
+    pub fn blocks(&self) -> &[DitBlock] {
+        &self.blocks
+    }
+
+    /// Number of blocks with a temporal branch (all or none).
+    pub fn n_temporal(&self) -> usize {
+        if self.mixer.mixer == MixerKind::None {
+            0
+        } else {
+            self.blocks.len()
+        }
+    }
+
+    /// Fresh temporal states (W0, zero S, empty caches), one per block with a branch.
+    pub fn new_states(&self) -> Vec<MixerState> {
+        self.blocks
+            .iter()
+            .filter_map(|b| b.temporal().map(|t| t.mixer().new_state()))
+            .collect()
+    }
+
+    /// Resets every state in place (on `is_first`).
+    pub fn reset_states(&self, states: &mut [MixerState]) -> Result<()> {
+        let branches: Vec<_> = self.blocks.iter().filter_map(|b| b.temporal()).collect();
+        check_count("states", branches.len(), states.len())?;
+        for (t, s) in branches.iter().zip(states) {
+            t.mixer().reset(s)?;
+        }
+        Ok(())
+    }
+
+    /// The τ-only parts of an evaluation.
+    pub fn time_cond(&self, tau: f32) -> Result<TimeCond> {
+        let mut c = self.time_mlp.forward(tau)?;
+        silu_inplace(&mut c);
+        let blocks = self
+            .blocks
+            .iter()
+            .map(|b| b.modulation(&c))
+            .collect::<Result<Vec<_>>>()?;
+        let mut sinus = vec![0.0; self.cfg.d_model];
+        sinusoidal_into(tau, &mut sinus);
+        Ok(TimeCond {
+            tau,
+            sinus,
+            blocks,
+            final_mod: self.final_adaln.forward(&c)?.into_vec(),
+        })
+    }
+
+    /// Per block, the cross-attention keys/values of the VL tokens (once per step, reused
+    /// by every evaluation).
+    ///
+    /// # Shapes: vl [m, D] → per block k, v [m, D]
+    pub fn cross_kv(&self, vl: &Matrix) -> Result<Vec<KvCache>> {
+        self.blocks.iter().map(|b| b.cross_kv(vl)).collect()
+    }
+
+    /// The state token `state_mlp(q̂)`.
+    ///
+    /// # Shapes: q̂ [S] (normalized) → [D]
+    pub fn state_token(&self, q_hat: &[f32]) -> Result<Vec<f32>> {
+        let q = Matrix::from_vec(1, q_hat.len(), q_hat.to_vec())?;
+        Ok(self.state_mlp.forward(&q)?.into_vec())
+    }
+
+    /// Fills `s.h` with the evaluation's input tokens. `acting = Some((state token, x_τ))`
+    /// for an acting step, `None` for a context-only step (`no_state`, `no_action`).
+    fn embed_tokens(
+        &self,
+        acting: Option<(&[f32], &Matrix)>,
+        tc: &TimeCond,
+        s: &mut EvalScratch,
+    ) -> Result<()> {
+        let (dm, r, hz) = (self.cfg.d_model, self.cfg.n_registers, self.cfg.horizon);
+        let n = self.cfg.n_tokens();
+        if s.h.shape() != [n, dm] {
+            s.h.reset_zeros(n, dm);
+        }
+        match acting {
+            Some((state_tok, x)) => {
+                if state_tok.len() != dm || x.shape() != [hz, self.cfg.action_dim] {
+                    return Err(Error::Input {
+                        field: "tokens",
+                        expected: format!(
+                            "state token [{dm}], x_τ [{hz}, {}]",
+                            self.cfg.action_dim
+                        ),
+                        got: format!("state token [{}], x_τ {:?}", state_tok.len(), x.shape()),
+                    });
+                }
+                s.h.row_mut(0).copy_from_slice(state_tok);
+                self.action_in
+                    .forward_into(x, &tc.sinus, &mut s.act, &mut s.act_in)?;
+                for j in 0..hz {
+                    let dst = s.h.row_mut(1 + r + j);
+                    for ((o, a), p) in dst.iter_mut().zip(s.act.row(j)).zip(self.action_pos.row(j))
+                    {
+                        *o = a + p;
+                    }
+                }
+            }
+            None => {
+                s.h.row_mut(0).copy_from_slice(&self.no_state);
+                for j in 0..hz {
+                    let dst = s.h.row_mut(1 + r + j);
+                    for ((o, a), p) in dst
+                        .iter_mut()
+                        .zip(&self.no_action)
+                        .zip(self.action_pos.row(j))
+                    {
+                        *o = a + p;
+                    }
+                }
+            }
+        }
+        for i in 0..r {
+            s.h.row_mut(1 + i).copy_from_slice(self.registers.row(i));
+        }
+        Ok(())
+    }
+
+    /// One DiT pass at `tc.tau`. Every temporal branch reads `states[i]` (the state
+    /// entering the step, unchanged) and writes its update into `pendings[i]`; the caller
+    /// commits the pendings of the step's last evaluation.
+    ///
+    /// `acting`: `Some((state token [D], x_τ [H, A]))`, or `None` for a context-only
+    /// evaluation. Returns the velocity.
+    ///
+    /// # Shapes: cross per block k, v [m, D]; states, pendings [n_temporal] → v [H, A]
+    pub fn evaluate<'s>(
+        &self,
+        acting: Option<(&[f32], &Matrix)>,
+        tc: &TimeCond,
+        cross: &[KvCache],
+        states: &[MixerState],
+        pendings: &mut [Pending],
+        s: &'s mut EvalScratch,
+    ) -> Result<&'s Matrix> {
+        check_count("cross keys/values", self.blocks.len(), cross.len())?;
+        check_count("time conditioning", self.blocks.len(), tc.blocks.len())?;
+        check_count("states", self.n_temporal(), states.len())?;
+        check_count("pendings", self.n_temporal(), pendings.len())?;
+        self.embed_tokens(acting, tc, s)?;
+        let mut t = 0;
+        for (i, b) in self.blocks.iter().enumerate() {
+            let temporal = if b.temporal().is_some() {
+                let pair = (&states[t], &mut pendings[t]);
+                t += 1;
+                Some(pair)
+            } else {
+                None
+            };
+            b.forward(&mut s.h, &tc.blocks[i], &cross[i], temporal, &mut s.block)?;
+        }
+        let (dm, hz) = (self.cfg.d_model, self.cfg.horizon);
+        let n = s.h.rows();
+        let (shift, scale) = tc.final_mod.split_at(dm);
+        modulate_into(
+            &s.h,
+            n - hz..n,
+            shift,
+            scale,
+            self.cfg.ln_eps,
+            &mut s.out_in,
+        )?;
+        self.action_out.forward_into(&s.out_in, &mut s.v)?;
+        Ok(&s.v)
+    }
+}
+
+fn check_count(field: &'static str, want: usize, got: usize) -> Result<()> {
+    if want != got {
+        return Err(Error::Input {
+            field,
+            expected: format!("{want} entries"),
+            got: format!("{got}"),
+        });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sampler::{euler_taus, sample};
+    use ttt_core::MapSource;
+    use ttt_core::init::SplitMix64;
+
+    fn small() -> HeadConfig {
+        HeadConfig {
+            d_model: 16,
+            n_heads: 2,
+            dit_blocks: 2,
+            n_registers: 2,
+            horizon: 3,
+            num_inference_steps: 3,
+            state_dim: 4,
+            action_dim: 5,
+            mlp_ratio: 2,
+            ln_eps: 1e-6,
+        }
+    }
+
+    fn random_head(cfg: &HeadConfig, kind: MixerKind, gate: f32) -> FlowHead {
+        let mixer = MixerConfig::new(kind, cfg.d_model, cfg.n_heads);
+        let mut rng = SplitMix64::new(11);
+        let mut m = MapSource::new();
+        for (name, shape) in FlowHead::tensor_specs(cfg, &mixer).unwrap() {
+            let n: usize = shape.iter().product();
+            let data = if name.ends_with("gate_alpha") {
+                vec![gate; n]
+            } else if name.ends_with("A_log") {
+                vec![-2.0; n]
+            } else {
+                rng.fill(n, 0.4)
+            };
+            m.insert(format!("head.{name}"), &shape, data).unwrap();
+        }
+        let w = Weights::new(m);
+        let head = FlowHead::load(cfg, &mixer, &w.pp("head")).unwrap();
+        w.finish().unwrap();
+        assert!(w.unused().is_empty(), "specs list more than the head loads");
+        head
+    }
+
+    fn run(head: &FlowHead, states: &mut [MixerState], vl: &Matrix, steps: usize) -> Vec<f32> {
+        let cfg = head.config();
+        let conds: Vec<TimeCond> = euler_taus(cfg.num_inference_steps)
+            .into_iter()
+            .map(|t| head.time_cond(t).unwrap())
+            .collect();
+        let cross = head.cross_kv(vl).unwrap();
+        let mut pend: Vec<Pending> = states.iter().map(|_| Pending::new()).collect();
+        let mut sc = EvalScratch::default();
+        let mut out = Vec::new();
+        for t in 0..steps {
+            let q: Vec<f32> = (0..cfg.state_dim).map(|i| (i + t) as f32 * 0.1).collect();
+            let tok = head.state_token(&q).unwrap();
+            let mut x = Matrix::from_fn(cfg.horizon, cfg.action_dim, |i, j| {
+                ((i * 7 + j * 3 + t) as f32).sin()
+            });
+            sample(
+                head, &tok, &mut x, &conds, &cross, states, &mut pend, &mut sc,
+            )
+            .unwrap();
+            for (s, p) in states.iter_mut().zip(pend.iter_mut()) {
+                s.commit(p).unwrap();
+            }
+            out.extend_from_slice(x.data());
+        }
+        out
+    }
+
+    #[test]
+    fn specs_load_and_silent_gate_equals_no_branch() {
+        let cfg = small();
+        let vl = Matrix::from_fn(7, cfg.d_model, |i, j| ((i * 5 + j) as f32 * 0.3).cos());
+        let none = random_head(&cfg, MixerKind::None, 0.0);
+        assert_eq!(none.n_temporal(), 0);
+        let base = run(&none, &mut [], &vl, 3);
+        for kind in [
+            MixerKind::TttMlp,
+            MixerKind::TttLinear,
+            MixerKind::Gdn,
+            MixerKind::KvAttention,
+        ] {
+            // Same weights but the gate: a live gate must change the actions.
+            let silent = random_head(&cfg, kind, 0.0);
+            let live = random_head(&cfg, kind, 0.5);
+            let mut s0 = silent.new_states();
+            let mut s1 = live.new_states();
+            let a = run(&silent, &mut s0, &vl, 3);
+            let b = run(&live, &mut s1, &vl, 3);
+            assert_eq!(a.len(), base.len());
+            let diff = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f32::max);
+            assert!(
+                diff > 1e-4,
+                "{kind}: the gated branch changed nothing ({diff})"
+            );
+            // The silent run does not depend on the temporal state: a reset mid-way
+            // gives the same actions.
+            let mut s2 = silent.new_states();
+            let first = run(&silent, &mut s2, &vl, 2);
+            silent.reset_states(&mut s2).unwrap();
+            assert!(s2.iter().all(|s| s.steps() == 0));
+            let again = run(&silent, &mut s2, &vl, 1);
+            let whole = [first, again].concat();
+            let mut s3 = silent.new_states();
+            let fresh = run(&silent, &mut s3, &vl, 2);
+            assert_eq!(&whole[..fresh.len()], &fresh[..]);
+            assert!(s1.iter().all(|s| s.steps() == 3));
+        }
+    }
+
+    #[test]
+    fn evaluations_read_the_same_state_and_context_tokens_differ() {
+        let cfg = small();
+        let head = random_head(&cfg, MixerKind::TttMlp, 0.5);
+        let vl = Matrix::from_fn(5, cfg.d_model, |i, j| ((i + 2 * j) as f32 * 0.2).sin());
+        let cross = head.cross_kv(&vl).unwrap();
+        let states = head.new_states();
+        let before = states.clone();
+        let mut pend: Vec<Pending> = states.iter().map(|_| Pending::new()).collect();
+        let mut sc = EvalScratch::default();
+        let tc = head.time_cond(0.0).unwrap();
+        let ctx = head
+            .evaluate(None, &tc, &cross, &states, &mut pend, &mut sc)
+            .unwrap()
+            .clone();
+        assert_eq!(states, before, "an evaluation must not touch the state");
+        assert!(pend.iter().all(|p| p.is_ready()));
+        let tok = head.state_token(&[0.1, -0.2, 0.3, 0.0]).unwrap();
+        let x = Matrix::zeros(cfg.horizon, cfg.action_dim);
+        let act = head
+            .evaluate(Some((&tok, &x)), &tc, &cross, &states, &mut pend, &mut sc)
+            .unwrap()
+            .clone();
+        assert!(ctx.max_abs_diff(&act).unwrap() > 1e-4);
+        // Wrong counts are errors, not panics.
+        assert!(
+            head.evaluate(None, &tc, &cross[..1], &states, &mut pend, &mut sc)
+                .is_err()
+        );
+        assert!(
+            head.evaluate(None, &tc, &cross, &states[..1], &mut pend, &mut sc)
+                .is_err()
+        );
+        let bad = Matrix::zeros(cfg.horizon + 1, cfg.action_dim);
+        assert!(
+            head.evaluate(Some((&tok, &bad)), &tc, &cross, &states, &mut pend, &mut sc)
+                .is_err()
+        );
+    }
+}

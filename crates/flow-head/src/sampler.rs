@@ -1,0 +1,133 @@
+//! The Euler sampler of flow matching (DESIGN §3.6; convention as GR00T: τ = 0 is noise,
+//! τ = 1 is data): `x_0 = ε`, then for `k = 0 … K−1` at `τ = k/K`, `x ← x + v(x, τ)/K`.
+//!
+//! Every evaluation of a step runs the temporal branches from the same state `W_t`, each
+//! into the same per-block [`Pending`] (overwritten); after the loop the pendings hold
+//! the *last* evaluation's update, which the caller commits (DESIGN §3.4).
+//!
+//! The noise comes from the caller (parity tests) or from [`NoiseRng`]: splitmix64
+//! (ttt-core's [`SplitMix64`]) with the Box–Muller transform. We use our own few lines
+//! instead of `rand`/`rand_distr` so that a seed gives the same noise on every platform
+//! and across dependency upgrades (a logged episode replays exactly), with no extra crate.
+
+use ttt_core::init::SplitMix64;
+use ttt_core::{KvCache, Matrix, MixerState, Pending};
+
+use crate::error::{Error, Result};
+use crate::head::{EvalScratch, FlowHead, TimeCond};
+
+/// The evaluation times `τ_k = k/K`, `k = 0 … K−1` (rounded to f32 from f64, as PyTorch
+/// fills a float32 tensor from a Python float).
+pub fn euler_taus(k: usize) -> Vec<f32> {
+    (0..k).map(|i| (i as f64 / k as f64) as f32).collect()
+}
+
+/// Standard normal noise from a seed: splitmix64 + Box–Muller (two normals per pair of
+/// uniforms; the spare one is kept for the next draw).
+#[derive(Debug, Clone)]
+pub struct NoiseRng {
+    bits: SplitMix64,
+    spare: Option<f64>,
+}
+
+impl NoiseRng {
+    /// A generator from `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self {
+            bits: SplitMix64::new(seed),
+            spare: None,
+        }
+    }
+
+    /// Uniform in (0, 1].
+    fn open_unit(&mut self) -> f64 {
+        ((self.bits.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64
+    }
+
+    /// One draw of N(0, 1).
+    pub fn normal(&mut self) -> f64 {
+        if let Some(z) = self.spare.take() {
+            return z;
+        }
+        let (u1, u2) = (self.open_unit(), self.open_unit());
+        let r = (-2.0 * u1.ln()).sqrt();
+        let a = std::f64::consts::TAU * u2;
+        self.spare = Some(r * a.sin());
+        r * a.cos()
+    }
+
+    /// Fills `out` with N(0, 1) draws.
+    pub fn fill(&mut self, out: &mut [f32]) {
+        for v in out {
+            *v = self.normal() as f32;
+        }
+    }
+}
+
+/// Integrates the head from `x` (the noise x_0, overwritten with x_1, the chunk in
+/// normalized units) through one evaluation per entry of `conds` (τ = k/K).
+///
+/// # Shapes: state_token [D], x [H, A], cross per block [m, D] → x [H, A]
+#[allow(clippy::too_many_arguments)]
+pub fn sample(
+    head: &FlowHead,
+    state_token: &[f32],
+    x: &mut Matrix,
+    conds: &[TimeCond],
+    cross: &[KvCache],
+    states: &[MixerState],
+    pendings: &mut [Pending],
+    scratch: &mut EvalScratch,
+) -> Result<()> {
+    let k = conds.len();
+    if k == 0 {
+        return Err(Error::Input {
+            field: "conds",
+            expected: "at least one Euler step".into(),
+            got: "0".into(),
+        });
+    }
+    let inv_k = k as f32;
+    for tc in conds {
+        let v = head.evaluate(Some((state_token, x)), tc, cross, states, pendings, scratch)?;
+        // x ← x + v / K (division first, as the PyTorch reference computes it).
+        for (xi, a) in x.data_mut().iter_mut().zip(v.data()) {
+            *xi += a / inv_k;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn taus_run_from_noise_towards_data() {
+        assert_eq!(euler_taus(4), vec![0.0, 0.25, 0.5, 0.75]);
+        assert_eq!(euler_taus(1), vec![0.0]);
+        assert!(euler_taus(0).is_empty());
+    }
+
+    #[test]
+    fn noise_is_seeded_and_standard_normal() {
+        let mut a = NoiseRng::new(7);
+        let mut b = NoiseRng::new(7);
+        let mut c = NoiseRng::new(8);
+        let (mut xa, mut xb, mut xc) = (vec![0.0; 64], vec![0.0; 64], vec![0.0; 64]);
+        a.fill(&mut xa);
+        b.fill(&mut xb);
+        c.fill(&mut xc);
+        assert_eq!(xa, xb);
+        assert_ne!(xa, xc);
+        let mut r = NoiseRng::new(1);
+        let n = 200_000;
+        let draws: Vec<f64> = (0..n).map(|_| r.normal()).collect();
+        let mean = draws.iter().sum::<f64>() / n as f64;
+        let var = draws.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
+        let within1 = draws.iter().filter(|x| x.abs() < 1.0).count() as f64 / n as f64;
+        assert!(mean.abs() < 0.01, "mean {mean}");
+        assert!((var - 1.0).abs() < 0.02, "var {var}");
+        assert!((within1 - 0.6827).abs() < 0.01, "P(|z|<1) {within1}");
+    }
+}
