@@ -1,6 +1,8 @@
 //! Behaviour shared by every temporal mixer, through the public API: evaluation without
 //! commit, permutation (in)variance, snapshot/restore, resets, and errors on bad input.
 
+#![allow(clippy::unwrap_used)] // test helpers outside #[test] fns
+
 use ttt_core::init::{SplitMix64, random_mixer_weights};
 use ttt_core::{
     Error, FastWeightState, LoadIssue, Matrix, Mixer, MixerConfig, MixerKind, MixerState, Pending,
