@@ -64,6 +64,15 @@ pub enum Error {
         max: u64,
     },
 
+    // ---- robot model ----
+    /// A URDF file or string does not parse.
+    #[error("URDF: {0}")]
+    Urdf(String),
+    /// The robot model lacks something asked for, or is inconsistent (unknown joint or
+    /// link, a zero axis, a joint loop, lower limit above upper).
+    #[error("robot model: {0}")]
+    Model(String),
+
     // ---- caller input ----
     /// A step or a metadata record given to the writer is inconsistent (wrong dims, a
     /// camera missing, time going backwards, NaN).
