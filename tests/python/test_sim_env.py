@@ -112,11 +112,31 @@ def test_cue_is_hidden_after_the_cue_phase(name, kw, cues):
 @pytest.mark.parametrize("name,kw", TASKS)
 @pytest.mark.parametrize("variant", ["plain", "perturb", "video_preroll", "dagger"])
 def test_expert_succeeds(name, kw, variant):
+    flags = {} if variant == "plain" else {variant: True}
     for seed in (0, 1):
-        ep = record_episode(name, seed, variant, image_size=32, **kw)
+        env = make(name, seed=seed, cameras=("top",), image_size=32, **flags, **kw)
+        ep = record_episode(name, seed, variant, env=env)
         assert ep.success, f"{name}/{variant} seed {seed} failed"
-        n_sub = {"reach-cued": 1, "sequence-recall": kw.get("k"), "assemble": kw.get("k")}[name]
-        assert ep.stages_completed == n_sub
+        assert ep.stages_completed == len(env.layout.subgoals)
+        if name != "assemble":
+            assert len(env.layout.subgoals) == {"reach-cued": 1, "sequence-recall": kw.get("k")}[name]
+
+
+def test_assemble_hands_a_far_part_over():
+    env = make("assemble", seed=0, k=2, far_prob=1.0, cameras=("top",), image_size=32)
+    env.reset(seed=0)
+    subs = env.layout.subgoals
+    assert len(subs) == 4 and [g.socket for g in subs[::2]] == [2, 2], "each part goes via the handover spot"
+    holders = {0: set(), 1: set()}
+    while True:
+        _, _, term, trunc, info = env.step(env.expert_action())
+        for side, part in env.attached.items():
+            if part >= 0:
+                holders[part].add(side)
+        if term or trunc:
+            break
+    assert info["success"] and info["stages_completed"] == 4
+    assert holders == {0: {"left", "right"}, 1: {"left", "right"}}
 
 
 def test_wrong_touch_fails():

@@ -55,7 +55,7 @@ def _objects_xml(task: T.Task) -> str:
             f'    <geom name="pad{i}" class="prop" type="cylinder" size="{T.PAD_RADIUS} {T.PAD_HALF_H}" '
             f'pos="0 0 {T.PAD_HALF_H}" rgba="{" ".join(map(str, T.PAD_DARK))}"/>\n'
         )
-    for i in range(task.n_parts):
+    for i in range(task.n_sockets):
         out.append(
             f'    <geom name="socket{i}" class="prop" type="box" size="{T.SOCKET_HALF} {T.SOCKET_HALF} 0.001" '
             f'pos="0 0 0.001" rgba="{" ".join(map(str, T.SOCKET_COLOR))}"/>\n'
@@ -114,7 +114,7 @@ class StationEnv:
         self._act = {n: m.actuator(n).id for n in names}
         self._site = {s: m.site(f"{s}_ee").id for s in yam.SIDES}
         self._pad_geom = [m.geom(f"pad{i}").id for i in range(task.n_pads)]
-        self._socket_geom = [m.geom(f"socket{i}").id for i in range(task.n_parts)]
+        self._socket_geom = [m.geom(f"socket{i}").id for i in range(task.n_sockets)]
         self._part_geom = [m.geom(f"part{i}").id for i in range(task.n_parts)]
         self._part_qadr = [m.jnt_qposadr[m.joint(f"part{i}").id] for i in range(task.n_parts)]
         self._part_dadr = [m.jnt_dofadr[m.joint(f"part{i}").id] for i in range(task.n_parts)]
@@ -223,6 +223,8 @@ class StationEnv:
             m.geom_rgba[gid] = T.PAD_DARK
         for gid in self._socket_geom:
             m.geom_rgba[gid] = T.SOCKET_COLOR
+        if self.task.handover:
+            m.geom_rgba[self._socket_geom[-1]] = T.HANDOVER_COLOR
         for gid in self._part_geom:
             m.geom_rgba[gid] = T.PART_COLOR
         m.geom_rgba[self._go_geom] = T.GO_ON if self.phase == "act" else T.GO_OFF
@@ -397,6 +399,8 @@ class StationEnv:
         sub = self.current_subgoal()
         if sub is not None and sub.part == part and sub.socket == socket:
             self.stages_completed += 1
+            if self.task.handover and socket == len(self.layout.sockets) - 1:
+                return  # on the handover spot, for the other arm to take
             self._placed.append(part)
             if self.perturb and not self._removed and self._remove_at is None and self.phase == "act" and self.task.n_parts >= 2:
                 self._remove_at = self.t + 6
@@ -421,7 +425,10 @@ class StationEnv:
             if self._remove_at is not None and not self._removed and self.t >= self._remove_at and self._placed:
                 part = self._placed.pop()
                 self._removed = True
-                self.stages_completed -= 1
+                # Back to the first subgoal of that part (its handover leg, if any).
+                self.stages_completed = min(
+                    i for i, g in enumerate(self.layout.subgoals) if g.kind == "place" and g.part == part
+                )
                 a = self._part_qadr[part]
                 self.data.qpos[a : a + 3] = [*self.layout.parts[part], T.PART_HALF]
                 self.data.qpos[a + 3 : a + 7] = [1, 0, 0, 0]
@@ -457,6 +464,9 @@ class StationEnv:
             prog_pi = np.linalg.norm(base - g) - np.linalg.norm(p_pi - g)
             bad = (prog_e > 0.003 and prog_pi < 0.5 * prog_e) or np.linalg.norm(p_pi - p_e) > 0.04
             self._bad = self._bad + 1 if bad else 0
+            if abs(a[7 * k + 6] - expert[7 * k + 6]) > 0.5:
+                self._bad = 3  # a wrong grasp or release cannot wait
+
         if self._bad >= 3:
             self._correcting = True
             self._correct_until_stage = self.stages_completed

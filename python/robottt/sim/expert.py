@@ -104,10 +104,13 @@ class Expert:
             same = [i for i in range(n) if i != sub.pad and env.side_of_pad(i) == sub.side]
             others = same or [i for i in range(n) if i != sub.pad]
             return T.Subgoal("touch", sub.side, pad=others[(sub.pad * 7 + 3) % len(others)])
-        n = len(env.layout.sockets)
-        if n < 2:
+        # A wrong real socket on the arm's own half (never the handover spot, where a part
+        # may already lie).
+        n = len(env.layout.sockets) - (1 if env.task.handover else 0)
+        own = [i for i in range(n) if i != sub.socket and (env.layout.sockets[i, 0] < 0) == (sub.side == "left")]
+        if not own:
             return sub
-        return T.Subgoal("place", sub.side, part=sub.part, socket=(sub.socket + 1) % n)
+        return T.Subgoal("place", sub.side, part=sub.part, socket=own[(sub.socket * 7 + 3) % len(own)])
 
     def act(self, env) -> np.ndarray:
         base = env.last_action.copy()

@@ -27,6 +27,7 @@ PAD_DARK = (0.30, 0.30, 0.32, 1.0)
 PAD_LIT = (1.00, 0.85, 0.10, 1.0)
 PART_COLOR = (0.55, 0.55, 0.58, 1.0)
 SOCKET_COLOR = (0.18, 0.18, 0.20, 1.0)
+HANDOVER_COLOR = (0.70, 0.72, 0.80, 1.0)
 GO_OFF = (0.25, 0.10, 0.10, 1.0)
 GO_ON = (0.10, 0.90, 0.20, 1.0)
 #: Pair colors of the assemble cue (part and its socket light up together).
@@ -42,6 +43,9 @@ PART_SLOTS_Y = (-0.25, -0.16, 0.16, 0.25)
 
 MAX_SEQUENCE = 10
 MAX_PARTS = 4
+#: The handover spot of assemble: on the center line, out of the band the arms hide,
+#: reachable by both arms.
+HANDOVER_XY = (0.0, -0.20)
 
 
 def _side_of(x: float) -> str:
@@ -87,6 +91,9 @@ class Task:
     preroll_instruction = ""
     n_pads = 0
     n_parts = 0
+    n_sockets = 0
+    #: Whether the last socket is the handover spot (not a goal of its own).
+    handover = False
     cue_steps = 0
     delay_steps = 10
     act_steps = 40
@@ -181,28 +188,37 @@ class SequenceRecall(Task):
 class Assemble(Task):
     """``k`` parts into ``k`` sockets, in an order shown at the start (pick and place).
 
-    The cue lights each part together with its socket, one pair after another. Each
-    pair lies on one half of the table and is done by that half's arm; both arms work
-    in one episode. A part is grasped when the closed gripper is at it (a proximity
-    grasp, not contact friction) and counts as placed when released over its socket.
+    The cue lights each part together with its socket, one pair after another. A part
+    starts on one half of the table; with probability ``far_prob`` its socket is on the
+    other half, and then it is bimanual: the part's arm puts it on the handover spot (the
+    light square on the center line) and the other arm takes it from there into the
+    socket. A part is grasped when the closed gripper is at it (a proximity grasp, not
+    contact friction) and counts as placed when released over a socket.
     """
 
     name = "assemble"
     instruction = "put the parts into the sockets in the order shown"
     preroll_instruction = "put the parts into the sockets as the hand did"
+    handover = True
 
-    def __init__(self, k: int = 2, on_steps: int = 8, off_steps: int = 3, delay_steps: int = 10) -> None:
+    def __init__(self, k: int = 2, on_steps: int = 8, off_steps: int = 3, delay_steps: int = 10,
+                 far_prob: float = 0.5) -> None:
         if not 1 <= int(k) <= MAX_PARTS:
             raise ValueError(f"k must be in [1, {MAX_PARTS}], got {k}")
         if int(on_steps) < 1 or int(off_steps) < 0 or int(delay_steps) < 1:
             raise ValueError("on_steps and delay_steps must be >= 1, off_steps >= 0")
+        if not 0.0 <= float(far_prob) <= 1.0:
+            raise ValueError(f"far_prob must be in [0, 1], got {far_prob}")
         self.k = int(k)
+        self.far_prob = float(far_prob)
         self.n_parts = self.k
+        self.n_sockets = self.k + 1  # the last is the handover spot
         self.on_steps, self.off_steps = int(on_steps), int(off_steps)
         self.cue_steps = self.k * (self.on_steps + self.off_steps)
         self.delay_steps = int(delay_steps)
-        self.act_steps = 90 * self.k + 20
-        self.perturb_steps = 100
+        legs = 2 if self.far_prob > 0 else 1
+        self.act_steps = 100 * self.k * legs + 20
+        self.perturb_steps = 130 * legs
 
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         half = len(PART_SLOTS_X) * len(PART_SLOTS_Y)
@@ -210,16 +226,19 @@ class Assemble(Task):
         sides = layout_rng.integers(2, size=self.k)
         if self.k >= 2 and sides.min() == sides.max():
             sides[-1] = 1 - sides[0]  # both arms take part
+        far = layout_rng.random(self.k) < self.far_prob
         parts, sockets = [], []
         used = {0: [], 1: []}
-        for s in sides:
-            free = [i for i in range(half) if i not in used[int(s)]]
-            a, b = layout_rng.choice(free, size=2, replace=False)
-            used[int(s)] += [int(a), int(b)]
-            parts.append(slots[int(s) * half + int(a)])
-            sockets.append(slots[int(s) * half + int(b)])
+        for s, f in zip(sides, far):
+            s, t = int(s), int(1 - s if f else s)
+            a = int(layout_rng.choice([i for i in range(half) if i not in used[s]]))
+            used[s].append(a)
+            b = int(layout_rng.choice([i for i in range(half) if i not in used[t]]))
+            used[t].append(b)
+            parts.append(slots[s * half + a])
+            sockets.append(slots[t * half + b])
         parts = np.array(parts, dtype=float)
-        sockets = np.array(sockets, dtype=float)
+        sockets = np.array(sockets + [HANDOVER_XY], dtype=float)
         # Pair i is part i into socket i; the cue is the order in which pairs are done.
         if cue is None:
             order = [int(i) for i in cue_rng.permutation(self.k)]
@@ -231,8 +250,13 @@ class Assemble(Task):
         for n, i in enumerate(order):
             color = PAIR_COLORS[n % len(PAIR_COLORS)]
             frames += [{("part", i): color, ("socket", i): color}] * self.on_steps + [{}] * self.off_steps
-        sub = [Subgoal("place", _side_of(parts[i, 0]), part=i, socket=i) for i in order]
-        return Layout(np.zeros((0, 2)), parts, sockets, sub, frames, cue=order)
+        sub = []
+        for i in order:
+            side_part, side_socket = _side_of(parts[i, 0]), _side_of(sockets[i, 0])
+            if side_part != side_socket:
+                sub.append(Subgoal("place", side_part, part=i, socket=self.k))
+            sub.append(Subgoal("place", side_socket, part=i, socket=i))
+        return Layout(np.zeros((0, 2)), parts, sockets, sub, frames, cue=order, extra={"far": far.tolist()})
 
 
 TASKS = {"reach-cued": ReachCued, "sequence-recall": SequenceRecall, "assemble": Assemble}
