@@ -208,11 +208,13 @@ class RoboTTTPolicy(nn.Module):
         frames = torch.stack(frames, 1).flatten(0, 1)
         lang = batch["lang_tokens"][:, None].expand(B, T, -1).flatten(0, 1)
         vl, key_mask = self.vl(frames, lang)
-        cross = [tuple(x.unflatten(0, (B, T)) for x in kv) for kv in self.head.cross_kv(vl)]
+        # Per-step views by unbind (one backward op), not x[:, t] inside the loop: the backward
+        # of each index op zero-fills a full [B, T, ...] gradient, O(T²) work per segment.
+        cross = [list(zip(*(x.unflatten(0, (B, T)).unbind(1) for x in kv))) for kv in self.head.cross_kv(vl)]
         key_mask = key_mask.unflatten(0, (B, T))
 
-        c = self.head.embed_time(tau)  # [B, T, D]
-        tokens = self.head.embed_tokens(self.normalize_state(batch["state"].float()), x_tau, tau, ctx)
+        c = self.head.embed_time(tau).unbind(1)  # T × [B, D]
+        tokens = self.head.embed_tokens(self.normalize_state(batch["state"].float()), x_tau, tau, ctx).unbind(1)
 
         init = self.initial_state(B)
         blocks, steps = state.blocks, state.steps
@@ -221,8 +223,7 @@ class RoboTTTPolicy(nn.Module):
             reset = is_first[:, t]
             blocks = [None if s is None else s.reset(reset, i) for s, i in zip(blocks, init.blocks)]
             steps = torch.where(reset, torch.zeros_like(steps), steps)
-            v, new_blocks = self.head.evaluate(tokens[:, t], c[:, t], [(k[:, t], v_[:, t]) for k, v_ in cross],
-                                               key_mask[:, t], blocks)
+            v, new_blocks = self.head.evaluate(tokens[t], c[t], [kv[t] for kv in cross], key_mask[:, t], blocks)
             hold = ~valid[:, t]
             blocks = [None if n is None else n.keep(hold, o) for n, o in zip(new_blocks, blocks)]
             steps = steps + valid[:, t].long()
