@@ -10,8 +10,12 @@ import torch.nn as nn
 
 
 def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
-    """0.5·x·(1 + tanh(√(2/π)(x + 0.044715x³)))."""
-    return 0.5 * x * (1.0 + torch.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * x * x * x)))
+    """0.5·x·(1 + tanh(√(2/π)(x + 0.044715x³))).
+
+    torch's fused kernel of this formula (with double backward for the TTT inner
+    gradient): the seven elementwise ops written out cost ~5× the time on the CPU.
+    """
+    return torch.nn.functional.gelu(x, approximate="tanh")
 
 
 def gelu_tanh_grad(x: torch.Tensor) -> torch.Tensor:
