@@ -1,0 +1,158 @@
+"""One closed-loop episode: the station, a driver, chunk execution, the episode log.
+
+Chunk execution (as ACT / π0 / GR00T deployments do): the policy plans a chunk of H
+actions, the first ``execute`` of them are sent one per control step, then it re-plans.
+The policy is still *stepped at every control step*, also between re-plans, and the
+chunks produced in between are logged but not executed: a RoboTTT policy's memory
+advances once per step (DESIGN §3.4, §3.5), exactly as in training, where step t's
+state has seen every frame up to t. Skipping steps would feed it a sequence it never
+saw in training.
+
+``execute = 1`` is receding-horizon control (re-plan every step).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from robottt.data import SOURCES, Episode
+
+
+class ChunkExecutor:
+    """Which action to send at each control step, given the chunks the policy produces.
+
+    ``offer(chunk)`` is called at every step with the policy's fresh chunk; it returns
+    the action to apply now: element ``k`` of the chunk adopted at the last re-plan, where
+    ``k`` counts steps since then. A chunk is adopted at the first step and every
+    ``execute`` steps after.
+    """
+
+    def __init__(self, execute: int, horizon: int):
+        if not 1 <= int(execute) <= int(horizon):
+            raise ValueError(f"execute must be in [1, horizon={horizon}], got {execute}")
+        self.execute, self.horizon = int(execute), int(horizon)
+        self.reset()
+
+    def reset(self) -> None:
+        self._chunk: Optional[np.ndarray] = None
+        self._k = 0
+        self.replans = 0
+
+    @property
+    def due(self) -> bool:
+        """Whether the next offered chunk will be adopted (a re-plan step)."""
+        return self._chunk is None or self._k >= self.execute
+
+    def offer(self, chunk: np.ndarray) -> np.ndarray:
+        chunk = np.asarray(chunk, dtype=np.float32)
+        if chunk.ndim != 2 or chunk.shape[0] != self.horizon:
+            raise ValueError(f"chunk must be [{self.horizon}, action_dim], got {chunk.shape}")
+        if self.due:
+            self._chunk, self._k = chunk.copy(), 0
+            self.replans += 1
+        action = self._chunk[self._k]
+        self._k += 1
+        return action
+
+
+@dataclass
+class EpisodeResult:
+    """The outcome of one closed-loop episode (one row of the results JSON)."""
+
+    seed: int
+    success: bool
+    stages_completed: int
+    n_subgoals: int
+    length: int
+    failure: str
+    cue: object
+    replans: int
+    latency_ms: list = field(default_factory=list)
+    log_path: Optional[str] = None
+
+    def to_dict(self, with_latencies: bool = False) -> dict:
+        d = asdict(self)
+        if not with_latencies:
+            lat = np.asarray(self.latency_ms, dtype=float)
+            d["latency_ms"] = {"mean": float(lat.mean()) if lat.size else None,
+                               "max": float(lat.max()) if lat.size else None}
+        cue = d["cue"]
+        d["cue"] = cue if cue is None or isinstance(cue, (int, list)) else (
+            [int(c) for c in cue] if hasattr(cue, "__iter__") else int(cue))
+        return d
+
+
+def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counter) -> tuple:
+    """Run ``driver`` on ``env`` for one episode from ``env.reset(seed=seed)``.
+
+    Returns ``(episode, result)``: the :class:`~robottt.data.Episode` (every step's
+    observation, the joint target actually applied, the chunk the policy produced; source
+    ``policy``, not supervised) and an :class:`EpisodeResult`. ``clock`` (seconds) times
+    each policy call; pass a fake one in tests.
+    """
+    obs, info = env.reset(seed=seed)
+    if hasattr(driver, "seed"):
+        driver.seed(seed)
+    driver.reset()
+    horizon = int(driver.horizon)
+    executor = ChunkExecutor(execute, horizon)
+    rows = {k: [] for k in ("images", "state", "action", "chunk", "is_first", "context_only", "source", "stage")}
+    latency = []
+    src_policy, src_video = SOURCES.index("policy"), SOURCES.index("human_video")
+    while True:
+        context_only = bool(obs.get("context_only", False))
+        t0 = clock()
+        if context_only:
+            driver.observe_context(obs)
+            chunk = None
+        else:
+            chunk = driver.step(obs)
+        latency.append((clock() - t0) * 1e3)
+        if chunk is None:
+            action = np.asarray(env.last_action, dtype=np.float32)  # the env holds home here anyway
+        else:
+            action = executor.offer(chunk)
+        stage = info["stage"]
+        nobs, _, terminated, truncated, info = env.step(action)
+        rows["images"].append(obs["images"])
+        rows["state"].append(obs["state"])
+        applied = np.asarray(info["applied_action"], dtype=np.float32)
+        rows["action"].append(np.zeros_like(applied) if context_only else applied)
+        rows["chunk"].append(np.zeros((horizon, applied.shape[0]), np.float32) if chunk is None else chunk)
+        rows["is_first"].append(bool(obs["is_first"]))
+        rows["context_only"].append(context_only)
+        rows["source"].append(src_video if context_only else src_policy)
+        rows["stage"].append(stage)
+        obs = nobs
+        if terminated or truncated:
+            break
+    layout = env.layout
+    episode = Episode(
+        images=np.stack(rows["images"]),
+        state=np.stack(rows["state"]),
+        action=np.stack(rows["action"]),
+        is_first=np.array(rows["is_first"]),
+        context_only=np.array(rows["context_only"]),
+        supervise=np.zeros(len(rows["state"]), dtype=bool),
+        source=np.array(rows["source"]),
+        stage=np.array(rows["stage"]),
+        instruction=env.instruction,
+        camera_names=list(env.cameras),
+        fps=30.0,
+        robot="yam-bimanual",
+        task=env.task.name,
+        seed=int(seed),
+        success=bool(info["success"]),
+        stages_completed=int(info["stages_completed"]),
+        action_chunk=np.stack(rows["chunk"]),
+    )
+    result = EpisodeResult(
+        seed=int(seed), success=bool(info["success"]), stages_completed=int(info["stages_completed"]),
+        n_subgoals=len(layout.subgoals), length=len(episode), failure=str(info.get("failure", "")),
+        cue=layout.cue, replans=executor.replans, latency_ms=[float(x) for x in latency],
+    )
+    return episode, result
