@@ -32,6 +32,7 @@ class Episode:
         instruction: language instruction, constant for the episode.
         camera_names: one name per camera.
         action_chunk: optional float32 ``[T, H, action_dim]``, the chunk a policy produced at t.
+        truncation, stamp_ns, latency_ns: filled in by :func:`robottt.episode_log.read_episode`.
     """
 
     images: np.ndarray
@@ -51,6 +52,12 @@ class Episode:
     success: Optional[bool] = None
     stages_completed: int = 0
     action_chunk: Optional[np.ndarray] = None
+    #: Set when read from a log cut off by a crash: where and why it stopped.
+    truncation: Optional[str] = None
+    #: Optional uint64 ``[T]`` log time of each step in ns (from a log).
+    stamp_ns: Optional[np.ndarray] = None
+    #: Optional uint64 ``[T]`` policy latency per step in ns (daemon logs).
+    latency_ns: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         t = len(self.state)
