@@ -139,6 +139,17 @@ def test_assemble_hands_a_far_part_over():
     assert holders == {0: {"left", "right"}, 1: {"left", "right"}}
 
 
+@pytest.mark.parametrize("name,kw", TASKS)
+def test_a_reused_env_records_the_same_episode(name, kw):
+    env = make(name, seed=0, cameras=("top",), image_size=32, perturb=True, **kw)
+    record_episode(name, 3, "perturb", env=env)
+    again = record_episode(name, 4, "perturb", env=env)
+    fresh = record_episode(name, 4, "perturb", image_size=32, **kw)
+    np.testing.assert_array_equal(again.images, fresh.images)
+    np.testing.assert_array_equal(again.action, fresh.action)
+    np.testing.assert_array_equal(again.stage, fresh.stage)
+
+
 def test_wrong_touch_fails():
     env = make("reach-cued", seed=3, cameras=("top",), image_size=32)
     env.reset(options={"cue": 0})

@@ -288,6 +288,7 @@ class StationEnv:
     @property
     def max_steps(self) -> int:
         extra = (self._preroll_max if self.video_preroll else 0) + (self.task.perturb_steps if self.perturb else 0)
+        extra += self.task.perturb_steps if self.dagger else 0  # time lost before a takeover
         return self.task.max_steps + extra
 
     @property

@@ -104,9 +104,19 @@ def record_episode(task: str, seed: int, variant: str = "plain", cameras: Sequen
     )
 
 
+#: One environment per configuration and process: building the model and its renderer
+#: costs about as much as a short episode, and ``reset(seed)`` sets everything anew.
+_ENVS: dict = {}
+
+
 def _job(args) -> tuple[int, bool, int, str]:
     task, seed, variant, cameras, image_size, task_kwargs, out, writer = args
-    ep = record_episode(task, seed, variant, cameras, image_size, **task_kwargs)
+    from robottt.sim import make
+
+    key = (task, variant, cameras, image_size, tuple(sorted(task_kwargs.items())))
+    if key not in _ENVS:
+        _ENVS[key] = make(task, seed=seed, cameras=cameras, image_size=image_size, **_variant_flags(variant), **task_kwargs)
+    ep = record_episode(task, seed, variant, env=_ENVS[key])
     path = Path(out) / f"{task}_{variant}_{seed:06d}.mcap"
     writer(str(path), ep)
     return seed, bool(ep.success), len(ep), str(path)
