@@ -284,3 +284,23 @@ def test_step_rate_with_rendering(cameras, size):
     rate = n / (time.perf_counter() - t0)
     print(f"{len(cameras)} camera(s) {size}x{size}: {rate:.0f} steps/s")
     assert rate > 30, "slower than real time"
+
+
+def test_recorded_episode_round_trips_through_the_mcap_log(tmp_path):
+    import importlib
+
+    try:
+        log = importlib.import_module("robottt.episode_log")
+    except (ImportError, AttributeError) as e:
+        pytest.skip(f"robottt.episode_log is not built yet: {e}")
+    ep = record_episode("reach-cued", 0, "video_preroll", cameras=("top", "left_wrist"), image_size=32)
+    res = record("reach-cued", 1, tmp_path, seed=0, variant="video_preroll", workers=1, progress=False,
+                 cameras=("top", "left_wrist"), image_size=32)
+    back = log.read_episode(res[0][3])
+    for name in ("images", "state", "action", "is_first", "context_only", "supervise", "source", "stage"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(ep, name), err_msg=name)
+    assert (back.task, back.camera_names, back.success, back.stages_completed) == (
+        "reach-cued", ["top", "left_wrist"], True, ep.stages_completed)
+    from robottt.sim import viewer
+
+    assert viewer.main([res[0][3], "--gif", str(tmp_path / "ep.gif")]) == 0

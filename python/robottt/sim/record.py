@@ -34,7 +34,7 @@ def default_writer() -> Callable:
     """``robottt.episode_log.write_episode``, or a clear error if the module is missing."""
     try:
         module = importlib.import_module("robottt.episode_log")
-    except ImportError as e:
+    except (ImportError, AttributeError) as e:  # AttributeError: a native module older than the wrapper
         raise RuntimeError(
             "writing MCAP episodes needs robottt.episode_log.write_episode (the Rust MCAP writer in "
             "robot-io, exposed through robottt._engine); it is not available in this build "
@@ -142,6 +142,12 @@ def record(task: str, episodes: int, out, seed: int = 0, variant: str = "plain",
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     _variant_flags(variant)
+    from robottt.sim.tasks import TASKS
+
+    try:
+        TASKS[task](**task_kwargs)  # bad task arguments fail here, not in a worker
+    except TypeError as e:
+        raise ValueError(f"bad arguments for task {task!r}: {e}") from None
     writer = writer or default_writer()
     Path(out).mkdir(parents=True, exist_ok=True)
     jobs = [(task, seed + i, variant, tuple(cameras), image_size, task_kwargs, str(out), writer) for i in range(episodes)]
@@ -174,12 +180,15 @@ def main(argv=None) -> int:
     ap.add_argument("--image-size", type=int, default=48)
     ap.add_argument("--n-targets", type=int, help="reach-cued: number of pads")
     ap.add_argument("--k", type=int, help="sequence-recall: sequence length; assemble: parts")
+    ap.add_argument("--far-prob", type=float, help="assemble: probability that a part's socket is on the far half")
     a = ap.parse_args(argv)
     kw = {}
     if a.n_targets is not None:
         kw["n_targets"] = a.n_targets
     if a.k is not None:
         kw["k"] = a.k
+    if a.far_prob is not None:
+        kw["far_prob"] = a.far_prob
     try:
         results = record(a.task, a.episodes, a.out, seed=a.seed, variant=a.variant, workers=a.workers,
                          cameras=tuple(c for c in a.cameras.split(",") if c), image_size=a.image_size, **kw)

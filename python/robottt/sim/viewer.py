@@ -26,7 +26,7 @@ def load_episode(path) -> Episode:
     """Read an MCAP episode with ``robottt.episode_log.read_episode``."""
     try:
         module = importlib.import_module("robottt.episode_log")
-    except ImportError as e:
+    except (ImportError, AttributeError) as e:  # AttributeError: a native module older than the wrapper
         raise RuntimeError(f"reading MCAP episodes needs robottt.episode_log (the Rust reader): {e}") from None
     return module.read_episode(str(path))
 
@@ -94,7 +94,11 @@ def main(argv=None) -> int:
     if not a.gif and not a.png:
         print("error: give --gif and/or --png", file=sys.stderr)
         return 2
-    ep = load_episode(a.episode)
+    try:
+        ep = load_episode(a.episode)
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if a.gif:
         print(f"wrote {to_gif(ep, a.gif)}")
     if a.png:
