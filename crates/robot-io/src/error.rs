@@ -73,6 +73,11 @@ pub enum Error {
     #[error("robot model: {0}")]
     Model(String),
 
+    // ---- shared memory ----
+    /// An iceoryx2 operation failed (service, port, loan, send, wait).
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+
     // ---- caller input ----
     /// A step or a metadata record given to the writer is inconsistent (wrong dims, a
     /// camera missing, time going backwards, NaN).

@@ -378,11 +378,6 @@ impl<R: Read + Seek> EpisodeReader<R> {
                         m.camera_names.get(i).map_or("?", String::as_str)
                     )));
                 }
-                if p.images.is_empty() {
-                    p.images.reserve_exact(
-                        m.camera_names.len() * m.image_height as usize * m.image_width as usize * 3,
-                    );
-                }
                 messages::decode_image(data, m.image_width, m.image_height, &mut p.images)?;
                 p.cams_seen[i] = true;
             }

@@ -1,0 +1,243 @@
+//! Thin iceoryx2 wrappers for the daemon's services (DESIGN §6): a publish-subscribe
+//! service plus an event service of the same name, so a reader sleeps until the writer
+//! notifies it (no busy polling). Service names: `robottt/<robot>/observation`,
+//! `robottt/<robot>/action`, `robottt/<robot>/control`.
+//!
+//! A [`Receiver`]'s [`listener`](Receiver::listener) can be attached to a `WaitSet`
+//! (with the control service and deadlines) or waited on directly with
+//! [`Receiver::wait`].
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::config::Config;
+use iceoryx2::node::{Node, NodeBuilder, NodeState};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::{CallbackProgression, ZeroCopySend, ipc};
+use iceoryx2::sample::Sample;
+use iceoryx2::service::service_name::ServiceName;
+
+use crate::error::{Error, Result};
+use crate::payload::{ActionHeader, ObservationHeader, ObservationSpec, Reason};
+
+fn ipc_err(what: &str, e: impl Debug) -> Error {
+    Error::Ipc(format!("{what}: {e:?}"))
+}
+
+/// The three service names of a robot.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceNames {
+    /// `robottt/<robot>/observation`.
+    pub observation: String,
+    /// `robottt/<robot>/action`.
+    pub action: String,
+    /// `robottt/<robot>/control`.
+    pub control: String,
+}
+
+impl ServiceNames {
+    /// The names for `robot` (e.g. `yam-bimanual`).
+    pub fn new(robot: &str) -> Self {
+        Self {
+            observation: format!("robottt/{robot}/observation"),
+            action: format!("robottt/{robot}/action"),
+            control: format!("robottt/{robot}/control"),
+        }
+    }
+}
+
+/// Removes the resources of dead nodes (processes that crashed) from iceoryx2's default
+/// root folder; returns how many were cleaned. iceoryx2 0.10 API:
+/// `Node::list` → `NodeState::Dead(view)` → `view.try_remove_stale_resources()`.
+pub fn cleanup_stale_nodes() -> Result<usize> {
+    let mut cleaned = 0;
+    let mut failures = Vec::new();
+    Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            match view.try_remove_stale_resources() {
+                Ok(()) => cleaned += 1,
+                Err(e) => failures.push(format!("{e:?}")),
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| ipc_err("listing iceoryx2 nodes", e))?;
+    if !failures.is_empty() && cleaned == 0 {
+        return Err(Error::Ipc(format!(
+            "could not clean stale nodes: {}",
+            failures.join(", ")
+        )));
+    }
+    Ok(cleaned)
+}
+
+/// Cleans stale nodes, then creates a node.
+pub fn create_node() -> Result<Node<ipc::Service>> {
+    cleanup_stale_nodes()?;
+    NodeBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(|e| ipc_err("creating an iceoryx2 node", e))
+}
+
+fn service_name(name: &str) -> Result<ServiceName> {
+    ServiceName::new(name).map_err(|e| ipc_err(&format!("service name {name:?}"), e))
+}
+
+/// The writing side of a service: a publisher of `[T]` with user header `H`, and a
+/// notifier that wakes the readers after each sample.
+pub struct Sender<H: Debug + ZeroCopySend + 'static, T: Debug + ZeroCopySend + 'static> {
+    publisher: Publisher<ipc::Service, [T], H>,
+    notifier: Notifier<ipc::Service>,
+    max_len: usize,
+}
+
+impl<H, T> Sender<H, T>
+where
+    H: Debug + ZeroCopySend + Copy + Default + 'static,
+    T: Debug + ZeroCopySend + Copy + 'static,
+{
+    /// Opens (or creates) `name` for sending payloads of at most `max_len` elements.
+    pub fn open(node: &Node<ipc::Service>, name: &str, max_len: usize) -> Result<Self> {
+        let sn = service_name(name)?;
+        let pubsub = node
+            .service_builder(&sn)
+            .publish_subscribe::<[T]>()
+            .user_header::<H>()
+            .open_or_create()
+            .map_err(|e| ipc_err(&format!("opening {name}"), e))?;
+        let publisher = pubsub
+            .publisher_builder()
+            .initial_max_slice_len(max_len.max(1))
+            .create()
+            .map_err(|e| ipc_err(&format!("publisher on {name}"), e))?;
+        let event = node
+            .service_builder(&sn)
+            .event()
+            .open_or_create()
+            .map_err(|e| ipc_err(&format!("opening event {name}"), e))?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc_err(&format!("notifier on {name}"), e))?;
+        Ok(Self {
+            publisher,
+            notifier,
+            max_len: max_len.max(1),
+        })
+    }
+
+    /// Sends one sample (zero-copy: the payload is written once, into shared memory) and
+    /// wakes the readers. Returns the number of subscribers reached.
+    pub fn send(&self, header: &H, payload: &[T]) -> Result<usize> {
+        if payload.len() > self.max_len {
+            return Err(Error::Limit {
+                what: "payload length",
+                value: payload.len() as u64,
+                max: self.max_len as u64,
+            });
+        }
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(payload.len())
+            .map_err(|e| ipc_err("loaning a sample", e))?;
+        *sample.user_header_mut() = *header;
+        let sample = sample.write_from_slice(payload);
+        let n = sample.send().map_err(|e| ipc_err("sending a sample", e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| ipc_err("notifying", e))?;
+        Ok(n)
+    }
+}
+
+/// The reading side of a service: a subscriber and the listener its sender notifies.
+pub struct Receiver<H: Debug + ZeroCopySend + 'static, T: Debug + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, [T], H>,
+    listener: Listener<ipc::Service>,
+}
+
+impl<H, T> Receiver<H, T>
+where
+    H: Debug + ZeroCopySend + 'static,
+    T: Debug + ZeroCopySend + 'static,
+{
+    /// Opens (or creates) `name` for receiving.
+    pub fn open(node: &Node<ipc::Service>, name: &str) -> Result<Self> {
+        let sn = service_name(name)?;
+        let pubsub = node
+            .service_builder(&sn)
+            .publish_subscribe::<[T]>()
+            .user_header::<H>()
+            .open_or_create()
+            .map_err(|e| ipc_err(&format!("opening {name}"), e))?;
+        let subscriber = pubsub
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc_err(&format!("subscriber on {name}"), e))?;
+        let event = node
+            .service_builder(&sn)
+            .event()
+            .open_or_create()
+            .map_err(|e| ipc_err(&format!("opening event {name}"), e))?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_err(&format!("listener on {name}"), e))?;
+        Ok(Self {
+            subscriber,
+            listener,
+        })
+    }
+
+    /// The listener to attach to a `WaitSet` (`waitset.attach_notification(rx.listener())`).
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// The next sample if one is waiting (does not block).
+    pub fn try_receive(&self) -> Result<Option<Sample<ipc::Service, [T], H>>> {
+        self.subscriber
+            .receive()
+            .map_err(|e| ipc_err("receiving", e))
+    }
+
+    /// The next sample, sleeping on the event (not polling) up to `timeout` for one.
+    /// `None` after the timeout, or after a wake whose sample another call already took.
+    pub fn wait(&self, timeout: Duration) -> Result<Option<Sample<ipc::Service, [T], H>>> {
+        if let Some(s) = self.try_receive()? {
+            return Ok(Some(s));
+        }
+        // Notifications of samples already taken would end the sleep at once: drop them,
+        // then look again, since a sample may have come in between.
+        self.listener
+            .try_wait(|_| {})
+            .map_err(|e| ipc_err("draining events", e))?;
+        if let Some(s) = self.try_receive()? {
+            return Ok(Some(s));
+        }
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map_err(|e| ipc_err("waiting for an event", e))?;
+        self.try_receive()
+    }
+}
+
+/// Sender of `robottt/<robot>/observation`.
+pub type ObservationSender = Sender<ObservationHeader, u8>;
+/// Receiver of `robottt/<robot>/observation`.
+pub type ObservationReceiver = Receiver<ObservationHeader, u8>;
+/// Sender of `robottt/<robot>/action`.
+pub type ActionSender = Sender<ActionHeader, f32>;
+/// Receiver of `robottt/<robot>/action`.
+pub type ActionReceiver = Receiver<ActionHeader, f32>;
+
+/// Checks a received observation against `spec`: the header and its payload length.
+pub fn validate_observation(
+    sample: &Sample<ipc::Service, [u8], ObservationHeader>,
+    spec: &ObservationSpec,
+) -> std::result::Result<(), Reason> {
+    sample.user_header().validate(sample.payload().len(), spec)
+}
