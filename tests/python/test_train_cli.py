@@ -16,7 +16,7 @@ from robottt.train.cue_memory import CPU_OVERRIDES
 from robottt.train.loop import TrainConfig, train
 from robottt.train.metrics import COLUMNS, read_jsonl
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[2]
 SETS = [arg for k, v in CPU_OVERRIDES.items() for arg in ("--set", f"{k}={json.dumps(v)}")]
@@ -82,7 +82,7 @@ def test_cli_errors_are_clear(tmp_path):
 def _cfg(out, **kw):
     base = dict(out=str(out), synthetic="cue-memory", synthetic_episodes=16, config="tiny", mixer="ttt_mlp",
                 config_overrides=dict(CPU_OVERRIDES), context=8, segment=4, steps=4, batch_size=4, warmup=1,
-                lr=1e-3, threads=2, ckpt_every=0, progress=False, export=False, device="cpu")
+                lr=1e-3, threads=1, ckpt_every=0, progress=False, export=False, device="cpu")
     base.update(kw)
     return TrainConfig(**base)
 

@@ -23,7 +23,7 @@ from robottt.export import (
 from robottt.model import PolicyConfig, RoboTTTPolicy
 from robottt.train.cue_memory import CPU_OVERRIDES
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")

@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -19,7 +20,7 @@ from robottt.train.loop import draw_batch
 from robottt.train.schedule import lr_at
 from robottt.train.tbptt import train_window
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # the CI machine is shared: more threads than free cores spin
 
 
 def _policy(mixer="ttt_mlp", seed=0):
@@ -184,7 +185,7 @@ def test_tbptt_peak_graph_memory_depends_on_segment_not_window():
 
 _RSS_SCRIPT = r"""
 import json, resource, sys, numpy as np, torch
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 from robottt.data.synthetic import cue_memory_dataset
 from robottt.data.windows import WindowSampler, normalization_stats
 from robottt.model import PolicyConfig, RoboTTTPolicy, tokenize
@@ -207,21 +208,30 @@ print(json.dumps({"T": T, "S": S, "maxrss_before_kib": before, "maxrss_kib": aft
 
 @pytest.mark.slow
 def test_tbptt_process_peak_rss_tiny():
-    """Whole-process peak RSS (ru_maxrss), one subprocess per setting, the real tiny preset."""
+    """Whole-process peak RSS (ru_maxrss), one subprocess per setting, the real tiny preset.
+
+    glibc is told to serve blocks of 64 KiB and more with mmap and to give freed memory
+    back, so that the peak RSS follows the live tensors rather than the allocator's cache.
+    """
     S, B = 8, 4
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", MALLOC_TRIM_THRESHOLD_="65536")
     out = {}
     for T, seg in ((S, S), (4 * S, S), (4 * S, 4 * S)):
         r = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, str(T), str(seg), str(B)], capture_output=True,
-                           text=True, check=True)
+                           text=True, check=True, env=env)
         out[(T, seg)] = json.loads(r.stdout.strip().splitlines()[-1])
-    base = out[(S, S)]["maxrss_kib"]
     for (T, seg), rec in out.items():
-        print(f"T={T} S={seg}: maxrss {rec['maxrss_kib'] / 1024:.0f} MiB (before the window "
+        print(f"T={T} S={seg}: peak RSS {rec['maxrss_kib'] / 1024:.0f} MiB (before the window "
               f"{rec['maxrss_before_kib'] / 1024:.0f} MiB)")
-    growth = lambda k: out[k]["maxrss_kib"] - out[k]["maxrss_before_kib"]  # noqa: E731
-    assert out[(4 * S, S)]["maxrss_kib"] <= 1.15 * base
-    assert growth((4 * S, S)) <= 1.15 * growth((S, S)) + 8 * 1024  # window-only growth, 8 MiB slack
-    assert growth((4 * S, 4 * S)) >= 2 * growth((S, S))
+
+    def growth(k):
+        return out[k]["maxrss_kib"] - out[k]["maxrss_before_kib"]
+
+    assert out[(4 * S, S)]["maxrss_kib"] <= 1.15 * out[(S, S)]["maxrss_kib"]
+    # the window's own growth (graph, grads, batch): bounded by S, not T
+    assert growth((4 * S, S)) <= 1.35 * growth((S, S))
+    # without cuts the graph spans 4S steps: the measure sees it
+    assert growth((4 * S, 4 * S)) >= 2 * growth((4 * S, S))
 
 
 # ---- loss masks
