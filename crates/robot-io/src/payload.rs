@@ -97,6 +97,30 @@ impl Reason {
     }
 }
 
+impl std::fmt::Display for Reason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let text = match self {
+            Reason::Ok => "ok",
+            Reason::Stale => "observation is stale",
+            Reason::StateDimOverCapacity => "state_dim is over the header's capacity",
+            Reason::StateDimMismatch => "state_dim differs from the policy's",
+            Reason::ImageShapeOutOfBounds => "camera count or image size is zero or over its bound",
+            Reason::ImageShapeMismatch => "camera count or image size differs from the policy's",
+            Reason::PayloadLengthMismatch => "payload length is not n_cams x height x width x 3",
+            Reason::NonFiniteState => "state has NaN or infinite values",
+            Reason::UnknownFlags => "unknown flag bits are set",
+            Reason::OutOfOrder => "sequence number did not increase",
+            Reason::PolicyError => "the policy failed",
+            Reason::NotReady => "no policy is loaded",
+            Reason::ActionShapeInvalid => "action shape or payload length is invalid",
+            Reason::UnknownStatus => "unknown status or reason code",
+        };
+        write!(f, "{text} (reason {})", self.code())
+    }
+}
+
+impl std::error::Error for Reason {}
+
 /// What the daemon expects of an observation (from the policy's config).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ObservationSpec {
