@@ -688,3 +688,56 @@ fn default_options_flush_at_least_once_a_second() {
     }
     drop(w);
 }
+
+/// A real `kill -9`: a writer process is killed mid-episode; the file it leaves reads
+/// back as a clean truncation, and `recover` makes it whole.
+#[test]
+fn a_killed_writer_process_leaves_a_readable_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("live.mcap");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_robottt-log"))
+        .args([
+            "synth",
+            path.to_str().unwrap(),
+            "--steps",
+            "100000",
+            "--delay-ms",
+            "2",
+        ])
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait until the writer has flushed a few seconds of episode time.
+    let t0 = std::time::Instant::now();
+    while std::fs::metadata(&path).map_or(0, |m| m.len()) < 600_000 {
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(60),
+            "writer too slow"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let d = read_episode(&path).unwrap();
+    let t = d
+        .truncation
+        .clone()
+        .expect("a killed writer leaves no summary");
+    assert!(d.len >= 10, "only {} steps survived", d.len);
+    assert_eq!(t.steps_read as usize, d.len);
+    assert!(d.outcome.is_none());
+    for (i, s) in d.stamp_ns.iter().enumerate() {
+        assert_eq!(*s, i as u64 * 1_000_000_000 / 30);
+    }
+    let fixed = dir.path().join("fixed.mcap");
+    let rep = recover(&path, &fixed).unwrap();
+    assert_eq!(rep.steps as usize, d.len);
+    let back = read_episode(&fixed).unwrap();
+    assert!(!back.truncated());
+    assert_eq!(back.state, d.state);
+    assert!(
+        mcap::Summary::read(&std::fs::read(&fixed).unwrap())
+            .unwrap()
+            .is_some()
+    );
+}

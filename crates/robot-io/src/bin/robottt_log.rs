@@ -3,6 +3,7 @@
 //! ```text
 //! robottt-log info FILE...      metadata, channels, steps, duration, outcome, truncation
 //! robottt-log recover IN OUT    rewrite a cut-off log whole
+//! robottt-log synth OUT         write a synthetic episode (for trying readers and viewers)
 //! ```
 #![allow(clippy::print_stdout, clippy::print_stderr)]
 
@@ -10,7 +11,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use robot_io::log::{EpisodeReader, recover};
+use robot_io::log::{
+    EpisodeMeta, EpisodeReader, EpisodeWriter, ImageRef, Outcome, Source, StepFlags, StepRecord,
+    recover,
+};
 
 #[derive(Parser)]
 #[command(
@@ -37,6 +41,87 @@ enum Command {
         /// Where to write the repaired log (must not exist).
         output: PathBuf,
     },
+    /// Write a synthetic episode: 3 cameras of 64x64, 14-D state and action, chunks of 16.
+    Synth {
+        /// Where to write it.
+        output: PathBuf,
+        /// Number of steps.
+        #[arg(long, default_value_t = 90)]
+        steps: u64,
+        /// Sleep between steps, ms (to watch a live file, or to kill the writer mid-way).
+        #[arg(long, default_value_t = 0)]
+        delay_ms: u64,
+    },
+}
+
+fn synth(path: &PathBuf, steps: u64, delay_ms: u64) -> robot_io::Result<u64> {
+    let meta = EpisodeMeta {
+        robot: "yam-bimanual".into(),
+        task: "reach-cued".into(),
+        instruction: "touch the cued block".into(),
+        seed: 1,
+        fps: 30.0,
+        camera_names: vec!["top".into(), "left_wrist".into(), "right_wrist".into()],
+        image_height: 64,
+        image_width: 64,
+        state_dim: 14,
+        action_dim: 14,
+        action_horizon: 16,
+    };
+    let mut w = EpisodeWriter::create(path, &meta)?;
+    for t in 0..steps {
+        let phase = t as f32 / 30.0;
+        let state: Vec<f32> = (0..14)
+            .map(|j| (phase + j as f32 * 0.3).sin() * 0.5)
+            .collect();
+        let chunk: Vec<f32> = (0..16 * 14)
+            .map(|k| (phase + (k / 14) as f32 / 30.0 + (k % 14) as f32 * 0.3).sin() * 0.5)
+            .collect();
+        // A gradient per camera whose blue channel moves with t.
+        let frames: Vec<Vec<u8>> = (0..3u64)
+            .map(|c| {
+                (0..64u64 * 64)
+                    .flat_map(|p| {
+                        [
+                            (p % 64 * 4) as u8,
+                            (p / 64 * 4) as u8,
+                            ((t * 8 + c * 80) % 256) as u8,
+                        ]
+                    })
+                    .collect()
+            })
+            .collect();
+        let images: Vec<ImageRef<'_>> = frames
+            .iter()
+            .map(|rgb| ImageRef {
+                width: 64,
+                height: 64,
+                rgb,
+            })
+            .collect();
+        w.write_step(&StepRecord {
+            stamp_ns: t * 1_000_000_000 / 30,
+            state: &state,
+            images: &images,
+            action_chunk: Some(&chunk),
+            action_applied: Some(&chunk[..14]),
+            flags: StepFlags {
+                is_first: t == 0,
+                context_only: false,
+                supervise: true,
+            },
+            source: Source::Expert,
+            stage: (t / 30) as i32,
+            latency_ns: Some(5_000_000 + t),
+        })?;
+        if delay_ms > 0 {
+            std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        }
+    }
+    w.finish(&Outcome {
+        success: Some(true),
+        stages_completed: 3,
+    })
 }
 
 fn info(path: &PathBuf) -> robot_io::Result<()> {
@@ -101,6 +186,20 @@ fn main() -> ExitCode {
             }
             code
         }
+        Command::Synth {
+            output,
+            steps,
+            delay_ms,
+        } => match synth(&output, steps, delay_ms) {
+            Ok(n) => {
+                println!("wrote {n} steps to {}", output.display());
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("robottt-log: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Command::Recover { input, output } => {
             if output.exists() {
                 eprintln!(
