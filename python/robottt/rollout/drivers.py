@@ -145,10 +145,10 @@ def daemon_client_class():
     """``robottt.client.RobotClient``, or :class:`DriverUnavailable`."""
     try:
         module = importlib.import_module("robottt.client")
-    except ImportError:
+    except Exception as e:  # ImportError, or a client module that does not match this build
         raise DriverUnavailable(
             "robottt-serve client not available yet: robottt.client.RobotClient (iceoryx2) is not "
-            "in this build; evaluate in process instead (drop --via-daemon)"
+            f"usable in this build ({type(e).__name__}: {e}); evaluate in process instead (drop --via-daemon)"
         ) from None
     cls = getattr(module, "RobotClient", None)
     if cls is None:

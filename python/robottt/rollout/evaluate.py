@@ -34,8 +34,8 @@ def episode_writer() -> tuple:
     """(``robottt.episode_log.write_episode`` or None, a note saying why not)."""
     try:
         module = importlib.import_module("robottt.episode_log")
-    except ImportError as e:
-        return None, (f"robottt.episode_log is not in this build ({e}); episodes were kept in memory "
+    except Exception as e:  # ImportError, or a module that does not match the built engine
+        return None, (f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e}); episodes were kept in memory "
                       "and not written")
     fn = getattr(module, "write_episode", None)
     if fn is None:
