@@ -5,23 +5,29 @@
 //!
 //! A [`Receiver`]'s [`listener`](Receiver::listener) can be attached to a `WaitSet`
 //! (with the control service and deadlines) or waited on directly with
-//! [`Receiver::wait`].
+//! [`Receiver::wait`]. The control service is request-response ([`ControlServer`],
+//! [`ControlClient`]) with an event of the same name that clients and the server
+//! notify after sending, so neither side polls.
 
 use std::fmt::Debug;
 use std::time::Duration;
 
 use iceoryx2::config::Config;
 use iceoryx2::node::{Node, NodeBuilder, NodeState};
+use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::{CallbackProgression, ZeroCopySend, ipc};
 use iceoryx2::sample::Sample;
 use iceoryx2::service::service_name::ServiceName;
 
 use crate::error::{Error, Result};
-use crate::payload::{ActionHeader, ObservationHeader, ObservationSpec, Reason};
+use crate::payload::{
+    ActionHeader, ControlRequest, ControlResponse, ObservationHeader, ObservationSpec, Reason,
+};
 
 fn ipc_err(what: &str, e: impl Debug) -> Error {
     Error::Ipc(format!("{what}: {e:?}"))
@@ -240,4 +246,148 @@ pub fn validate_observation(
     spec: &ObservationSpec,
 ) -> std::result::Result<(), Reason> {
     sample.user_header().validate(sample.payload().len(), spec)
+}
+
+fn open_event(
+    node: &Node<ipc::Service>,
+    sn: &ServiceName,
+    name: &str,
+) -> Result<(Notifier<ipc::Service>, Listener<ipc::Service>)> {
+    let event = node
+        .service_builder(sn)
+        .event()
+        .open_or_create()
+        .map_err(|e| ipc_err(&format!("opening event {name}"), e))?;
+    let notifier = event
+        .notifier_builder()
+        .create()
+        .map_err(|e| ipc_err(&format!("notifier on {name}"), e))?;
+    let listener = event
+        .listener_builder()
+        .create()
+        .map_err(|e| ipc_err(&format!("listener on {name}"), e))?;
+    Ok((notifier, listener))
+}
+
+/// The daemon's side of `robottt/<robot>/control`.
+pub struct ControlServer {
+    server: Server<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+    notifier: Notifier<ipc::Service>,
+    listener: Listener<ipc::Service>,
+}
+
+impl ControlServer {
+    /// Opens (or creates) the control service `name`.
+    pub fn open(node: &Node<ipc::Service>, name: &str) -> Result<Self> {
+        let sn = service_name(name)?;
+        let rr = node
+            .service_builder(&sn)
+            .request_response::<ControlRequest, ControlResponse>()
+            .open_or_create()
+            .map_err(|e| ipc_err(&format!("opening {name}"), e))?;
+        let server = rr
+            .server_builder()
+            .create()
+            .map_err(|e| ipc_err(&format!("server on {name}"), e))?;
+        let (notifier, listener) = open_event(node, &sn, name)?;
+        Ok(Self {
+            server,
+            notifier,
+            listener,
+        })
+    }
+
+    /// The listener clients notify, to attach to the daemon's `WaitSet`.
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// Answers every waiting request with `handler`; returns how many were answered.
+    pub fn serve_pending(
+        &self,
+        mut handler: impl FnMut(&ControlRequest) -> ControlResponse,
+    ) -> Result<usize> {
+        self.listener
+            .try_wait(|_| {})
+            .map_err(|e| ipc_err("draining events", e))?;
+        let mut n = 0;
+        while let Some(active) = self
+            .server
+            .receive()
+            .map_err(|e| ipc_err("receiving a request", e))?
+        {
+            let response = handler(active.payload());
+            active
+                .send_copy(response)
+                .map_err(|e| ipc_err("sending a response", e))?;
+            n += 1;
+        }
+        if n > 0 {
+            self.notifier
+                .notify()
+                .map_err(|e| ipc_err("notifying", e))?;
+        }
+        Ok(n)
+    }
+}
+
+/// A client of `robottt/<robot>/control`.
+pub struct ControlClient {
+    client: Client<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+    notifier: Notifier<ipc::Service>,
+    listener: Listener<ipc::Service>,
+}
+
+impl ControlClient {
+    /// Opens (or creates) the control service `name`.
+    pub fn open(node: &Node<ipc::Service>, name: &str) -> Result<Self> {
+        let sn = service_name(name)?;
+        let rr = node
+            .service_builder(&sn)
+            .request_response::<ControlRequest, ControlResponse>()
+            .open_or_create()
+            .map_err(|e| ipc_err(&format!("opening {name}"), e))?;
+        let client = rr
+            .client_builder()
+            .create()
+            .map_err(|e| ipc_err(&format!("client on {name}"), e))?;
+        let (notifier, listener) = open_event(node, &sn, name)?;
+        Ok(Self {
+            client,
+            notifier,
+            listener,
+        })
+    }
+
+    /// Sends `request` and sleeps on the event for the response, at most about
+    /// `timeout` in total (four waits of a quarter each, since other clients' traffic
+    /// also wakes it). `None` if no response came.
+    pub fn request(
+        &self,
+        request: &ControlRequest,
+        timeout: Duration,
+    ) -> Result<Option<ControlResponse>> {
+        let pending = self
+            .client
+            .send_copy(*request)
+            .map_err(|e| ipc_err("sending a request", e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| ipc_err("notifying", e))?;
+        for _ in 0..4 {
+            if let Some(r) = pending
+                .receive()
+                .map_err(|e| ipc_err("receiving a response", e))?
+            {
+                return Ok(Some(*r.payload()));
+            }
+            self.listener
+                .timed_wait(|_| {}, timeout / 4)
+                .map_err(|e| ipc_err("waiting for an event", e))?;
+        }
+        Ok(pending
+            .receive()
+            .map_err(|e| ipc_err("receiving a response", e))?
+            .map(|r| *r.payload()))
+    }
 }

@@ -124,3 +124,48 @@ fn waitset_wakes_on_an_action_from_another_thread() {
     assert_eq!(data, chunk);
     writer.join().unwrap();
 }
+
+#[test]
+fn control_request_gets_a_response() {
+    use robot_io::payload::{Command, ControlRequest, ControlResponse};
+    use robot_io::service::{ControlClient, ControlServer};
+    let names = names("ctl");
+    let node = create_node().unwrap();
+    let server = ControlServer::open(&node, &names.control).unwrap();
+    let name = names.control.clone();
+    let client = std::thread::spawn(move || {
+        let node = create_node().unwrap();
+        let c = ControlClient::open(&node, &name).unwrap();
+        let req = ControlRequest::new(Command::LoadContext, "/tmp/ep.mcap").unwrap();
+        c.request(&req, Duration::from_secs(5)).unwrap()
+    });
+    // The daemon's loop: sleep on the control event, answer what is waiting.
+    let mut answered = 0;
+    for _ in 0..50 {
+        server
+            .listener()
+            .timed_wait(|_| {}, Duration::from_millis(100))
+            .unwrap();
+        answered += server
+            .serve_pending(|req| {
+                let mut r = ControlResponse {
+                    command: req.command,
+                    context_len: 17,
+                    ..ControlResponse::default()
+                };
+                r.set_message(req.path().unwrap_or("bad path"));
+                r
+            })
+            .unwrap();
+        if answered > 0 {
+            break;
+        }
+    }
+    assert_eq!(answered, 1);
+    let resp = client.join().unwrap().expect("a response");
+    assert_eq!(
+        (resp.command, resp.status, resp.context_len),
+        (Command::LoadContext as u32, 0, 17)
+    );
+    assert_eq!(resp.message(), Some("/tmp/ep.mcap"));
+}
