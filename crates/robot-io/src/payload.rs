@@ -135,9 +135,12 @@ pub struct ObservationSpec {
 }
 
 impl ObservationSpec {
-    /// Payload bytes of one observation: `n_cams × height × width × 3`.
+    /// Payload bytes of one observation: `n_cams × height × width × 3` (saturating).
     pub fn payload_len(&self) -> usize {
-        self.n_cams as usize * self.height as usize * self.width as usize * 3
+        (self.n_cams as usize)
+            .saturating_mul(self.height as usize)
+            .saturating_mul(self.width as usize)
+            .saturating_mul(3)
     }
 }
 
