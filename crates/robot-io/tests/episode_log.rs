@@ -741,3 +741,34 @@ fn a_killed_writer_process_leaves_a_readable_file() {
             .is_some()
     );
 }
+
+/// Damage anywhere (a flipped byte at 400 places, closed and unclosed files alike) gives
+/// steps, a truncation or an error — never a panic, never a wrong value.
+#[test]
+fn flipped_bytes_never_panic_or_yield_wrong_values() {
+    let mut buf = Cursor::new(Vec::new());
+    let steps = synthetic(12, 21);
+    {
+        let mut w = EpisodeWriter::new(&mut buf, &meta(), small_chunks()).unwrap();
+        write_steps(&mut w, &steps);
+        w.finish(&Outcome::default()).unwrap();
+    }
+    let buf = buf.into_inner();
+    let mut g = Gen(5);
+    for _ in 0..400 {
+        let mut bad = buf.clone();
+        let at = (g.next() % bad.len() as u64) as usize;
+        bad[at] ^= 1 << (g.next() % 8);
+        for len in [bad.len(), bad.len() - 100] {
+            let Ok(mut r) = EpisodeReader::new(Cursor::new(&bad[..len])) else {
+                continue;
+            };
+            let mut t = 0;
+            while let Ok(Some(s)) = r.next_step() {
+                // Whatever is returned passed its chunk CRC: it is the original.
+                assert_same(&s, &steps[t]);
+                t += 1;
+            }
+        }
+    }
+}
