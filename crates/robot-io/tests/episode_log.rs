@@ -772,3 +772,78 @@ fn flipped_bytes_never_panic_or_yield_wrong_values() {
         }
     }
 }
+
+/// The official Python `mcap` package reads a whole file and a recovered one through the
+/// summary (`make_reader`), and a cut one up to its last complete chunk
+/// (`NonSeekingReader`). Needs the project's venv: `make setup`, then
+/// `cargo test -p robot-io --test episode_log -- --ignored`.
+#[test]
+#[ignore = "needs .venv/bin/python with the mcap package"]
+fn official_python_reader_reads_whole_cut_and_recovered_files() {
+    let python = concat!(env!("CARGO_MANIFEST_DIR"), "/../../.venv/bin/python");
+    let dir = tempfile::tempdir().unwrap();
+    let whole = dir.path().join("whole.mcap");
+    let steps = synthetic(40, 13);
+    write_file(
+        &whole,
+        &steps,
+        &Outcome {
+            success: Some(true),
+            stages_completed: 1,
+        },
+    );
+    let buf = std::fs::read(&whole).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &buf[..buf.len() / 2]).unwrap();
+    let fixed = dir.path().join("fixed.mcap");
+    let rep = recover(&cut, &fixed).unwrap();
+    let per_step: Vec<usize> = steps
+        .iter()
+        .map(|s| {
+            5 + usize::from(s.action_chunk.is_some())
+                + usize::from(s.action_applied.is_some())
+                + usize::from(s.latency_ns.is_some())
+        })
+        .collect();
+    let whole_n: usize = per_step.iter().sum();
+    let fixed_n: usize = per_step[..rep.steps as usize].iter().sum();
+    let script = r#"
+import sys
+from mcap.reader import make_reader, NonSeekingReader
+whole, cut, fixed = sys.argv[1:4]
+def count(path):
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        names = [m.name for m in r.iter_metadata()]
+        return sum(1 for _ in r.iter_messages()), names
+n, names = count(whole)
+m, _ = count(fixed)
+k = 0
+with open(cut, "rb") as f:
+    try:
+        for _ in NonSeekingReader(f).iter_messages(log_time_order=False):
+            k += 1
+    except Exception:
+        pass
+print(n, m, k, ",".join(names))
+"#;
+    let out = std::process::Command::new(python)
+        .args(["-c", script])
+        .args([&whole, &cut, &fixed])
+        .output()
+        .expect("run the venv's python");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let fields: Vec<&str> = text.split_whitespace().collect();
+    assert_eq!(fields[0].parse::<usize>().unwrap(), whole_n);
+    assert_eq!(fields[1].parse::<usize>().unwrap(), fixed_n);
+    assert!(
+        fields[2].parse::<usize>().unwrap() >= fixed_n,
+        "the cut file yields its complete chunks"
+    );
+    assert_eq!(fields[3], "robottt.episode,robottt.episode");
+}
