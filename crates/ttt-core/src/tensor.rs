@@ -236,6 +236,8 @@ impl<T: Real> Matrix<T> {
 /// sequential. Shapes must agree (callers check them; faer asserts).
 ///
 /// # Shapes: dst [m, n], lhs [m, k], rhs [k, n]
+///
+/// Clears the upper SIMD register state afterwards (see [`clear_simd_upper`]).
 #[inline]
 pub fn gemm<T: Real>(
     dst: MatMut<'_, T>,
@@ -245,6 +247,30 @@ pub fn gemm<T: Real>(
     alpha: T,
 ) {
     faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
+    clear_simd_upper();
+}
+
+/// `dst ← src` through faer, then [`clear_simd_upper`].
+///
+/// # Shapes: dst [m, n], src [m, n]
+#[inline]
+pub fn copy_mat<T: Real>(mut dst: MatMut<'_, T>, src: MatRef<'_, T>) {
+    dst.copy_from(src);
+    clear_simd_upper();
+}
+
+/// Issues `vzeroupper` after faer's AVX-512 kernels. faer 0.24 returns with the upper
+/// halves of the vector registers dirty; the SSE-encoded code that follows (libm's `expf`,
+/// our baseline-x86-64 loops) then ran about 250× slower here (5120 `expf`: 11 µs before a
+/// gemm, 2.7 ms after, 11 µs after `vzeroupper`). Call it after any other faer kernel.
+#[inline]
+pub fn clear_simd_upper() {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: AVX is present (checked above); vzeroupper only zeroes the upper
+        // halves of ymm/zmm registers, which hold no live values between Rust statements.
+        unsafe { std::arch::x86_64::_mm256_zeroupper() }
+    }
 }
 
 /// Checks that `x` is `[_, cols]` and has at least one row.

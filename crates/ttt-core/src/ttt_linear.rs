@@ -5,12 +5,13 @@
 //! Inner loss `ℓ_i = ½‖LN(x_K,i W + b) − (x_V,i − x_K,i)‖²`; update
 //! `W' = W − (1/n) Σ_i η_i x_K,iᵀ g_Z,i`, `b' = b − (1/n) Σ_i η_i g_Z,i`.
 
+use faer::reborrow::ReborrowMut;
 use faer::{Accum, MatMut, MatRef};
 
 use crate::error::Result;
 use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_tensors};
 use crate::state::{MixerState, Pending, StateTensor};
-use crate::tensor::{Matrix, Real, gemm};
+use crate::tensor::{Matrix, Real, copy_mat, gemm};
 use crate::ttt::{InnerNorm, Projected, TttShell, add_bias_rows, sub_row_sum, target};
 use crate::weights::Weights;
 
@@ -40,7 +41,7 @@ pub fn inner_update<T: Real>(
     let mut g = pre_ln(xk, w, b);
     let mut xhat = Vec::new();
     norm.backward_rows(&mut g, &target(xk, xv), scale, &mut xhat);
-    w_new.copy_from(w);
+    copy_mat(w_new.rb_mut(), w);
     gemm(
         w_new,
         Accum::Add,
@@ -60,11 +61,11 @@ pub fn inner_read<T: Real>(
     w: MatRef<'_, T>,
     b: &[T],
     norm: InnerNorm<'_, T>,
-    mut out: MatMut<'_, T>,
+    out: MatMut<'_, T>,
 ) {
     let mut z = pre_ln(xq, w, b);
     norm.residual_rows(&mut z, xq, &mut Vec::new());
-    out.copy_from(z.as_ref());
+    copy_mat(out, z.as_ref());
 }
 
 /// The weighted inner loss `Σ_i scale_i ℓ_i` whose gradient [`inner_update`] subtracts.

@@ -6,13 +6,14 @@
 //! `∇W2 = Aᵀ g_Z2`, `∇b2 = g_Z2`, `g_Z1 = (g_Z2 W2ᵀ) ⊙ gelu'(Z1)`, `∇W1 = x_Kᵀ g_Z1`,
 //! `∇b1 = g_Z1`, with `A = gelu_tanh(Z1)`, all at `W_t`; each term weighted by `η_i / n`.
 
+use faer::reborrow::ReborrowMut;
 use faer::{Accum, MatMut, MatRef};
 
 use crate::activation::{gelu_tanh, gelu_tanh_grad};
 use crate::error::{Error, Result};
 use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_tensors};
 use crate::state::{MixerState, Pending, StateTensor};
-use crate::tensor::{Matrix, Real, gemm};
+use crate::tensor::{Matrix, Real, copy_mat, gemm};
 use crate::ttt::{InnerNorm, Projected, TttShell, add_bias_rows, sub_row_sum, target};
 use crate::weights::Weights;
 
@@ -94,11 +95,11 @@ pub fn inner_update<T: Real>(
         mut w2,
         b2,
     } = out;
-    w2.copy_from(w.w2);
+    copy_mat(w2.rb_mut(), w.w2);
     gemm(w2, Accum::Add, a.as_ref().transpose(), g2.as_ref(), minus);
     b2.copy_from_slice(w.b2);
     sub_row_sum(b2, &g2);
-    w1.copy_from(w.w1);
+    copy_mat(w1.rb_mut(), w.w1);
     gemm(w1, Accum::Add, xk.transpose(), g1.as_ref(), minus);
     b1.copy_from_slice(w.b1);
     sub_row_sum(b1, &g1);
@@ -111,11 +112,11 @@ pub fn inner_read<T: Real>(
     xq: MatRef<'_, T>,
     w: &MlpWeights<'_, T>,
     norm: InnerNorm<'_, T>,
-    mut out: MatMut<'_, T>,
+    out: MatMut<'_, T>,
 ) {
     let (_, _, mut z2) = hidden(xq, w);
     norm.residual_rows(&mut z2, xq, &mut Vec::new());
-    out.copy_from(z2.as_ref());
+    copy_mat(out, z2.as_ref());
 }
 
 /// The weighted inner loss `Σ_i scale_i ℓ_i` whose gradient [`inner_update`] subtracts.
