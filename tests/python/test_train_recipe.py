@@ -275,3 +275,28 @@ def test_context_only_steps_change_state_but_have_no_loss():
     other["images"][:, :6] = 255 - other["images"][:, :6]
     loss_c, _, _ = policy(other, policy.initial_state(1))
     assert float(loss_c.detach()) != float(loss_a.detach())
+
+
+def test_dagger_policy_steps_are_context_with_state():
+    from robottt.data.episode import SOURCES
+    from robottt.data.windows import dagger_sample
+
+    policy, eps = _policy()
+    cfg = policy.cfg
+    ep = eps[0]
+    ep.source[:] = SOURCES.index("policy")
+    ep.source[10:] = SOURCES.index("correction")
+    sample = dagger_sample(ep)
+    windows = WindowSampler([sample], len(sample), cfg.horizon).sample(1, np.random.default_rng(0))
+    batch = to_batch(windows, max_lang_tokens=cfg.max_lang_tokens, tokenize=tokenize)
+    g = torch.Generator().manual_seed(1)
+    batch["tau"] = torch.full((1, len(sample)), 0.9)  # near data: the action tokens carry the actions
+    batch["noise"] = torch.randn(1, len(sample), cfg.horizon, cfg.action_dim, generator=g)
+    assert n_supervised(batch) == len(sample) - 10 and not batch["context_only"].any()
+    loss_a, info, _ = policy(batch, policy.initial_state(1))
+    assert info["n_supervised"] == len(sample) - 10
+    moved = dict(batch)
+    moved["actions"] = batch["actions"].clone()
+    moved["actions"][:, :10] += 0.5  # the policy's own actions: not targets, but seen as context
+    loss_b, _, _ = policy(moved, policy.initial_state(1))
+    assert float(loss_b.detach()) != float(loss_a.detach())
