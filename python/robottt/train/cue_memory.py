@@ -56,7 +56,7 @@ def evaluate(policy, n_episodes: int, length: int, *, go_steps: Optional[int] = 
 def run(mixer: str, steps: int, out: str, *, context: int = 32, segment: int = 32, batch_size: int = 16,
         lr: float = 2e-3, warmup: int = 10, episodes: int = 256, eval_episodes: int = 24, seed: int = 0,
         full_tiny: bool = False, progress: bool = True, threads: int = 2, go_steps: Optional[int] = None,
-        gate_init: Optional[float] = None) -> dict:
+        gate_init: Optional[float] = None, shared_tau: bool = False) -> dict:
     """Train ``mixer`` on cue-memory and evaluate; returns losses, accuracy and timings."""
     import torch
 
@@ -69,7 +69,7 @@ def run(mixer: str, steps: int, out: str, *, context: int = 32, segment: int = 3
         overrides["gate_init"] = gate_init
     cfg = TrainConfig(out=out, synthetic="cue-memory", synthetic_episodes=episodes, synthetic_go_steps=go_steps,
                       config="tiny", mixer=mixer, config_overrides=overrides, context=context, segment=segment,
-                      steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, seed=seed, device="cpu",
+                      steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, seed=seed, device="cpu", shared_tau=shared_tau,
                       threads=threads, ckpt_every=0, progress=progress)
     t0 = time.perf_counter()
     summary = train(cfg)
@@ -82,7 +82,7 @@ def run(mixer: str, steps: int, out: str, *, context: int = 32, segment: int = 3
     tail = losses[-10:]
     result = {"mixer": mixer, "steps": steps, "context": context, "segment": segment, "batch_size": batch_size,
               "final_loss": summary["final_loss"], "mean_loss_last10": float(np.mean(tail)),
-              "first_loss": losses[0], "go_steps": go_steps, "gate_init": gate_init, "lr": lr, **ev, "train_s": t_train, "eval_s": time.perf_counter() - t1,
+              "first_loss": losses[0], "go_steps": go_steps, "gate_init": gate_init, "lr": lr, "shared_tau": shared_tau, **ev, "train_s": t_train, "eval_s": time.perf_counter() - t1,
               "config": {"tiny": overrides}}
     with open(Path(out) / "cue_memory.json", "w") as f:
         json.dump(result, f, indent=2)
@@ -104,11 +104,13 @@ def main(argv: Optional[list] = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--go-steps", type=int, default=None, help="go-phase length (default T // 4)")
     p.add_argument("--gate-init", type=float, default=None, help="override gate_init")
+    p.add_argument("--shared-tau", action="store_true", help="one τ per sequence (ablation)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     res = run(a.mixer, a.steps, a.out, context=a.context, segment=a.segment, batch_size=a.batch_size, lr=a.lr,
               eval_episodes=a.eval_episodes, seed=a.seed, full_tiny=a.full_tiny, progress=not a.no_progress,
-              threads=a.threads, go_steps=a.go_steps, gate_init=a.gate_init)
+              threads=a.threads, go_steps=a.go_steps, gate_init=a.gate_init,
+              shared_tau=a.shared_tau)
     print(json.dumps(res))
     return 0
 
