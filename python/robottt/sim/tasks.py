@@ -109,24 +109,35 @@ class Task:
 
 
 class ReachCued(Task):
-    """A lit pad shows which of ``n_targets`` pads to touch; it goes dark; after a delay, touch it."""
+    """A lit pad shows which of ``n_targets`` pads to touch; it goes dark; after a delay, touch it.
+
+    ``layout_seed``: if given, every episode has the pad layout of that seed (a fixed
+    station) and only the cue follows the episode seed; the task then asks for memory
+    alone, not for reaching pads anywhere on the table.
+    """
 
     name = "reach-cued"
     instruction = "touch the pad that lit up"
     preroll_instruction = "touch the pad the hand touched"
 
-    def __init__(self, n_targets: int = 4, cue_steps: int = 10, delay_steps: int = 10, act_steps: int = 45) -> None:
+    def __init__(self, n_targets: int = 4, cue_steps: int = 10, delay_steps: int = 10, act_steps: int = 45,
+                 layout_seed=None) -> None:
         n_slots = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y) * 2
         if not 2 <= int(n_targets) <= n_slots:
             raise ValueError(f"n_targets must be in [2, {n_slots}], got {n_targets}")
         for k, v in (("cue_steps", cue_steps), ("delay_steps", delay_steps), ("act_steps", act_steps)):
             if int(v) < 1:
                 raise ValueError(f"{k} must be >= 1, got {v}")
+        if layout_seed is not None and (isinstance(layout_seed, bool) or int(layout_seed) < 0):
+            raise ValueError(f"layout_seed must be None or an integer >= 0, got {layout_seed!r}")
         self.n_pads = int(n_targets)
         self.cue_steps, self.delay_steps, self.act_steps = int(cue_steps), int(delay_steps), int(act_steps)
+        self.layout_seed = None if layout_seed is None else int(layout_seed)
 
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
+        if self.layout_seed is not None:
+            layout_rng = np.random.default_rng([self.layout_seed, 0])
         pick = layout_rng.choice(len(slots), size=self.n_pads, replace=False)
         pads = np.array([slots[i] for i in pick], dtype=float)
         target = int(cue_rng.integers(self.n_pads)) if cue is None else int(cue)
