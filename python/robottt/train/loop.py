@@ -182,13 +182,13 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
             raise ValueError("cannot resume with different recipe arguments: " + "; ".join(diff))
 
     # ---- data and model config
-    preset = PolicyConfig.preset(cfg.config, mixer=cfg.mixer, **cfg.config_overrides)
+    preset = PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides})
     episodes = load_episodes(cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim)
     if resume is not None:
         policy_cfg = PolicyConfig.from_dict(resume["config"])
         normalization = resume["normalization"]
     else:
-        policy_cfg = PolicyConfig.preset(cfg.config, **{**dict(mixer=cfg.mixer), **cfg.config_overrides,
+        policy_cfg = PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides,
                                                         **data_overrides(episodes)})
         normalization = normalization_stats(episodes, std_floor=cfg.std_floor)
     mismatch = {k: v for k, v in data_overrides(episodes).items() if getattr(policy_cfg, k) != v}
