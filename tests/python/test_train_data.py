@@ -176,3 +176,20 @@ def test_loader_calls_reader_per_file(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "robottt.episode_log", fake)
     eps = load_episode_dir(tmp_path)
     assert len(eps) == 2 and [p.rsplit("/", 1)[1] for p in seen] == ["a.mcap", "b.mcap"]
+
+
+def test_loader_reads_episode_logs_written_by_the_engine(tmp_path):
+    try:
+        from robottt.episode_log import write_episode
+    except (ImportError, AttributeError) as e:
+        pytest.skip(f"native episode log not built here ({e}); `make setup` builds it")
+    eps, _ = cue_memory_dataset(3, 10, image_size=16, seed=4)
+    for i, ep in enumerate(eps):
+        write_episode(tmp_path / f"ep{i:03d}.mcap", ep)
+    back = load_episode_dir(tmp_path)
+    assert len(back) == 3
+    for a, b in zip(eps, back):
+        np.testing.assert_array_equal(a.images, b.images)
+        np.testing.assert_array_equal(a.action, b.action)
+        np.testing.assert_array_equal(a.supervise, b.supervise)
+        assert a.instruction == b.instruction

@@ -12,11 +12,11 @@ from robottt.data.episode import Episode
 def _read_episode_fn():
     try:
         module = importlib.import_module("robottt.episode_log")
-    except ImportError as e:
+    except (ImportError, AttributeError) as e:  # AttributeError: a native module older than the wrapper
         raise ImportError(
             "reading MCAP episodes needs robottt.episode_log (the Rust MCAP reader in the "
-            "native module robottt._engine); build it with `make setup` (maturin develop) "
-            f"first. Import failed: {e}"
+            "native module robottt._engine); build or rebuild it with `make setup` (maturin "
+            f"develop) first. Import failed: {type(e).__name__}: {e}"
         ) from e
     fn = getattr(module, "read_episode", None)
     if fn is None:

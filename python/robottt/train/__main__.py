@@ -77,7 +77,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     try:
         summary = train(cfg)
-    except ValueError as e:
+    except (ValueError, ImportError) as e:
         print(f"robottt.train: error: {e}", file=sys.stderr)
         return 2
     if summary.get("step") is not None:
