@@ -121,7 +121,7 @@ impl HeadConfig {
                 problems.push(format!("d_model {} must be even", self.d_model));
             }
         }
-        if !(self.ln_eps > 0.0) {
+        if self.ln_eps.is_nan() || self.ln_eps <= 0.0 {
             problems.push(format!("ln_eps must be > 0, got {}", self.ln_eps));
         }
         if problems.is_empty() {

@@ -3,6 +3,7 @@
 use pyo3::prelude::*;
 
 mod episode_log;
+mod errors;
 mod policy;
 
 /// The native module.

@@ -1,7 +1,241 @@
-//! Bindings of the policy API (filled in by its issue).
+//! Bindings of the policy API: `robottt._engine.Policy` wraps `robottt::Policy`.
+//! numpy inputs are read in place (`PyReadonlyArray`, no copy when C-contiguous) and the
+//! GIL is released during a step.
+use std::path::PathBuf;
+
+use numpy::prelude::*;
+use numpy::{PyArray1, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArray};
 use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+use robottt::{Frame, Observation, StateData, TensorRef};
+
+use crate::errors::{observation, to_py};
+
+/// A loaded RoboTTT policy (Rust engine).
+#[pyclass(name = "Policy", module = "robottt._engine")]
+pub struct PyPolicy {
+    inner: robottt::Policy,
+}
+
+/// A numpy array borrowed for the duration of a call, plus a contiguous copy when the
+/// caller's array is not C-contiguous.
+struct Borrowed<'py, T: numpy::Element> {
+    array: PyReadonlyArrayDyn<'py, T>,
+    copy: Option<Vec<T>>,
+}
+
+impl<T: numpy::Element + Copy> Borrowed<'_, T> {
+    fn view(&self) -> TensorRef<'_, T> {
+        let shape = self.array.shape();
+        match (&self.copy, self.array.as_slice()) {
+            (Some(c), _) => TensorRef::new(c, shape),
+            (None, Ok(s)) => TensorRef::new(s, shape),
+            (None, Err(_)) => TensorRef::new(&[], shape),
+        }
+    }
+}
+
+fn describe(obj: &Bound<'_, PyAny>) -> String {
+    match obj.cast::<PyUntypedArray>() {
+        Ok(a) => format!("{} {:?}", a.dtype(), a.shape()),
+        Err(_) => obj
+            .get_type()
+            .name()
+            .map(|n| n.to_string())
+            .unwrap_or_else(|_| "an object".into()),
+    }
+}
+
+fn borrow<'py, T: numpy::Element + Copy>(
+    obj: &Bound<'py, PyAny>,
+    field: &str,
+    dtype: &str,
+    convert: bool,
+) -> PyResult<Borrowed<'py, T>> {
+    let array = match obj.extract::<PyReadonlyArrayDyn<'py, T>>() {
+        Ok(a) => a,
+        Err(_) if convert => {
+            // Lists, float64 arrays, ...: numpy converts (as the PyTorch policy does).
+            let np = obj.py().import("numpy")?;
+            let conv = np
+                .call_method1("asarray", (obj, dtype))
+                .map_err(|_| observation(field, dtype, describe(obj)))?;
+            conv.extract::<PyReadonlyArrayDyn<'py, T>>()
+                .map_err(|_| observation(field, dtype, describe(obj)))?
+        }
+        Err(_) => {
+            return Err(observation(
+                field,
+                &format!("a {dtype} numpy array"),
+                describe(obj),
+            ));
+        }
+    };
+    let copy = match array.as_slice() {
+        Ok(_) => None,
+        Err(_) => Some(array.as_array().iter().copied().collect()),
+    };
+    Ok(Borrowed { array, copy })
+}
+
+fn required<'py>(obs: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
+    obs.get_item(key)?
+        .ok_or_else(|| observation(key, "a value (missing from the obs dict)", "nothing".into()))
+}
+
+fn instruction(obs: &Bound<'_, PyDict>) -> PyResult<String> {
+    let v = required(obs, "instruction")?;
+    v.extract::<String>()
+        .map_err(|_| observation("instruction", "a str", describe(&v)))
+}
+
+fn is_first(obs: &Bound<'_, PyDict>) -> PyResult<bool> {
+    match obs.get_item("is_first")? {
+        None => Ok(false),
+        Some(v) => v.is_truthy(),
+    }
+}
+
+#[pymethods]
+impl PyPolicy {
+    /// Loads a `model.safetensors` checkpoint; raises `CheckpointError` listing every
+    /// problem (format version, metadata, tensor names, dtypes, shapes, NaN/Inf).
+    #[staticmethod]
+    fn load(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+        let inner = py.detach(|| robottt::Policy::load(&path)).map_err(to_py)?;
+        Ok(Self { inner })
+    }
+
+    /// Forgets the episode (fast weights back to W0, empty history).
+    fn reset(&mut self) -> PyResult<()> {
+        self.inner.reset().map_err(to_py)
+    }
+
+    /// Reseeds the noise generator used when `obs` has no "noise".
+    fn set_seed(&mut self, seed: u64) {
+        self.inner.set_seed(seed);
+    }
+
+    /// One control step. `obs`: "images" uint8 [n_cams, H, W, 3], "state" float32 [S]
+    /// (physical units), "instruction" str, optional "is_first" bool and "noise" float32
+    /// [H, A]. Returns the action chunk float32 [H, A] in physical units.
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        obs: &Bound<'py, PyDict>,
+    ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+        let images = borrow::<u8>(&required(obs, "images")?, "images", "uint8", false)?;
+        let state = borrow::<f32>(&required(obs, "state")?, "state", "float32", true)?;
+        let noise = match obs.get_item("noise")? {
+            Some(n) if !n.is_none() => Some(borrow::<f32>(&n, "noise", "float32", true)?),
+            _ => None,
+        };
+        let instruction = instruction(obs)?;
+        let first = is_first(obs)?;
+        let o = Observation {
+            images: images.view(),
+            state: state.view(),
+            instruction: &instruction,
+            is_first: first,
+            noise: noise.as_ref().map(|n| n.view()),
+        };
+        let inner = &mut self.inner;
+        let chunk = py.detach(|| inner.step(&o)).map_err(to_py)?;
+        PyArray1::from_vec(py, chunk.values).reshape(vec![chunk.horizon, chunk.action_dim])
+    }
+
+    /// A context-only step (e.g. a human-video frame): "images", "instruction", optional
+    /// "is_first"; the temporal state advances, no action.
+    fn observe_context(&mut self, py: Python<'_>, obs: &Bound<'_, PyDict>) -> PyResult<()> {
+        let images = borrow::<u8>(&required(obs, "images")?, "images", "uint8", false)?;
+        let instruction = instruction(obs)?;
+        let f = Frame {
+            images: images.view(),
+            instruction: &instruction,
+            is_first: is_first(obs)?,
+        };
+        let inner = &mut self.inner;
+        py.detach(|| inner.observe_context(&f)).map_err(to_py)
+    }
+
+    /// A snapshot of the temporal state (fast weights, step counter, image history).
+    fn state<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
+        PyBytes::new(py, &self.inner.state())
+    }
+
+    /// Restores a `state()` snapshot; raises `StateError` for one of another shape.
+    fn restore(&mut self, snapshot: &[u8]) -> PyResult<()> {
+        self.inner.restore(snapshot).map_err(to_py)
+    }
+
+    /// The temporal state as {name: ndarray}, named as python's
+    /// `PolicyState.to_flat_dict()` (docs/model.md "Temporal state").
+    fn state_tensors<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for t in self.inner.state_tensors() {
+            match t.data {
+                StateData::F32(v) => {
+                    d.set_item(&t.name, PyArray1::from_vec(py, v).reshape(t.shape)?)?
+                }
+                StateData::U8(v) => {
+                    d.set_item(&t.name, PyArray1::from_vec(py, v).reshape(t.shape)?)?
+                }
+            }
+        }
+        Ok(d)
+    }
+
+    /// Steps since the last reset.
+    #[getter]
+    fn context_len(&self) -> u64 {
+        self.inner.context_len()
+    }
+
+    /// The architecture as a dict (the checkpoint's `robottt.config`).
+    #[getter]
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let s = serde_json::to_string(self.inner.config())
+            .map_err(|e| crate::errors::EngineError::new_err(e.to_string()))?;
+        py.import("json")?.call_method1("loads", (s,))
+    }
+
+    /// The normalization statistics as a dict.
+    #[getter]
+    fn normalization<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let s = serde_json::to_string(&self.inner.metadata().normalization)
+            .map_err(|e| crate::errors::EngineError::new_err(e.to_string()))?;
+        py.import("json")?.call_method1("loads", (s,))
+    }
+
+    /// Camera names, in image order.
+    #[getter]
+    fn camera_names(&self) -> Vec<String> {
+        self.inner.metadata().camera_names.clone()
+    }
+
+    /// The instruction recorded in the checkpoint, if any.
+    #[getter]
+    fn instruction(&self) -> Option<String> {
+        self.inner.metadata().instruction.clone()
+    }
+
+    fn __repr__(&self) -> String {
+        let c = self.inner.config();
+        format!(
+            "Policy(name={:?}, mixer={}, d_model={}, dit_blocks={}, horizon={}, context_len={})",
+            c.name,
+            c.mixer,
+            c.d_model,
+            c.dit_blocks,
+            c.horizon,
+            self.inner.context_len()
+        )
+    }
+}
 
 /// Adds this module's classes and functions to `robottt._engine`.
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    crate::errors::register(m)?;
+    m.add_class::<PyPolicy>()?;
     Ok(())
 }

@@ -1,0 +1,321 @@
+//! `PolicyConfig`: the architecture of a policy, the `robottt.config` JSON of a checkpoint
+//! (field names and defaults of python's `PolicyConfig`, docs/model.md "Configuration").
+
+use flow_head::HeadConfig;
+use serde::{Deserialize, Serialize};
+use ttt_core::{MixerConfig, MixerKind};
+
+fn d_name() -> String {
+    "tiny".into()
+}
+macro_rules! default_fn {
+    ($($name:ident: $t:ty = $v:expr;)*) => { $(fn $name() -> $t { $v })* };
+}
+default_fn! {
+    d_d_model: usize = 128;
+    d_n_heads: usize = 4;
+    d_vl_layers: usize = 2;
+    d_dit_blocks: usize = 2;
+    d_n_registers: usize = 4;
+    d_horizon: usize = 16;
+    d_k: usize = 4;
+    d_n_cams: usize = 1;
+    d_image_size: usize = 48;
+    d_patch_size: usize = 8;
+    d_dim: usize = 14;
+    d_max_lang: usize = 48;
+    d_mlp_ratio: usize = 4;
+    d_gate_init: f64 = 0.1;
+    d_true: bool = true;
+    d_gdn_a_init: [f32; 2] = [0.01, 0.11];
+    d_ln_eps: f32 = 1e-6;
+}
+
+/// The architecture; defaults are the `tiny` preset. Unknown fields are refused (a
+/// checkpoint from a newer trainer must not load silently with a field ignored).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Size preset name (`tiny`, `small`, `base`).
+    #[serde(default = "d_name")]
+    pub name: String,
+    /// Width D.
+    #[serde(default = "d_d_model")]
+    pub d_model: usize,
+    /// Heads (attention and temporal mixer).
+    #[serde(default = "d_n_heads")]
+    pub n_heads: usize,
+    /// VL encoder layers.
+    #[serde(default = "d_vl_layers")]
+    pub vl_layers: usize,
+    /// DiT blocks.
+    #[serde(default = "d_dit_blocks")]
+    pub dit_blocks: usize,
+    /// Register tokens R.
+    #[serde(default = "d_n_registers")]
+    pub n_registers: usize,
+    /// Action chunk length H.
+    #[serde(default = "d_horizon")]
+    pub horizon: usize,
+    /// Euler steps K.
+    #[serde(default = "d_k")]
+    pub num_inference_steps: usize,
+    /// Cameras.
+    #[serde(default = "d_n_cams")]
+    pub n_cams: usize,
+    /// Square image side in pixels.
+    #[serde(default = "d_image_size")]
+    pub image_size: usize,
+    /// Patch side P.
+    #[serde(default = "d_patch_size")]
+    pub patch_size: usize,
+    /// Proprioception width S.
+    #[serde(default = "d_dim")]
+    pub state_dim: usize,
+    /// Action width A.
+    #[serde(default = "d_dim")]
+    pub action_dim: usize,
+    /// UTF-8 bytes of the instruction kept (longer ones are truncated).
+    #[serde(default = "d_max_lang")]
+    pub max_lang_tokens: usize,
+    /// FFN hidden = mlp_ratio · D.
+    #[serde(default = "d_mlp_ratio")]
+    pub mlp_ratio: usize,
+    /// Temporal mixer.
+    #[serde(default)]
+    pub mixer: MixerKind,
+    /// Extra previous frames fed to the VL encoder.
+    #[serde(default)]
+    pub hist_frames: usize,
+    /// Initial gate α (training only; recorded).
+    #[serde(default = "d_gate_init")]
+    pub gate_init: f64,
+    /// TTT inner learning rate (null → 1.0 for ttt_linear, 0.1 for ttt_mlp).
+    #[serde(default)]
+    pub ttt_base_lr: Option<f32>,
+    /// L2-normalize x_K, x_Q per head.
+    #[serde(default)]
+    pub ttt_qk_l2_norm: bool,
+    /// SiLU output gate in the TTT layer.
+    #[serde(default = "d_true")]
+    pub ttt_use_gate: bool,
+    /// GDN decay init range (training only; recorded).
+    #[serde(default = "d_gdn_a_init")]
+    pub gdn_a_init: [f32; 2],
+    /// ε of every norm.
+    #[serde(default = "d_ln_eps")]
+    pub ln_eps: f32,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self {
+            name: d_name(),
+            d_model: d_d_model(),
+            n_heads: d_n_heads(),
+            vl_layers: d_vl_layers(),
+            dit_blocks: d_dit_blocks(),
+            n_registers: d_n_registers(),
+            horizon: d_horizon(),
+            num_inference_steps: d_k(),
+            n_cams: d_n_cams(),
+            image_size: d_image_size(),
+            patch_size: d_patch_size(),
+            state_dim: d_dim(),
+            action_dim: d_dim(),
+            max_lang_tokens: d_max_lang(),
+            mlp_ratio: d_mlp_ratio(),
+            mixer: MixerKind::default(),
+            hist_frames: 0,
+            gate_init: d_gate_init(),
+            ttt_base_lr: None,
+            ttt_qk_l2_norm: false,
+            ttt_use_gate: true,
+            gdn_a_init: d_gdn_a_init(),
+            ln_eps: d_ln_eps(),
+        }
+    }
+}
+
+impl PolicyConfig {
+    /// A named size of DESIGN §3.5b (`tiny`, `small`, `base`) with `mixer`.
+    pub fn preset(name: &str, mixer: MixerKind) -> Option<Self> {
+        let base = Self {
+            mixer,
+            ..Self::default()
+        };
+        Some(match name {
+            "tiny" => base,
+            "small" => Self {
+                name: "small".into(),
+                d_model: 256,
+                dit_blocks: 4,
+                n_cams: 3,
+                image_size: 64,
+                ..base
+            },
+            "base" => Self {
+                name: "base".into(),
+                d_model: 512,
+                n_heads: 8,
+                vl_layers: 4,
+                dit_blocks: 8,
+                n_registers: 8,
+                n_cams: 3,
+                image_size: 128,
+                patch_size: 16,
+                ..base
+            },
+            _ => return None,
+        })
+    }
+
+    /// Every problem of the config (empty when valid), as python's `__post_init__`.
+    pub fn problems(&self) -> Vec<String> {
+        let mut p = Vec::new();
+        if self.name.is_empty() {
+            p.push("name must be a non-empty string".to_string());
+        }
+        for (f, v) in [
+            ("d_model", self.d_model),
+            ("n_heads", self.n_heads),
+            ("vl_layers", self.vl_layers),
+            ("dit_blocks", self.dit_blocks),
+            ("horizon", self.horizon),
+            ("num_inference_steps", self.num_inference_steps),
+            ("n_cams", self.n_cams),
+            ("image_size", self.image_size),
+            ("patch_size", self.patch_size),
+            ("state_dim", self.state_dim),
+            ("action_dim", self.action_dim),
+            ("max_lang_tokens", self.max_lang_tokens),
+            ("mlp_ratio", self.mlp_ratio),
+        ] {
+            if v == 0 {
+                p.push(format!("{f} must be a positive integer, got 0"));
+            }
+        }
+        if p.is_empty() {
+            if self.d_model % self.n_heads != 0 {
+                p.push(format!(
+                    "d_model ({}) must be divisible by n_heads ({})",
+                    self.d_model, self.n_heads
+                ));
+            }
+            if self.d_model % 2 != 0 {
+                p.push(format!("d_model ({}) must be even", self.d_model));
+            }
+            if self.image_size % self.patch_size != 0 {
+                p.push(format!(
+                    "image_size ({}) must be divisible by patch_size ({})",
+                    self.image_size, self.patch_size
+                ));
+            }
+        }
+        if let Some(lr) = self.ttt_base_lr {
+            if lr.is_nan() || lr <= 0.0 || lr.is_infinite() {
+                p.push(format!(
+                    "ttt_base_lr must be null or a positive number, got {lr}"
+                ));
+            }
+        }
+        let [lo, hi] = self.gdn_a_init;
+        if lo.is_nan() || hi.is_nan() || lo <= 0.0 || lo >= hi {
+            p.push(format!(
+                "gdn_a_init must be [lo, hi] with 0 < lo < hi, got [{lo}, {hi}]"
+            ));
+        }
+        if self.ln_eps.is_nan() || self.ln_eps <= 0.0 {
+            p.push(format!(
+                "ln_eps must be a positive number, got {}",
+                self.ln_eps
+            ));
+        }
+        if !self.gate_init.is_finite() {
+            p.push(format!(
+                "gate_init must be a finite number, got {}",
+                self.gate_init
+            ));
+        }
+        p
+    }
+
+    /// Head width d = D / nh.
+    pub fn head_dim(&self) -> usize {
+        self.d_model / self.n_heads.max(1)
+    }
+
+    /// Patches per camera and frame.
+    pub fn n_patches(&self) -> usize {
+        let s = self.image_size / self.patch_size.max(1);
+        s * s
+    }
+
+    /// Bytes of one frame of all cameras, `n_cams · image_size² · 3`.
+    pub fn frame_len(&self) -> usize {
+        self.n_cams * self.image_size * self.image_size * 3
+    }
+
+    /// The action head's sizes.
+    pub fn head(&self) -> HeadConfig {
+        HeadConfig {
+            d_model: self.d_model,
+            n_heads: self.n_heads,
+            dit_blocks: self.dit_blocks,
+            n_registers: self.n_registers,
+            horizon: self.horizon,
+            num_inference_steps: self.num_inference_steps,
+            state_dim: self.state_dim,
+            action_dim: self.action_dim,
+            mlp_ratio: self.mlp_ratio,
+            ln_eps: self.ln_eps,
+        }
+    }
+
+    /// The temporal mixer's config.
+    pub fn mixer_config(&self) -> MixerConfig {
+        MixerConfig {
+            mixer: self.mixer,
+            d_model: self.d_model,
+            n_heads: self.n_heads,
+            ttt_base_lr: self.ttt_base_lr,
+            ttt_qk_l2_norm: self.ttt_qk_l2_norm,
+            ttt_use_gate: self.ttt_use_gate,
+            gdn_a_init: self.gdn_a_init,
+            ln_eps: self.ln_eps,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_python_json_and_refuses_unknown_fields() {
+        // What python's PolicyConfig.preset("small", mixer="gdn").to_json() writes.
+        let json = r#"{"name": "small", "d_model": 256, "n_heads": 4, "vl_layers": 2,
+            "dit_blocks": 4, "n_registers": 4, "horizon": 16, "num_inference_steps": 4,
+            "n_cams": 3, "image_size": 64, "patch_size": 8, "state_dim": 14, "action_dim": 14,
+            "max_lang_tokens": 48, "mlp_ratio": 4, "mixer": "gdn", "hist_frames": 0,
+            "gate_init": 0.1, "ttt_base_lr": null, "ttt_qk_l2_norm": false,
+            "ttt_use_gate": true, "gdn_a_init": [0.01, 0.11], "ln_eps": 1e-06}"#;
+        let c: PolicyConfig = serde_json::from_str(json).unwrap();
+        assert_eq!(c, PolicyConfig::preset("small", MixerKind::Gdn).unwrap());
+        assert!(c.problems().is_empty());
+        assert_eq!(c.n_patches(), 64);
+        let e = serde_json::from_str::<PolicyConfig>(r#"{"d_model": 64, "rope": true}"#);
+        assert!(e.unwrap_err().to_string().contains("rope"));
+        let bad = PolicyConfig {
+            d_model: 130,
+            image_size: 50,
+            gdn_a_init: [0.2, 0.1],
+            ..PolicyConfig::default()
+        };
+        let p = bad.problems().join("; ");
+        assert!(
+            p.contains("n_heads") && p.contains("patch_size") && p.contains("gdn_a_init"),
+            "{p}"
+        );
+    }
+}

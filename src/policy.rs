@@ -1,0 +1,581 @@
+//! `Policy`: the VL encoder, the flow head and the temporal state, put together
+//! (DESIGN §3.1, §3.4, §6; mirrors python's `RoboTTTPolicy` inference path).
+//!
+//! A control step ([`Policy::step`]): reset on `is_first`; encode the current frame (and
+//! `hist_frames` previous ones) with the instruction; compute every block's
+//! cross-attention keys/values once; normalize the state; K Euler evaluations from the
+//! noise, each running the temporal mixers from the same `W_t` into the blocks'
+//! [`Pending`]s; commit the last evaluation's pendings (`W_{t+1}`); de-normalize the
+//! chunk. A context-only step ([`Policy::observe_context`]) is one evaluation at τ = 0
+//! with the `no_state` / `no_action` tokens, and advances the state the same way.
+
+use std::path::{Path, PathBuf};
+
+use flow_head::sampler::sample;
+use flow_head::{EvalScratch, FlowHead, NoiseRng, TimeCond, euler_taus};
+use ttt_core::{FastWeightState, Matrix, Pending, SafetensorsFile, WeightSource, Weights};
+
+use crate::checkpoint::Metadata;
+use crate::config::PolicyConfig;
+use crate::error::{Error, Problems, Result};
+use crate::vl_encoder::{VlEncoder, VlScratch};
+
+/// Most dimensions a [`TensorRef`] records.
+pub const MAX_DIMS: usize = 8;
+
+/// A borrowed row-major tensor: data and shape (checked against the policy on use).
+#[derive(Debug, Clone, Copy)]
+pub struct TensorRef<'a, T> {
+    /// Row-major values.
+    pub data: &'a [T],
+    dims: [usize; MAX_DIMS],
+    ndim: usize,
+}
+
+impl<'a, T> TensorRef<'a, T> {
+    /// `data` with `shape` (a shape of more than [`MAX_DIMS`] axes is kept truncated and
+    /// refused on use).
+    pub fn new(data: &'a [T], shape: &[usize]) -> Self {
+        let mut dims = [0; MAX_DIMS];
+        let ndim = shape.len().min(MAX_DIMS);
+        dims[..ndim].copy_from_slice(&shape[..ndim]);
+        Self {
+            data,
+            dims,
+            // One more than fits marks an over-long shape.
+            ndim: if shape.len() > MAX_DIMS {
+                MAX_DIMS + 1
+            } else {
+                ndim
+            },
+        }
+    }
+
+    /// A vector `[data.len()]`.
+    pub fn vector(data: &'a [T]) -> Self {
+        Self::new(data, &[data.len()])
+    }
+
+    /// The shape.
+    pub fn shape(&self) -> &[usize] {
+        &self.dims[..self.ndim.min(MAX_DIMS)]
+    }
+
+    /// True when the shape is `want` and the data holds exactly its elements.
+    fn is(&self, want: &[usize]) -> bool {
+        self.ndim <= MAX_DIMS
+            && self.shape() == want
+            && self.data.len() == want.iter().product::<usize>()
+    }
+
+    fn describe(&self) -> String {
+        let extra = if self.ndim > MAX_DIMS { " (…)" } else { "" };
+        if self.data.len() == self.shape().iter().product::<usize>() {
+            format!("{:?}{extra}", self.shape())
+        } else {
+            format!("{:?}{extra} with {} values", self.shape(), self.data.len())
+        }
+    }
+}
+
+/// The inputs of one control step.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// Camera images, uint8 `[n_cams, H, W, 3]`, in the checkpoint's camera order.
+    pub images: TensorRef<'a, u8>,
+    /// Proprioception in physical units (e.g. radians), `[state_dim]`, finite.
+    pub state: TensorRef<'a, f32>,
+    /// The language instruction (UTF-8; bytes past `max_lang_tokens` are dropped).
+    pub instruction: &'a str,
+    /// Episode start: the temporal state is reset to `W0` first.
+    pub is_first: bool,
+    /// The noise x_0 `[horizon, action_dim]` (normalized units); `None` draws it from
+    /// the policy's seeded generator.
+    pub noise: Option<TensorRef<'a, f32>>,
+}
+
+/// The inputs of a context-only step (e.g. a frame of a human video): no state, no action.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame<'a> {
+    /// Camera images, uint8 `[n_cams, H, W, 3]`.
+    pub images: TensorRef<'a, u8>,
+    /// The language instruction.
+    pub instruction: &'a str,
+    /// Episode start.
+    pub is_first: bool,
+}
+
+/// An action chunk in physical units (e.g. absolute joint targets in radians).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionChunk {
+    /// H.
+    pub horizon: usize,
+    /// A.
+    pub action_dim: usize,
+    /// Row-major `[horizon, action_dim]`.
+    pub values: Vec<f32>,
+}
+
+impl ActionChunk {
+    /// Action `a` of chunk step `h`.
+    pub fn at(&self, h: usize, a: usize) -> f32 {
+        self.values[h * self.action_dim + a]
+    }
+
+    /// Chunk step `h`, `[action_dim]`.
+    pub fn row(&self, h: usize) -> &[f32] {
+        &self.values[h * self.action_dim..(h + 1) * self.action_dim]
+    }
+}
+
+/// Values of one named state tensor (see [`Policy::state_tensors`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum StateData {
+    /// Float32 (fast weights, GDN matrices, KV caches).
+    F32(Vec<f32>),
+    /// uint8 (the image history).
+    U8(Vec<u8>),
+}
+
+/// One named tensor of the temporal state (docs/model.md "Temporal state").
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedState {
+    /// E.g. `head.blocks.0.temporal.W1` or `vl.history`.
+    pub name: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Values.
+    pub data: StateData,
+}
+
+/// Everything that changes from step to step.
+#[derive(Debug, Clone)]
+struct Runtime {
+    fast: FastWeightState,
+    pendings: Vec<Pending>,
+    /// `[hist_frames, n_cams, H, W, 3]`, index 0 the latest frame.
+    history: Vec<u8>,
+    history_valid: bool,
+    steps: u64,
+}
+
+const STATE_MAGIC: &[u8; 8] = b"RTTTPOL\0";
+const STATE_VERSION: u32 = 1;
+
+/// A loaded RoboTTT policy.
+#[derive(Debug, Clone)]
+pub struct Policy {
+    meta: Metadata,
+    vl: VlEncoder,
+    head: FlowHead,
+    conds: Vec<TimeCond>,
+    ctx_cond: TimeCond,
+    rt: Runtime,
+    rng: NoiseRng,
+    vl_scratch: VlScratch,
+    eval_scratch: EvalScratch,
+    x: Matrix,
+    q_hat: Vec<f32>,
+}
+
+impl Policy {
+    /// Loads a `.safetensors` checkpoint (memory-mapped): checks the format version,
+    /// parses the metadata, and checks every tensor name, dtype, shape and value against
+    /// the config, reporting all mismatches (and unexpected tensors) in one error.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let file = SafetensorsFile::open(path).map_err(|e| Error::CheckpointFile {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let meta = Metadata::parse(path, file.metadata())?;
+        Self::from_source(meta, file, path)
+    }
+
+    /// Builds a policy from metadata and any weight source (e.g. an in-memory
+    /// [`ttt_core::MapSource`]), with the same checks as [`Policy::load`].
+    pub fn from_source(
+        meta: Metadata,
+        source: impl WeightSource + 'static,
+        origin: &Path,
+    ) -> Result<Self> {
+        let cfg = meta.config.clone();
+        let mut problems: Vec<String> = cfg.problems();
+        problems.extend(meta.normalization.problems(&cfg));
+        if !problems.is_empty() {
+            return Err(checkpoint_error(origin, problems));
+        }
+        let w = Weights::new(source);
+        let vl = VlEncoder::load(&cfg, &w.pp("vl"));
+        let head = FlowHead::load(&cfg.head(), &cfg.mixer_config(), &w.pp("head"));
+        problems.extend(w.issues().iter().map(|i| i.to_string()));
+        problems.extend(
+            w.unused()
+                .into_iter()
+                .map(|n| format!("unexpected tensor `{n}` (not part of this config)")),
+        );
+        if !problems.is_empty() {
+            return Err(checkpoint_error(origin, problems));
+        }
+        let (vl, head) = (vl?, head?);
+        let conds = euler_taus(cfg.num_inference_steps)
+            .into_iter()
+            .map(|t| head.time_cond(t))
+            .collect::<flow_head::Result<Vec<_>>>()?;
+        let ctx_cond = head.time_cond(0.0)?;
+        let layers = head.new_states();
+        let rt = Runtime {
+            pendings: layers.iter().map(|_| Pending::new()).collect(),
+            fast: FastWeightState::new(layers),
+            history: vec![0; cfg.hist_frames * cfg.frame_len()],
+            history_valid: false,
+            steps: 0,
+        };
+        Ok(Self {
+            x: Matrix::zeros(cfg.horizon, cfg.action_dim),
+            q_hat: vec![0.0; cfg.state_dim],
+            meta,
+            vl,
+            head,
+            conds,
+            ctx_cond,
+            rt,
+            rng: NoiseRng::new(0),
+            vl_scratch: VlScratch::default(),
+            eval_scratch: EvalScratch::default(),
+        })
+    }
+
+    /// The architecture.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.meta.config
+    }
+
+    /// The checkpoint's metadata (config, normalization, camera names, instruction).
+    pub fn metadata(&self) -> &Metadata {
+        &self.meta
+    }
+
+    /// Reseeds the noise generator used when an observation carries no noise.
+    pub fn set_seed(&mut self, seed: u64) {
+        self.rng = NoiseRng::new(seed);
+    }
+
+    /// Forgets the episode: the temporal state back to `W0`, empty history, step 0.
+    pub fn reset(&mut self) -> Result<()> {
+        self.head.reset_states(&mut self.rt.fast.layers)?;
+        for p in &mut self.rt.pendings {
+            *p = Pending::new();
+        }
+        self.rt.history_valid = false;
+        self.rt.steps = 0;
+        Ok(())
+    }
+
+    /// Steps since the last reset (acting and context-only), the context length.
+    pub fn context_len(&self) -> u64 {
+        self.rt.steps
+    }
+
+    fn check_images(&self, images: &TensorRef<'_, u8>) -> Result<()> {
+        let c = &self.meta.config;
+        let want = [c.n_cams, c.image_size, c.image_size, 3];
+        if !images.is(&want) {
+            return Err(Error::Observation {
+                field: "images",
+                expected: format!("uint8 {want:?} (n_cams, height, width, rgb)"),
+                got: images.describe(),
+            });
+        }
+        Ok(())
+    }
+
+    fn check_finite(field: &'static str, t: &TensorRef<'_, f32>, want: &[usize]) -> Result<()> {
+        if !t.is(want) {
+            return Err(Error::Observation {
+                field,
+                expected: format!("float32 {want:?}"),
+                got: t.describe(),
+            });
+        }
+        let bad = t.data.iter().filter(|v| !v.is_finite()).count();
+        if bad > 0 {
+            return Err(Error::Observation {
+                field,
+                expected: format!("finite float32 {want:?}"),
+                got: format!("{bad} NaN/Inf value(s) in {:?}", t.shape()),
+            });
+        }
+        Ok(())
+    }
+
+    /// Resets on `is_first`.
+    fn begin(&mut self, is_first: bool) -> Result<()> {
+        if is_first {
+            self.reset()?;
+        }
+        Ok(())
+    }
+
+    /// The VL tokens of the current frame (with history) and the instruction.
+    fn encode(&mut self, images: &[u8], instruction: &str) -> Result<Matrix> {
+        let k = self.meta.config.hist_frames;
+        let fl = self.meta.config.frame_len();
+        let mut frames: Vec<&[u8]> = Vec::with_capacity(k + 1);
+        frames.push(images);
+        for j in 0..k {
+            frames.push(if self.rt.history_valid {
+                &self.rt.history[j * fl..(j + 1) * fl]
+            } else {
+                images
+            });
+        }
+        self.vl
+            .forward(&frames, instruction.as_bytes(), &mut self.vl_scratch)
+    }
+
+    /// Commits the last evaluation and pushes the frame into the history.
+    fn advance(&mut self, images: &[u8]) -> Result<()> {
+        for (s, p) in self.rt.fast.layers.iter_mut().zip(&mut self.rt.pendings) {
+            s.commit(p)?;
+        }
+        let k = self.meta.config.hist_frames;
+        let fl = self.meta.config.frame_len();
+        if k > 0 {
+            if self.rt.history_valid {
+                self.rt.history.copy_within(0..(k - 1) * fl, fl);
+                self.rt.history[..fl].copy_from_slice(images);
+            } else {
+                for j in 0..k {
+                    self.rt.history[j * fl..(j + 1) * fl].copy_from_slice(images);
+                }
+            }
+        }
+        self.rt.history_valid = true;
+        self.rt.steps += 1;
+        Ok(())
+    }
+
+    /// One control step: the action chunk `[horizon, action_dim]` in physical units.
+    pub fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk> {
+        let c = &self.meta.config;
+        let mut values = vec![0.0; c.horizon * c.action_dim];
+        let (horizon, action_dim) = (c.horizon, c.action_dim);
+        self.step_into(obs, &mut values)?;
+        Ok(ActionChunk {
+            horizon,
+            action_dim,
+            values,
+        })
+    }
+
+    /// [`Policy::step`] into a caller's buffer of `horizon · action_dim` values (no
+    /// allocation for the result). A wrong-shaped or non-finite observation is an
+    /// [`Error::Observation`] and leaves the state unchanged.
+    pub fn step_into(&mut self, obs: &Observation<'_>, out: &mut [f32]) -> Result<()> {
+        let c = &self.meta.config;
+        let (s_dim, h, a) = (c.state_dim, c.horizon, c.action_dim);
+        self.check_images(&obs.images)?;
+        Self::check_finite("state", &obs.state, &[s_dim])?;
+        if let Some(n) = &obs.noise {
+            Self::check_finite("noise", n, &[h, a])?;
+        }
+        if out.len() != h * a {
+            return Err(Error::Observation {
+                field: "out",
+                expected: format!("{} values ([{h}, {a}])", h * a),
+                got: format!("{}", out.len()),
+            });
+        }
+        self.begin(obs.is_first)?;
+        let vl = self.encode(obs.images.data, obs.instruction)?;
+        let cross = self.head.cross_kv(&vl)?;
+        let norm = &self.meta.normalization;
+        for (i, q) in self.q_hat.iter_mut().enumerate() {
+            *q = (obs.state.data[i] - norm.state.mean[i]) / norm.state.std[i];
+        }
+        let tok = self.head.state_token(&self.q_hat)?;
+        match &obs.noise {
+            Some(n) => self.x.data_mut().copy_from_slice(n.data),
+            None => self.rng.fill(self.x.data_mut()),
+        }
+        sample(
+            &self.head,
+            &tok,
+            &mut self.x,
+            &self.conds,
+            &cross,
+            &self.rt.fast.layers,
+            &mut self.rt.pendings,
+            &mut self.eval_scratch,
+        )?;
+        self.advance(obs.images.data)?;
+        let norm = &self.meta.normalization;
+        for (i, (o, x)) in out.iter_mut().zip(self.x.data()).enumerate() {
+            let j = i % a;
+            *o = x * norm.action.std[j] + norm.action.mean[j];
+        }
+        Ok(())
+    }
+
+    /// A context-only step: one evaluation at τ = 0 with `no_state` / `no_action`; the
+    /// state advances, no action is produced.
+    pub fn observe_context(&mut self, frame: &Frame<'_>) -> Result<()> {
+        self.check_images(&frame.images)?;
+        self.begin(frame.is_first)?;
+        let vl = self.encode(frame.images.data, frame.instruction)?;
+        let cross = self.head.cross_kv(&vl)?;
+        self.head.evaluate(
+            None,
+            &self.ctx_cond,
+            &cross,
+            &self.rt.fast.layers,
+            &mut self.rt.pendings,
+            &mut self.eval_scratch,
+        )?;
+        self.advance(frame.images.data)
+    }
+
+    /// The temporal state as named tensors, as python's `PolicyState.to_flat_dict()`:
+    /// `head.blocks.{i}.temporal.{W, b | W1, b1, W2, b2 | S | k_cache, v_cache}` and
+    /// `vl.history` (when `hist_frames > 0`).
+    pub fn state_tensors(&self) -> Vec<NamedState> {
+        let mut out = Vec::new();
+        for (i, layer) in self.rt.fast.layers.iter().enumerate() {
+            let p = format!("head.blocks.{i}.temporal");
+            for t in layer.tensors() {
+                out.push(NamedState {
+                    name: format!("{p}.{}", t.name),
+                    shape: t.shape.clone(),
+                    data: StateData::F32(t.data.clone()),
+                });
+            }
+            if let Some(kv) = layer.kv() {
+                let shape = vec![kv.n_heads(), kv.len(), kv.head_dim()];
+                let (mut k, mut v) = (Vec::new(), Vec::new());
+                for h in 0..kv.n_heads() {
+                    k.extend_from_slice(kv.keys(h));
+                    v.extend_from_slice(kv.values(h));
+                }
+                out.push(NamedState {
+                    name: format!("{p}.k_cache"),
+                    shape: shape.clone(),
+                    data: StateData::F32(k),
+                });
+                out.push(NamedState {
+                    name: format!("{p}.v_cache"),
+                    shape,
+                    data: StateData::F32(v),
+                });
+            }
+        }
+        let c = &self.meta.config;
+        if c.hist_frames > 0 {
+            out.push(NamedState {
+                name: "vl.history".into(),
+                shape: vec![c.hist_frames, c.n_cams, c.image_size, c.image_size, 3],
+                data: StateData::U8(self.rt.history.clone()),
+            });
+        }
+        out
+    }
+
+    /// A snapshot of the whole temporal state: every block's mixer state, the step
+    /// counter and the image history.
+    ///
+    /// ```text
+    /// magic b"RTTTPOL\0", version u32 = 1, steps u64, history_valid u8,
+    /// history_len u64, history bytes, fast_len u64, ttt-core FastWeightState snapshot
+    /// ```
+    pub fn state(&self) -> Vec<u8> {
+        let fast = self.rt.fast.snapshot();
+        let mut out = Vec::with_capacity(37 + self.rt.history.len() + fast.len());
+        out.extend_from_slice(STATE_MAGIC);
+        out.extend_from_slice(&STATE_VERSION.to_le_bytes());
+        out.extend_from_slice(&self.rt.steps.to_le_bytes());
+        out.push(u8::from(self.rt.history_valid));
+        out.extend_from_slice(&(self.rt.history.len() as u64).to_le_bytes());
+        out.extend_from_slice(&self.rt.history);
+        out.extend_from_slice(&(fast.len() as u64).to_le_bytes());
+        out.extend_from_slice(&fast);
+        out
+    }
+
+    /// Restores a [`Policy::state`] snapshot; refuses (leaving the state unchanged) one of
+    /// another shape (other mixer, layer count, head sizes, history size) or a corrupt one.
+    pub fn restore(&mut self, bytes: &[u8]) -> Result<()> {
+        let mut pos = 0usize;
+        let mut take = |n: usize, what: &str| -> Result<&[u8]> {
+            let end = pos
+                .checked_add(n)
+                .filter(|&e| e <= bytes.len())
+                .ok_or_else(|| {
+                    Error::State(format!(
+                        "snapshot truncated reading {what} at byte {pos} (length {})",
+                        bytes.len()
+                    ))
+                })?;
+            let s = &bytes[pos..end];
+            pos = end;
+            Ok(s)
+        };
+        if take(8, "magic")? != STATE_MAGIC {
+            return Err(Error::State(
+                "not a policy state snapshot (bad magic)".into(),
+            ));
+        }
+        let version = u32::from_le_bytes(arr(take(4, "version")?));
+        if version != STATE_VERSION {
+            return Err(Error::State(format!(
+                "snapshot version {version}, this engine reads {STATE_VERSION}"
+            )));
+        }
+        let steps = u64::from_le_bytes(arr(take(8, "steps")?));
+        let valid = take(1, "history flag")?[0] != 0;
+        let hist_len = u64::from_le_bytes(arr(take(8, "history length")?));
+        if hist_len != self.rt.history.len() as u64 {
+            return Err(Error::State(format!(
+                "snapshot history holds {hist_len} bytes, this policy's {} (hist_frames {} × {} bytes)",
+                self.rt.history.len(),
+                self.meta.config.hist_frames,
+                self.meta.config.frame_len()
+            )));
+        }
+        let hist = take(hist_len as usize, "history")?.to_vec();
+        let fast_len = u64::from_le_bytes(arr(take(8, "fast-weight length")?));
+        let fast = take(
+            usize::try_from(fast_len).unwrap_or(usize::MAX),
+            "fast weights",
+        )?;
+        if pos != bytes.len() {
+            return Err(Error::State(format!(
+                "snapshot has {} trailing byte(s)",
+                bytes.len() - pos
+            )));
+        }
+        self.rt.fast.restore(fast).map_err(|e| match e {
+            ttt_core::Error::State(s) => Error::State(s),
+            other => Error::Core(other),
+        })?;
+        self.rt.history = hist;
+        self.rt.history_valid = valid;
+        self.rt.steps = steps;
+        for p in &mut self.rt.pendings {
+            *p = Pending::new();
+        }
+        Ok(())
+    }
+}
+
+fn arr<const N: usize>(s: &[u8]) -> [u8; N] {
+    let mut a = [0u8; N];
+    a.copy_from_slice(&s[..N]);
+    a
+}
+
+fn checkpoint_error(origin: &Path, problems: Vec<String>) -> Error {
+    Error::Checkpoint {
+        path: PathBuf::from(origin),
+        problems: Problems(problems),
+    }
+}
