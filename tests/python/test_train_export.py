@@ -156,3 +156,21 @@ def test_export_refuses_nan_weights(exported, tmp_path):
         save_policy(broken, tmp_path / "nan.safetensors", ["top"])
     with pytest.raises(ValueError, match="1 camera names for a config with n_cams = 1|camera"):
         save_policy(policy, tmp_path / "c.safetensors", ["a", "b"])
+
+
+def test_engine_loads_the_export_and_agrees(exported):
+    try:
+        from robottt._engine import Policy
+    except (ImportError, AttributeError) as e:
+        pytest.skip(f"native engine not built here ({e}); `make setup` builds it")
+    policy, eps, path = exported
+    engine = Policy.load(str(path))
+    assert engine.config == policy.cfg.to_dict()
+    rng = np.random.default_rng(1)
+    engine.reset()
+    policy.eval().reset()
+    ep = eps[0]
+    for t in range(4):
+        obs = {"images": ep.images[t], "state": ep.state[t], "instruction": ep.instruction, "is_first": t == 0,
+               "noise": rng.standard_normal((policy.cfg.horizon, policy.cfg.action_dim)).astype(np.float32)}
+        np.testing.assert_allclose(engine.step(obs), policy.step(obs), rtol=1e-4, atol=1e-5)
