@@ -226,6 +226,9 @@ impl Metadata {
     }
 }
 
+/// A named float32 tensor: `(state_dict name, shape, row-major values)`.
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
 /// Every tensor of a policy with `cfg`: `(state_dict name, shape)`, float32.
 pub fn tensor_specs(cfg: &PolicyConfig) -> Result<Vec<(String, Vec<usize>)>> {
     let mut v: Vec<(String, Vec<usize>)> = VlEncoder::tensor_specs(cfg)
@@ -244,7 +247,7 @@ pub fn tensor_specs(cfg: &PolicyConfig) -> Result<Vec<(String, Vec<usize>)>> {
 pub fn random_tensors(
     cfg: &PolicyConfig,
     seed: u64,
-) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+) -> Result<Vec<NamedTensor>> {
     let mut rng = SplitMix64::new(seed);
     let mut out = Vec::new();
     for (name, shape) in tensor_specs(cfg)? {
@@ -299,7 +302,7 @@ impl View for &F32View<'_> {
 /// Writes `tensors` and `meta` as a safetensors checkpoint at `path`.
 pub fn write_checkpoint(
     path: &Path,
-    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    tensors: &[NamedTensor],
     meta: &Metadata,
 ) -> Result<()> {
     let views: Vec<(String, F32View<'_>)> = tensors
