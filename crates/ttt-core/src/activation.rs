@@ -7,12 +7,21 @@ fn c<T: Real>(x: f64) -> T {
     T::from_f64(x)
 }
 
+/// `tanh(u) = 1 − 2 / (e^{2u} + 1)`: one `exp` instead of libm's slower `tanhf` (the
+/// TTT-MLP step spends most of its time here); absolute error ~1 ulp of 1, saturates
+/// cleanly (e^{2u} = ∞ → 1, 0 → −1).
+#[inline]
+pub fn tanh_exp<T: Real>(u: T) -> T {
+    let one = T::one_impl();
+    one - c::<T>(2.0) / ((u + u).exp() + one)
+}
+
 /// `gelu_tanh(x) = 0.5 x (1 + tanh(√(2/π) (x + 0.044715 x³)))`.
 #[inline]
 pub fn gelu_tanh<T: Real>(x: T) -> T {
     let k: T = c(0.797_884_560_802_865_4); // √(2/π)
     let inner = k * (x + c::<T>(0.044715) * x * x * x);
-    c::<T>(0.5) * x * (T::one_impl() + inner.tanh())
+    c::<T>(0.5) * x * (T::one_impl() + tanh_exp(inner))
 }
 
 /// d/dx gelu_tanh(x), for the TTT-MLP hand gradient.
@@ -20,7 +29,7 @@ pub fn gelu_tanh<T: Real>(x: T) -> T {
 pub fn gelu_tanh_grad<T: Real>(x: T) -> T {
     let k: T = c(0.797_884_560_802_865_4);
     let a: T = c(0.044715);
-    let t = (k * (x + a * x * x * x)).tanh();
+    let t = tanh_exp(k * (x + a * x * x * x));
     let half: T = c(0.5);
     let three: T = c(3.0);
     half * (T::one_impl() + t)
@@ -72,6 +81,18 @@ mod tests {
         assert!((softplus(0.0f64) - std::f64::consts::LN_2).abs() < 1e-15);
         assert!((softplus(-3.0f64) - 0.048_587_351_573_742_06).abs() < 1e-12);
         assert!((softplus(30.0f32) - 30.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn tanh_exp_matches_std_tanh() {
+        for i in -400..=400 {
+            let u = i as f32 * 0.05;
+            assert!((tanh_exp(u) - u.tanh()).abs() <= 2.5e-7, "u={u}");
+            let v = u as f64;
+            assert!((tanh_exp(v) - v.tanh()).abs() <= 1e-15, "u={v}");
+        }
+        assert_eq!(tanh_exp(100.0f32), 1.0);
+        assert_eq!(tanh_exp(-100.0f32), -1.0);
     }
 
     #[test]
