@@ -10,7 +10,6 @@
 pub mod activation;
 pub mod attention;
 pub mod error;
-pub mod fast_math;
 pub mod gate;
 pub mod gdn;
 pub mod init;
