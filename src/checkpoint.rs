@@ -244,10 +244,7 @@ pub fn tensor_specs(cfg: &PolicyConfig) -> Result<Vec<(String, Vec<usize>)>> {
 /// Random float32 values for every tensor of `cfg` (a test/bench init, not a training
 /// one): linear weights ~ U(±1/√in), norm weights 1 + U(±0.1), gate α ~ 0.5 + U(±0.1),
 /// GDN `A_log = ln U(0.01, 0.11)`, other vectors and embeddings U(±0.1).
-pub fn random_tensors(
-    cfg: &PolicyConfig,
-    seed: u64,
-) -> Result<Vec<NamedTensor>> {
+pub fn random_tensors(cfg: &PolicyConfig, seed: u64) -> Result<Vec<NamedTensor>> {
     let mut rng = SplitMix64::new(seed);
     let mut out = Vec::new();
     for (name, shape) in tensor_specs(cfg)? {
@@ -300,11 +297,7 @@ impl View for &F32View<'_> {
 }
 
 /// Writes `tensors` and `meta` as a safetensors checkpoint at `path`.
-pub fn write_checkpoint(
-    path: &Path,
-    tensors: &[NamedTensor],
-    meta: &Metadata,
-) -> Result<()> {
+pub fn write_checkpoint(path: &Path, tensors: &[NamedTensor], meta: &Metadata) -> Result<()> {
     let views: Vec<(String, F32View<'_>)> = tensors
         .iter()
         .map(|(n, s, d)| {
