@@ -1,7 +1,8 @@
 //! Load a checkpoint, run 100 control steps, print the step latency p50/p99.
 //!
-//! `cargo run --release --example step_policy -- [model.safetensors]` (without a path it
-//! writes a random `small` ttt_mlp checkpoint to a temp file first).
+//! `cargo run --release --example step_policy -- [model.safetensors | MIXER]` (given a
+//! mixer name such as `gdn` instead of a path, or nothing, it writes a random `small`
+//! checkpoint of that mixer, default `ttt_mlp`, to a temp file first).
 #![allow(clippy::print_stdout)]
 
 use std::time::Instant;
@@ -9,15 +10,21 @@ use std::time::Instant;
 use robottt::{MixerKind, Observation, Policy, PolicyConfig, TensorRef};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let path = match std::env::args().nth(1) {
-        Some(p) => std::path::PathBuf::from(p),
-        None => {
-            let p = std::env::temp_dir().join("robottt-step-policy-small.safetensors");
-            let cfg = PolicyConfig::preset("small", MixerKind::TttMlp).ok_or("no preset")?;
+    let arg = std::env::args().nth(1);
+    let mixer = match &arg {
+        None => Some(MixerKind::TttMlp),
+        Some(a) => a.parse::<MixerKind>().ok(),
+    };
+    let path = match (mixer, arg) {
+        (None, Some(p)) => std::path::PathBuf::from(p),
+        (Some(m), _) => {
+            let p = std::env::temp_dir().join(format!("robottt-step-policy-small-{m}.safetensors"));
+            let cfg = PolicyConfig::preset("small", m).ok_or("no preset")?;
             robottt::checkpoint::random_checkpoint(&p, &cfg, 1)?;
-            println!("wrote a random small ttt_mlp checkpoint to {}", p.display());
+            println!("wrote a random small {m} checkpoint to {}", p.display());
             p
         }
+        (None, None) => return Err("unreachable: no argument means ttt_mlp".into()),
     };
     let t0 = Instant::now();
     let mut policy = Policy::load(&path)?;
