@@ -219,3 +219,43 @@ def test_leak_warning_when_an_open_loop_chunk_spans_the_delay():
     assert leak_warning("reach-cued", {"delay_steps": 8}, 8) is None
     assert "carry the cue" in leak_warning("reach-cued", {"delay_steps": 8}, 9)
     assert leak_warning("assemble", {}, 16) is None
+
+
+def test_fixed_layout_hides_the_cue_from_a_memoryless_policy():
+    """With ``layout_seed`` only the cue varies; after the cue phase the frames are the same
+    whatever the cue was, so a policy without memory cannot beat chance."""
+    from robottt.sim import yam
+
+    e = make("reach-cued", seed=0, cameras=("top",), image_size=48, layout_seed=3, **FAST)
+    try:
+        firsts, acts, cues, pads = [], [], set(), []
+        for seed in range(12):
+            obs, _ = e.reset(seed=seed)
+            cues.add(e.layout.cue)
+            pads.append(e.layout.pads.copy())
+            firsts.append(obs["images"])
+            for _ in range(FAST["cue_steps"] + FAST["delay_steps"]):
+                obs, *_ = e.step(yam.home_action())
+            acts.append(obs["images"])
+        assert len(cues) >= 3
+        for p in pads[1:]:
+            np.testing.assert_array_equal(pads[0], p)
+        assert any(not np.array_equal(firsts[0], f) for f in firsts[1:])  # the cue shows at first
+        for a in acts[1:]:
+            np.testing.assert_array_equal(acts[0], a)  # and is gone when acting starts
+    finally:
+        e.close()
+
+
+def test_rust_and_torch_drivers_agree_in_closed_loop(checkpoint, env):
+    """The engine and the PyTorch policy of one checkpoint, fed the same noise, drive the
+    same episode (parity through the rollout path, not just one step)."""
+    try:
+        engine_policy_class()
+    except DriverUnavailable as e:
+        pytest.skip(f"no Rust engine in this build: {e}")
+    a, ra = run_episode(env, make_driver(checkpoint, engine="rust"), 21, execute=2)
+    b, rb = run_episode(env, make_driver(checkpoint, engine="torch"), 21, execute=2)
+    n = min(len(a), len(b), 10)
+    np.testing.assert_allclose(a.action_chunk[:n], b.action_chunk[:n], atol=1e-4)
+    assert ra.cue == rb.cue

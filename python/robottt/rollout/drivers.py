@@ -168,10 +168,14 @@ class DaemonDriver(_NoiseMixin):
     def __init__(self, checkpoint, seed: int = 0, robot: str = "yam-bimanual"):
         cls = daemon_client_class()
         info = checkpoint_info(checkpoint)
-        self.client = cls(robot)
-        for method in ("reset", "step"):
-            if not callable(getattr(self.client, method, None)):
-                raise DriverUnavailable(f"robottt.client.RobotClient has no {method}(); update the client")
+        try:
+            self.client = cls(robot)
+            self.client.stats()  # a control round trip: is a daemon serving this robot?
+        except Exception as e:  # the client's DaemonError kinds, iceoryx2 errors
+            raise DriverUnavailable(
+                f"robottt-serve is not answering for robot {robot!r} ({type(e).__name__}: {e}); start it "
+                "with the checkpoint first, or evaluate in process (drop --via-daemon)"
+            ) from None
         cfg = info["config"]
         self._init_noise(cfg["horizon"], cfg["action_dim"], seed)
 
