@@ -46,19 +46,23 @@ class DemoConfig:
     task: str = "reach-cued"
     # Shorter cue and delay than the task's defaults (10 / 10): the episode (and so the
     # training window that must hold cue and act together) is 29 steps instead of 36.
-    task_kwargs: dict = field(default_factory=lambda: {"n_targets": 4, "cue_steps": 5, "delay_steps": 8})
-    train_episodes: int = 200
+    # A fixed station (layout_seed): only the cue changes between episodes. With a new
+    # layout every seed, neither policy learned to reach a pad within this CPU budget
+    # (docs/demo.md), which would leave the memory question unasked.
+    task_kwargs: dict = field(default_factory=lambda: {"n_targets": 4, "cue_steps": 5, "delay_steps": 8,
+                                                       "layout_seed": 3})
+    train_episodes: int = 64
     data_seed: int = 0
     config: str = "tiny"
     config_overrides: dict = field(default_factory=dict)
     context: int = 32
     segment: int = 32
-    steps: int = 300
+    steps: int = 200
     batch_size: int = 4
     lr: float = 1.5e-3
     warmup: int = 10
     train_seed: int = 0
-    eval_episodes: int = 30
+    eval_episodes: int = 20
     eval_seed: int = 100_000
     execute: int = 8
     workers: int = 2
@@ -241,7 +245,7 @@ def stage_train(cfg: DemoConfig, cache: Path, data: dict) -> dict:
         time.sleep(2.0)
         for m in list(procs):
             recs = read_jsonl(Path(runs[m]["dir"]) / "metrics.jsonl")
-            if recs:
+            if recs and recs[-1]["step"] != bars[m].n:
                 bars[m].n = recs[-1]["step"]
                 bars[m].set_postfix(loss=f"{recs[-1]['loss']:.3f}")
                 bars[m].refresh()

@@ -16,7 +16,7 @@ from robottt.demo import MIXERS, DemoConfig, _key, data_spec, run, train_args  #
 def fast_config(out) -> DemoConfig:
     return DemoConfig(
         out=str(out),
-        task_kwargs={"n_targets": 4, "cue_steps": 3, "delay_steps": 3, "act_steps": 6},
+        task_kwargs={"n_targets": 4, "cue_steps": 3, "delay_steps": 3, "act_steps": 6, "layout_seed": 3},
         train_episodes=3,
         config_overrides={"d_model": 32, "n_heads": 2, "vl_layers": 1, "dit_blocks": 1, "n_registers": 1,
                           "horizon": 4},
