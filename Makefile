@@ -38,9 +38,7 @@ test: lint test-rust test-python
 
 # The end-to-end demo (see README).
 demo: setup
-	@echo "The end-to-end demo (record -> train -> serve -> evaluate) lands with the demo issue."
-	@echo "For now: one gated TTT-MLP layer carrying a cue through 256 steps in the Rust core."
-	cargo run -q --release -p ttt-core --example ttt_demo
+	$(PY) -m robottt.demo
 
 bench:
 	cargo bench --bench ttt_step
