@@ -23,9 +23,10 @@ $(VENV)/.engine-stamp: $(VENV)/.deps-stamp $(shell find crates src -name '*.rs' 
 
 setup: $(VENV)/.engine-stamp
 
-lint:
+lint: $(VENV)/.deps-stamp
 	cargo fmt --all --check
 	cargo clippy --all-targets -q -- -D warnings
+	PYO3_PYTHON=$(CURDIR)/$(PY) cargo clippy -p py-robottt --all-targets -q -- -D warnings
 
 test-rust:
 	cargo test -q
@@ -34,7 +35,7 @@ test-python: setup
 	$(PY) -m pytest -q tests/python
 
 # Everything: formatting, lints, Rust tests, pytest (slow tests are out of the default run).
-test: lint test-rust test-python
+test: setup lint test-rust test-python
 
 # The end-to-end demo (see README).
 demo: setup
@@ -42,3 +43,4 @@ demo: setup
 
 bench:
 	cargo bench --bench ttt_step
+	cargo bench --bench policy_step
