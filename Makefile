@@ -14,7 +14,7 @@ $(VENV)/.deps-stamp: pyproject.toml
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q "numpy>=1.24" "torch>=2.2" "safetensors>=0.4" "tqdm>=4.60" "matplotlib>=3.7" \
 	  "mcap>=1.1" "mujoco>=3.1" "gymnasium>=0.29" "imageio>=2.30" "pytest>=8" "maturin>=1.9,<2" \
-	  "iceoryx2==0.10.0"
+	  "iceoryx2==0.10.0" "websockets>=13" "msgpack>=1.0"
 	touch $@
 
 $(VENV)/.engine-stamp: $(VENV)/.deps-stamp $(shell find crates src -name '*.rs' -o -name Cargo.toml 2>/dev/null) Cargo.toml Cargo.lock

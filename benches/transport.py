@@ -1,0 +1,167 @@
+"""Transport bench: observation -> action round trip, iceoryx2 vs an openpi-style websocket
+server, in one run (docs/serve.md "Measured").
+
+Both peers run the null policy (the state repeated over a 16 x 14 chunk), so what is
+measured is the transport: 3 cameras of 224 x 224 rgb8 (451,584 bytes) plus a 14-D state
+out, a 16 x 14 float32 chunk back, one request at a time, from a Python client.
+
+- ``iceoryx2``: ``robottt-serve --policy null`` (release build), driven by
+  ``robottt.client.RobotClient`` (images copied once into shared memory; event wake-ups).
+- ``websocket``: ``benches/ws_peer.py`` (websockets + msgpack with numpy arrays, as the
+  openpi policy server) on 127.0.0.1, driven by its synchronous websockets client.
+
+    .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--json out.json]
+
+Prints p50 / p99 / max per transport, the daemon's own latency (receive -> publish, from
+the action headers) and the ratio of the p99s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benches"))
+
+N_CAMS, SIDE, STATE_DIM, HORIZON, ACTION_DIM = 3, 224, 14, 16, 14
+
+
+def percentiles(ns: np.ndarray) -> dict:
+    us = np.asarray(ns, dtype=np.float64) / 1e3
+    return {
+        "n": int(us.size),
+        "p50_us": float(np.percentile(us, 50)),
+        "p90_us": float(np.percentile(us, 90)),
+        "p99_us": float(np.percentile(us, 99)),
+        "max_us": float(us.max()),
+    }
+
+
+def observations(n: int, seed: int = 0) -> list:
+    rng = np.random.default_rng(seed)
+    # A few distinct frames, cycled: the copy cost is real, the generation is not timed.
+    frames = [rng.integers(0, 256, (N_CAMS, SIDE, SIDE, 3), dtype=np.uint8) for _ in range(4)]
+    state = np.linspace(0.1, 0.5, STATE_DIM, dtype=np.float32)
+    return [{"images": frames[i % len(frames)], "state": state, "instruction": "bench"} for i in range(n)]
+
+
+def serve_binary() -> Path:
+    exe = os.environ.get("ROBOTTT_SERVE")
+    if exe:
+        return Path(exe)
+    cargo = shutil.which("cargo")
+    if cargo is None:
+        raise SystemExit("cargo not found: build robottt-serve or set ROBOTTT_SERVE")
+    subprocess.run([cargo, "build", "-q", "--release", "--bin", "robottt-serve"], cwd=ROOT, check=True)
+    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
+    return target / "release" / "robottt-serve"
+
+
+def bench_iceoryx2(n: int, warmup: int) -> tuple[dict, dict]:
+    from robottt.client import RobotClient
+
+    robot = f"bench-{uuid.uuid4().hex[:8]}"
+    proc = subprocess.Popen(
+        [str(serve_binary()), "--policy", "null", "--robot", robot, "--null-cameras", str(N_CAMS),
+         "--null-image-size", str(SIDE), "--null-state-dim", str(STATE_DIM), "--null-horizon", str(HORIZON),
+         "--stats-every-s", "0", "--max-velocity", "10", "--max-gripper-step", "1"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(line.rstrip() for line in proc.stderr), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 60
+    while not any("ready" in line for line in lines):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit("robottt-serve did not start:\n" + "\n".join(lines))
+        time.sleep(0.01)
+    obs = observations(n + warmup)
+    rtt, daemon_ns = [], []
+    try:
+        with RobotClient(robot, timeout=5) as client:
+            for i, o in enumerate(obs):
+                t0 = time.perf_counter_ns()
+                r = client.send(o)
+                t1 = time.perf_counter_ns()
+                if not r.ok or r.chunk.shape != (HORIZON, ACTION_DIM):
+                    raise SystemExit(f"bad answer from robottt-serve: {r}")
+                if i >= warmup:
+                    rtt.append(t1 - t0)
+                    daemon_ns.append(r.latency_ns)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+        reader.join(5)
+        proc.stderr.close()
+    return percentiles(np.array(rtt)), percentiles(np.array(daemon_ns))
+
+
+def bench_websocket(n: int, warmup: int) -> dict:
+    from ws_peer import WsClient
+
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "benches" / "ws_peer.py"), "--port", "0",
+         "--horizon", str(HORIZON), "--action-dim", str(ACTION_DIM)],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )
+    line = proc.stdout.readline()
+    m = re.match(r"listening 127\.0\.0\.1:(\d+)", line)
+    if not m:
+        proc.kill()
+        raise SystemExit(f"ws_peer did not start: {line!r}")
+    client = WsClient(int(m.group(1)))
+    obs = observations(n + warmup)
+    rtt = []
+    try:
+        for i, o in enumerate(obs):
+            t0 = time.perf_counter_ns()
+            chunk = client.infer({"images": o["images"], "state": o["state"], "prompt": o["instruction"]})
+            t1 = time.perf_counter_ns()
+            if chunk.shape != (HORIZON, ACTION_DIM):
+                raise SystemExit(f"bad answer from ws_peer: {chunk.shape}")
+            if i >= warmup:
+                rtt.append(t1 - t0)
+    finally:
+        client.close()
+        proc.terminate()
+        proc.wait(30)
+        proc.stdout.close()
+    return percentiles(np.array(rtt))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=5000, help="timed round trips per transport")
+    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--json", type=Path, help="also write the figures here")
+    a = p.parse_args(argv)
+    ice, daemon = bench_iceoryx2(a.n, a.warmup)
+    ws = bench_websocket(a.n, a.warmup)
+    rows = [("iceoryx2 (robottt-serve, Python client)", ice), ("  daemon receive->publish", daemon),
+            ("websocket+msgpack (openpi-style, loopback)", ws)]
+    print(f"transport round trip, 3 x {SIDE}x{SIDE} rgb8 + {STATE_DIM}-D state -> {HORIZON}x{ACTION_DIM} f32, "
+          f"null policy, n={a.n}")
+    print(f"{'':46s} {'p50':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s}  (us)")
+    for name, r in rows:
+        print(f"{name:46s} {r['p50_us']:9.1f} {r['p90_us']:9.1f} {r['p99_us']:9.1f} {r['max_us']:9.1f}")
+    ratio = {"p50": ws["p50_us"] / ice["p50_us"], "p99": ws["p99_us"] / ice["p99_us"]}
+    print(f"websocket / iceoryx2: p50 {ratio['p50']:.1f}x, p99 {ratio['p99']:.1f}x")
+    if a.json:
+        a.json.write_text(json.dumps({"iceoryx2": ice, "daemon": daemon, "websocket": ws, "ratio": ratio}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,343 @@
+//! The daemon's options: a clap command line and an optional TOML file with the same
+//! keys (`--max-velocity` on the command line is `max_velocity` in the file). A value on
+//! the command line wins over the file; a value in neither takes its default.
+
+use std::path::{Path, PathBuf};
+
+use clap::Parser;
+use serde::Deserialize;
+
+/// Default robot name (service names `robottt/<robot>/...`).
+pub const DEFAULT_ROBOT: &str = "yam-bimanual";
+/// Default largest joint move per control step, rad.
+pub const DEFAULT_MAX_VELOCITY: f64 = 0.1;
+/// Default largest gripper move per control step, gripper units ([0, 1]).
+pub const DEFAULT_MAX_GRIPPER_STEP: f64 = 0.1;
+/// Default largest observation age, ms.
+pub const DEFAULT_STALE_MS: u64 = 200;
+/// Default stats period, s.
+pub const DEFAULT_STATS_EVERY_S: f64 = 10.0;
+/// Default log queue capacity, steps.
+pub const DEFAULT_LOG_QUEUE: usize = 64;
+/// Default control rate written to the log metadata, Hz.
+pub const DEFAULT_FPS: f64 = 30.0;
+/// The URDF shipped with the repository.
+pub const SHIPPED_URDF: &str = "assets/yam_bimanual.urdf";
+
+/// robottt-serve: serves a RoboTTT policy over iceoryx2 shared memory (DESIGN §6).
+///
+/// Subscribes to robottt/<robot>/observation, publishes one action chunk per observation
+/// on robottt/<robot>/action, answers robottt/<robot>/control (reset, load context,
+/// snapshot, restore, stats), and logs every step to MCAP. See docs/serve.md.
+#[derive(Debug, Clone, Default, Parser)]
+#[command(name = "robottt-serve", version, about, long_about)]
+pub struct Cli {
+    /// TOML file with any of the options below (keys with underscores, e.g.
+    /// `max_velocity = 0.05`); command-line values win.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// The policy checkpoint (model.safetensors); required unless --policy null.
+    #[arg(long, value_name = "PATH")]
+    pub checkpoint: Option<PathBuf>,
+    /// `checkpoint` (default) or `null`: answer every observation with a hold-position
+    /// chunk (the observed state, or zeros) without a model, e.g. for the transport bench.
+    #[arg(long, value_name = "KIND")]
+    pub policy: Option<String>,
+    /// Robot name in the service names [default: yam-bimanual].
+    #[arg(long, value_name = "NAME")]
+    pub robot: Option<String>,
+    /// Folder for the episode logs (one MCAP file per episode); no logging without it.
+    #[arg(long, value_name = "DIR")]
+    pub log_dir: Option<PathBuf>,
+    /// URDF with the joint limits [default: assets/yam_bimanual.urdf].
+    #[arg(long, value_name = "PATH")]
+    pub urdf: Option<PathBuf>,
+    /// Largest joint move per control step, rad [default: 0.1].
+    #[arg(long, value_name = "RAD_PER_STEP")]
+    pub max_velocity: Option<f64>,
+    /// Largest gripper move per control step, gripper units [default: 0.1].
+    #[arg(long, value_name = "UNITS_PER_STEP")]
+    pub max_gripper_step: Option<f64>,
+    /// Hold on observations older than this (stamp vs CLOCK_MONOTONIC), ms; 0 = never
+    /// [default: 200].
+    #[arg(long, value_name = "N")]
+    pub stale_ms: Option<u64>,
+    /// Print a stats line to stderr every N seconds; 0 = never [default: 10].
+    #[arg(long, value_name = "N")]
+    pub stats_every_s: Option<f64>,
+    /// Seed of the policy's noise generator, reseeded at every reset [default: 0].
+    #[arg(long, value_name = "N")]
+    pub seed: Option<u64>,
+    /// Language instruction for every step [default: the checkpoint's, else empty].
+    #[arg(long, value_name = "TEXT")]
+    pub instruction: Option<String>,
+    /// Task name written to the log metadata [default: serve].
+    #[arg(long, value_name = "NAME")]
+    pub task: Option<String>,
+    /// Control rate written to the log metadata, Hz [default: 30].
+    #[arg(long, value_name = "HZ")]
+    pub fps: Option<f64>,
+    /// Steps the log queue holds before records are dropped [default: 64].
+    #[arg(long, value_name = "N")]
+    pub log_queue: Option<usize>,
+    /// Null policy: cameras per observation [default: 3].
+    #[arg(long, value_name = "N")]
+    pub null_cameras: Option<u32>,
+    /// Null policy: image side, pixels [default: 224].
+    #[arg(long, value_name = "PX")]
+    pub null_image_size: Option<u32>,
+    /// Null policy: state dimension [default: 14].
+    #[arg(long, value_name = "N")]
+    pub null_state_dim: Option<u32>,
+    /// Null policy: chunk length H [default: 16].
+    #[arg(long, value_name = "N")]
+    pub null_horizon: Option<u32>,
+}
+
+/// The TOML file: the same options as [`Cli`] (except `config`).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileConfig {
+    checkpoint: Option<PathBuf>,
+    policy: Option<String>,
+    robot: Option<String>,
+    log_dir: Option<PathBuf>,
+    urdf: Option<PathBuf>,
+    max_velocity: Option<f64>,
+    max_gripper_step: Option<f64>,
+    stale_ms: Option<u64>,
+    stats_every_s: Option<f64>,
+    seed: Option<u64>,
+    instruction: Option<String>,
+    task: Option<String>,
+    fps: Option<f64>,
+    log_queue: Option<usize>,
+    null_cameras: Option<u32>,
+    null_image_size: Option<u32>,
+    null_state_dim: Option<u32>,
+    null_horizon: Option<u32>,
+}
+
+/// What serves the observations.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PolicyChoice {
+    /// A checkpoint loaded with `robottt::Policy::load`.
+    Checkpoint(PathBuf),
+    /// The null policy: hold-position chunks of this shape.
+    Null {
+        /// Cameras.
+        n_cams: u32,
+        /// Image side, pixels.
+        image_size: u32,
+        /// State dimension.
+        state_dim: u32,
+        /// Chunk length.
+        horizon: u32,
+    },
+}
+
+/// The validated configuration of one daemon run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServeConfig {
+    /// What serves.
+    pub policy: PolicyChoice,
+    /// Robot name of the services.
+    pub robot: String,
+    /// Log folder; `None` turns logging off.
+    pub log_dir: Option<PathBuf>,
+    /// URDF with the joint limits.
+    pub urdf: PathBuf,
+    /// Largest joint move per step, rad.
+    pub max_velocity: f64,
+    /// Largest gripper move per step.
+    pub max_gripper_step: f64,
+    /// Largest observation age, ns; `None` = never stale.
+    pub stale_ns: Option<u64>,
+    /// Stats period, s; `None` = no stats line.
+    pub stats_every_s: Option<f64>,
+    /// Noise seed.
+    pub seed: u64,
+    /// Instruction override.
+    pub instruction: Option<String>,
+    /// Task name for the log.
+    pub task: String,
+    /// Control rate for the log, Hz.
+    pub fps: f64,
+    /// Log queue capacity.
+    pub log_queue: usize,
+}
+
+fn positive(what: &str, v: f64) -> Result<f64, String> {
+    if v.is_nan() || v <= 0.0 {
+        return Err(format!("{what} must be a positive number, got {v}"));
+    }
+    Ok(v)
+}
+
+fn nonzero(what: &str, v: u32) -> Result<u32, String> {
+    if v == 0 {
+        return Err(format!("{what} must be at least 1"));
+    }
+    Ok(v)
+}
+
+/// Reads and parses a TOML config file.
+pub fn read_file(path: &Path) -> Result<FileConfig, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read config file {}: {e}", path.display()))?;
+    toml::from_str(&text).map_err(|e| format!("config file {}: {e}", path.display()))
+}
+
+/// The shipped URDF: `assets/yam_bimanual.urdf` under the working directory, else the
+/// one in this source tree.
+fn default_urdf() -> PathBuf {
+    let local = PathBuf::from(SHIPPED_URDF);
+    if local.is_file() {
+        return local;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(SHIPPED_URDF)
+}
+
+impl ServeConfig {
+    /// Merges the command line over the file (read if `cli.config` is set) and checks
+    /// every value.
+    pub fn from_cli(cli: &Cli) -> Result<Self, String> {
+        let file = match &cli.config {
+            Some(p) => read_file(p)?,
+            None => FileConfig::default(),
+        };
+        Self::merge(cli, &file)
+    }
+
+    /// Merges `cli` over `file` (no file access) and checks every value.
+    pub fn merge(cli: &Cli, file: &FileConfig) -> Result<Self, String> {
+        macro_rules! pick {
+            ($f:ident) => {
+                cli.$f.clone().or_else(|| file.$f.clone())
+            };
+        }
+        let kind = pick!(policy).unwrap_or_else(|| "checkpoint".into());
+        let checkpoint = pick!(checkpoint);
+        let policy = match kind.as_str() {
+            "checkpoint" => PolicyChoice::Checkpoint(checkpoint.ok_or(
+                "no policy: give --checkpoint model.safetensors (or --policy null for the \
+                 hold-position policy)",
+            )?),
+            "null" => {
+                if checkpoint.is_some() {
+                    return Err("--policy null takes no --checkpoint".into());
+                }
+                PolicyChoice::Null {
+                    n_cams: nonzero("null_cameras", pick!(null_cameras).unwrap_or(3))?,
+                    image_size: nonzero("null_image_size", pick!(null_image_size).unwrap_or(224))?,
+                    state_dim: pick!(null_state_dim).unwrap_or(14),
+                    horizon: nonzero("null_horizon", pick!(null_horizon).unwrap_or(16))?,
+                }
+            }
+            other => {
+                return Err(format!(
+                    "--policy must be `checkpoint` or `null`, got {other:?}"
+                ));
+            }
+        };
+        let robot = pick!(robot).unwrap_or_else(|| DEFAULT_ROBOT.into());
+        let robot_ok = !robot.is_empty()
+            && robot
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+        if !robot_ok {
+            return Err(format!(
+                "robot name {robot:?} must be non-empty ASCII letters, digits, '-' or '_'"
+            ));
+        }
+        let max_velocity = positive(
+            "max_velocity",
+            pick!(max_velocity).unwrap_or(DEFAULT_MAX_VELOCITY),
+        )?;
+        let max_gripper_step = positive(
+            "max_gripper_step",
+            pick!(max_gripper_step).unwrap_or(DEFAULT_MAX_GRIPPER_STEP),
+        )?;
+        let stale_ms = pick!(stale_ms).unwrap_or(DEFAULT_STALE_MS);
+        let stats = pick!(stats_every_s).unwrap_or(DEFAULT_STATS_EVERY_S);
+        if !stats.is_finite() || stats < 0.0 {
+            return Err(format!(
+                "stats_every_s must be a finite number >= 0, got {stats}"
+            ));
+        }
+        let fps = positive("fps", pick!(fps).unwrap_or(DEFAULT_FPS))?;
+        if !fps.is_finite() {
+            return Err("fps must be finite".into());
+        }
+        let log_queue = pick!(log_queue).unwrap_or(DEFAULT_LOG_QUEUE);
+        if log_queue == 0 {
+            return Err("log_queue must be at least 1".into());
+        }
+        Ok(Self {
+            policy,
+            robot,
+            log_dir: pick!(log_dir),
+            urdf: pick!(urdf).unwrap_or_else(default_urdf),
+            max_velocity,
+            max_gripper_step,
+            stale_ns: (stale_ms > 0).then(|| stale_ms.saturating_mul(1_000_000)),
+            stats_every_s: (stats > 0.0).then_some(stats),
+            seed: pick!(seed).unwrap_or(0),
+            instruction: pick!(instruction),
+            task: pick!(task).unwrap_or_else(|| "serve".into()),
+            fps,
+            log_queue,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cli(args: &[&str]) -> Cli {
+        let mut v = vec!["robottt-serve"];
+        v.extend_from_slice(args);
+        Cli::try_parse_from(v).unwrap()
+    }
+
+    #[test]
+    fn command_line_wins_over_the_file() {
+        let file: FileConfig = toml::from_str(
+            "checkpoint = \"a.safetensors\"\nmax_velocity = 0.5\nstale_ms = 0\nrobot = \"r1\"\n",
+        )
+        .unwrap();
+        let c = ServeConfig::merge(&cli(&["--max-velocity", "0.2"]), &file).unwrap();
+        assert_eq!(c.policy, PolicyChoice::Checkpoint("a.safetensors".into()));
+        assert_eq!(c.max_velocity, 0.2);
+        assert_eq!(c.stale_ns, None);
+        assert_eq!(c.robot, "r1");
+        assert_eq!(c.max_gripper_step, DEFAULT_MAX_GRIPPER_STEP);
+        assert_eq!(c.stats_every_s, Some(DEFAULT_STATS_EVERY_S));
+        let c = ServeConfig::merge(&cli(&["--robot", "r2", "--stale-ms", "5"]), &file).unwrap();
+        assert_eq!(c.robot, "r2");
+        assert_eq!(c.stale_ns, Some(5_000_000));
+    }
+
+    #[test]
+    fn bad_values_are_named() {
+        let none = FileConfig::default();
+        let err = |args: &[&str]| ServeConfig::merge(&cli(args), &none).unwrap_err();
+        assert!(err(&[]).contains("--checkpoint"));
+        assert!(err(&["--policy", "nul"]).contains("`null`"));
+        assert!(err(&["--policy", "null", "--max-velocity=-1"]).contains("max_velocity"));
+        assert!(err(&["--policy", "null", "--robot", "a/b"]).contains("robot name"));
+        assert!(err(&["--policy", "null", "--null-cameras", "0"]).contains("null_cameras"));
+        assert!(err(&["--policy", "null", "--checkpoint", "x"]).contains("takes no --checkpoint"));
+        let c =
+            ServeConfig::merge(&cli(&["--policy", "null", "--stats-every-s", "0"]), &none).unwrap();
+        assert_eq!(c.stats_every_s, None);
+        assert!(matches!(c.policy, PolicyChoice::Null { n_cams: 3, .. }));
+    }
+
+    #[test]
+    fn unknown_file_keys_are_refused() {
+        let e = toml::from_str::<FileConfig>("max_velocty = 1.0").unwrap_err();
+        assert!(e.to_string().contains("max_velocty"), "{e}");
+    }
+}

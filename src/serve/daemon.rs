@@ -1,0 +1,501 @@
+//! The daemon's state and what it does with one observation or one control request,
+//! apart from the transport (so it is tested without shared memory; [`super::run`]
+//! wires it to iceoryx2).
+//!
+//! Per observation: validate (header bounds, sizes against the policy, finite state,
+//! known flags; then sequence order and staleness on the injected clock), step the
+//! policy, guard the chunk (URDF joint limits, per-step velocity limit), publish, then
+//! queue the step for the log. Anything wrong gives a hold chunk with a reason code;
+//! nothing an observation carries can stop the daemon.
+
+use std::io::Write;
+use std::path::Path;
+
+use robot_io::clock::Clock;
+use robot_io::guard::ActionGuard;
+use robot_io::payload::{
+    ActionHeader, Command, ControlRequest, ControlResponse, ObservationHeader, ObservationSpec,
+    Reason, STATUS_HOLD, STATUS_OK,
+};
+
+use super::engine::{Engine, Shape};
+use super::logger::{Logger, StepLog};
+use super::stats::Counters;
+
+/// `ControlResponse::status` of a command that failed (see its message).
+pub const CONTROL_FAILED: u32 = 1;
+
+/// Largest snapshot file `restore` reads, bytes.
+pub const MAX_SNAPSHOT_BYTES: u64 = 4 << 30;
+
+/// How an answer is published: header and chunk (`horizon × action_dim` values, or
+/// empty for a hold without a target).
+pub type Publish<'a> = dyn FnMut(&ActionHeader, &[f32]) -> Result<(), String> + 'a;
+
+/// The serving state.
+pub struct Daemon<C: Clock> {
+    engine: Engine,
+    shape: Shape,
+    guard: ActionGuard,
+    clock: C,
+    stale_ns: Option<u64>,
+    logger: Option<Logger>,
+    episode: u64,
+    episode_steps: u64,
+    last_seq: Option<u64>,
+    last_applied: Option<Vec<f32>>,
+    action_seq: u64,
+    counters: Counters,
+    raw: Vec<f32>,
+    guarded: Vec<f32>,
+    hold: Vec<f32>,
+    last_error: Option<String>,
+}
+
+impl<C: Clock> Daemon<C> {
+    /// A daemon serving `engine` through `guard`; `logger` is `None` without a log dir.
+    pub fn new(
+        engine: Engine,
+        guard: ActionGuard,
+        clock: C,
+        stale_ns: Option<u64>,
+        logger: Option<Logger>,
+    ) -> Result<Self, String> {
+        let shape = engine.shape();
+        if shape.action_dim != guard.layout().len() {
+            return Err(format!(
+                "the policy's action_dim is {}, the robot's action layout has {} dimensions",
+                shape.action_dim,
+                guard.layout().len()
+            ));
+        }
+        if shape.camera_names.len() != shape.spec.n_cams as usize {
+            return Err(format!(
+                "{} camera names for {} cameras",
+                shape.camera_names.len(),
+                shape.spec.n_cams
+            ));
+        }
+        let n = shape.horizon * shape.action_dim;
+        Ok(Self {
+            engine,
+            shape,
+            guard,
+            clock,
+            stale_ns,
+            logger,
+            episode: 0,
+            episode_steps: 0,
+            last_seq: None,
+            last_applied: None,
+            action_seq: 0,
+            counters: Counters::default(),
+            raw: vec![0.0; n],
+            guarded: vec![0.0; n],
+            hold: Vec::with_capacity(n),
+            last_error: None,
+        })
+    }
+
+    /// The shapes served.
+    pub fn shape(&self) -> &Shape {
+        &self.shape
+    }
+
+    /// The counters.
+    pub fn counters(&mut self) -> &mut Counters {
+        &mut self.counters
+    }
+
+    /// The current episode number (0 at start, +1 per reset or `is_first` restart).
+    pub fn episode(&self) -> u64 {
+        self.episode
+    }
+
+    /// The logger, if logging.
+    pub fn logger(&self) -> Option<&Logger> {
+        self.logger.as_ref()
+    }
+
+    /// The latest policy, publish or control error, taken by whoever reports it.
+    pub fn take_error(&mut self) -> Option<String> {
+        self.last_error.take()
+    }
+
+    /// The clock.
+    pub fn clock(&self) -> &C {
+        &self.clock
+    }
+
+    fn spec_for(&self, h: &ObservationHeader) -> ObservationSpec {
+        // A context-only observation carries no state: state_dim 0 is accepted.
+        if h.context_only() && h.state_dim == 0 {
+            ObservationSpec {
+                state_dim: 0,
+                ..self.shape.spec
+            }
+        } else {
+            self.shape.spec
+        }
+    }
+
+    fn check(&mut self, h: &ObservationHeader, payload_len: usize) -> Result<(), Reason> {
+        h.validate(payload_len, &self.spec_for(h))?;
+        if !h.is_first() && self.last_seq.is_some_and(|last| h.seq <= last) {
+            return Err(Reason::OutOfOrder);
+        }
+        self.last_seq = Some(h.seq);
+        if let Some(max) = self.stale_ns {
+            if h.is_stale(&self.clock, max) {
+                return Err(Reason::Stale);
+            }
+        }
+        Ok(())
+    }
+
+    /// The hold target: the last applied command, else the observed state (when it is a
+    /// finite action-sized vector) inside the position limits; `None` without either.
+    fn hold_target(&self, h: &ObservationHeader) -> Option<Vec<f32>> {
+        if let Some(a) = &self.last_applied {
+            return Some(a.clone());
+        }
+        let s = h.state();
+        if s.len() != self.shape.action_dim || s.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let mut target = s.to_vec();
+        self.guard.apply(&mut target, None).ok()?;
+        Some(target)
+    }
+
+    fn new_episode(&mut self) {
+        if self.episode_steps > 0 {
+            if let Some(l) = &self.logger {
+                l.end_episode(self.episode);
+            }
+            self.episode += 1;
+            self.episode_steps = 0;
+        }
+        self.last_applied = None;
+    }
+
+    fn header(
+        &mut self,
+        h: &ObservationHeader,
+        status: u32,
+        reason: Reason,
+        n: usize,
+    ) -> ActionHeader {
+        self.action_seq += 1;
+        let (horizon, action_dim) = if n == 0 {
+            (0, 0)
+        } else {
+            (self.shape.horizon as u32, self.shape.action_dim as u32)
+        };
+        ActionHeader {
+            seq: self.action_seq,
+            observation_seq: h.seq,
+            latency_ns: 0,
+            status,
+            reason: reason.code(),
+            horizon,
+            action_dim,
+        }
+    }
+
+    fn publish(
+        &mut self,
+        mut header: ActionHeader,
+        t_recv: u64,
+        chunk: &[f32],
+        publish: &mut Publish<'_>,
+    ) -> u64 {
+        let latency = self.clock.now_ns().saturating_sub(t_recv);
+        header.latency_ns = latency;
+        if let Err(e) = publish(&header, chunk) {
+            self.counters.publish_errors += 1;
+            self.last_error = Some(format!("publishing action {}: {e}", header.seq));
+        }
+        latency
+    }
+
+    /// Answers with a hold (`reason`, or `Ok` for a context-only step) whose chunk
+    /// repeats the hold target.
+    fn answer_hold(
+        &mut self,
+        h: &ObservationHeader,
+        reason: Reason,
+        t_recv: u64,
+        publish: &mut Publish<'_>,
+    ) {
+        let mut hold = std::mem::take(&mut self.hold);
+        hold.clear();
+        if let Some(t) = self.hold_target(h) {
+            for _ in 0..self.shape.horizon {
+                hold.extend_from_slice(&t);
+            }
+        }
+        let header = self.header(h, STATUS_HOLD, reason, hold.len());
+        let latency = self.publish(header, t_recv, &hold, publish);
+        self.hold = hold;
+        self.counters.latency(latency, false);
+        if reason != Reason::Ok {
+            self.counters.hold(reason);
+        }
+    }
+
+    fn log(&mut self, step: StepLog) {
+        if let Some(l) = &self.logger {
+            l.log(step);
+        }
+        self.episode_steps += 1;
+    }
+
+    fn image_buffer(&self, images: &[u8]) -> Vec<u8> {
+        let mut b = self
+            .logger
+            .as_ref()
+            .map(Logger::image_buffer)
+            .unwrap_or_default();
+        b.extend_from_slice(images);
+        b
+    }
+
+    /// Serves one observation received at `t_recv` (ns on the daemon's clock): exactly
+    /// one answer goes to `publish`.
+    pub fn handle_observation(
+        &mut self,
+        h: &ObservationHeader,
+        payload: &[u8],
+        t_recv: u64,
+        publish: &mut Publish<'_>,
+    ) {
+        self.counters.observations += 1;
+        if let Err(reason) = self.check(h, payload.len()) {
+            self.answer_hold(h, reason, t_recv, publish);
+            return;
+        }
+        if h.is_first() {
+            self.new_episode();
+        }
+        if h.context_only() {
+            if let Err(e) = self.engine.observe_context(payload, h.is_first()) {
+                self.last_error = Some(format!("observation {}: {e}", h.seq));
+                self.answer_hold(h, Reason::PolicyError, t_recv, publish);
+                return;
+            }
+            self.counters.context_steps += 1;
+            self.answer_hold(h, Reason::Ok, t_recv, publish);
+            if self.logger.is_some() {
+                let step = StepLog {
+                    episode: self.episode,
+                    stamp_ns: t_recv,
+                    state: vec![0.0; self.shape.spec.state_dim as usize],
+                    images: self.image_buffer(payload),
+                    is_first: h.is_first(),
+                    context_only: true,
+                    ..StepLog::default()
+                };
+                self.log(step);
+            } else {
+                self.episode_steps += 1;
+            }
+            return;
+        }
+        let state = h.state();
+        if let Err(e) = self
+            .engine
+            .step(payload, state, h.is_first(), &mut self.raw)
+        {
+            self.last_error = Some(format!("observation {}: {e}", h.seq));
+            self.answer_hold(h, Reason::PolicyError, t_recv, publish);
+            return;
+        }
+        self.guarded.copy_from_slice(&self.raw);
+        let a = self.shape.action_dim;
+        let from_state = (state.len() == a).then_some(state);
+        let previous = self.last_applied.as_deref().or(from_state);
+        match self.guard.apply_chunk(&mut self.guarded, previous) {
+            Ok(report) if !report.is_clean() => {
+                self.counters.clamped_steps += 1;
+                self.counters.clamped_values += report.clamps.len() as u64;
+                self.counters.max_clamp = self.counters.max_clamp.max(report.max_amount());
+            }
+            Ok(_) => {}
+            Err(e) => {
+                // Shapes were checked at start; refuse to send an unguarded chunk anyway.
+                self.last_error = Some(format!("guard: {e}"));
+                self.answer_hold(h, Reason::PolicyError, t_recv, publish);
+                return;
+            }
+        }
+        let header = self.header(h, STATUS_OK, Reason::Ok, self.guarded.len());
+        let guarded = std::mem::take(&mut self.guarded);
+        let latency = self.publish(header, t_recv, &guarded, publish);
+        self.guarded = guarded;
+        self.counters.steps += 1;
+        self.counters.latency(latency, true);
+        let applied = self.guarded[..a].to_vec();
+        self.last_applied = Some(applied.clone());
+        if self.logger.is_some() {
+            let step = StepLog {
+                episode: self.episode,
+                stamp_ns: t_recv,
+                state: state.to_vec(),
+                images: self.image_buffer(payload),
+                chunk: Some(self.raw.clone()),
+                applied: Some(applied),
+                is_first: h.is_first(),
+                context_only: false,
+                latency_ns: Some(latency),
+            };
+            self.log(step);
+        } else {
+            self.episode_steps += 1;
+        }
+    }
+
+    /// Reset: the policy back to W0 with its seed, a new episode (and log file), the
+    /// sequence order and the guard's previous command forgotten.
+    pub fn reset(&mut self) -> Result<(), String> {
+        self.engine.reset()?;
+        self.new_episode();
+        self.last_seq = None;
+        Ok(())
+    }
+
+    fn control(&mut self, req: &ControlRequest) -> Result<String, String> {
+        let command = req
+            .command()
+            .ok_or_else(|| format!("unknown command code {}", req.command))?;
+        let path = || {
+            req.path()
+                .filter(|p| !p.is_empty())
+                .map(Path::new)
+                .ok_or_else(|| "the request has no valid UTF-8 path".to_string())
+        };
+        match command {
+            Command::Reset => {
+                self.reset()?;
+                Ok(format!("reset; episode {}", self.episode))
+            }
+            Command::LoadContext => {
+                let p = path()?;
+                let n = self.engine.load_context(p)?;
+                Ok(format!("fed {n} context steps from {}", p.display()))
+            }
+            Command::Snapshot => {
+                let p = path()?;
+                let bytes = self.engine.snapshot()?;
+                write_atomic(p, &bytes)?;
+                Ok(format!("wrote {} bytes to {}", bytes.len(), p.display()))
+            }
+            Command::Restore => {
+                let p = path()?;
+                let bytes = read_bounded(p, MAX_SNAPSHOT_BYTES)?;
+                self.engine.restore(&bytes)?;
+                Ok(format!(
+                    "restored {} bytes from {}",
+                    bytes.len(),
+                    p.display()
+                ))
+            }
+            Command::Stats => Ok(self.stats_json()),
+        }
+    }
+
+    /// Answers a control request (never fails: an error is `status` 1 and a message).
+    pub fn handle_control(&mut self, req: &ControlRequest) -> ControlResponse {
+        let result = self.control(req);
+        let mut r = ControlResponse {
+            command: req.command,
+            status: if result.is_ok() { 0 } else { CONTROL_FAILED },
+            context_len: self.engine.context_len(),
+            steps: self.counters.observations,
+            holds: self.counters.holds(),
+            last_latency_ns: self.counters.last_latency_ns,
+            max_latency_ns: self.counters.max_latency_ns,
+            ..ControlResponse::default()
+        };
+        match result {
+            Ok(m) => r.set_message(&m),
+            Err(e) => {
+                r.set_message(&e);
+                self.last_error = Some(format!("control: {e}"));
+            }
+        }
+        r
+    }
+
+    /// The `stats` message: compact JSON (fits the response's 256 bytes).
+    pub fn stats_json(&mut self) -> String {
+        let [p50, p99] = self
+            .counters
+            .latency
+            .quantiles([0.5, 0.99])
+            .unwrap_or([0, 0]);
+        let (written, dropped) = self.log_counts();
+        serde_json::json!({
+            "kind": self.engine.kind(),
+            "ep": self.episode,
+            "ok": self.counters.steps,
+            "ctx": self.counters.context_steps,
+            "clamped": self.counters.clamped_steps,
+            "clamped_values": self.counters.clamped_values,
+            "log_written": written,
+            "log_dropped": dropped,
+            "p50_ns": p50,
+            "p99_ns": p99,
+        })
+        .to_string()
+    }
+
+    /// Log records written and dropped so far.
+    pub fn log_counts(&self) -> (u64, u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.logger.as_ref().map_or((0, 0), |l| {
+            let c = l.counters();
+            (c.written.load(Relaxed), c.dropped.load(Relaxed))
+        })
+    }
+
+    /// Finishes the log (outcome unknown) and stops its thread.
+    pub fn shutdown(mut self) -> Result<(), String> {
+        match self.logger.take() {
+            Some(l) => l.shutdown(),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename, so a crash never
+/// leaves half a snapshot under the name.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    let write = || -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    };
+    write().map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        format!("cannot write {}: {e}", path.display())
+    })
+}
+
+/// Reads a file of at most `max` bytes.
+pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>, String> {
+    let len = std::fs::metadata(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?
+        .len();
+    if len > max {
+        return Err(format!(
+            "{} is {len} bytes, over the limit of {max}",
+            path.display()
+        ));
+    }
+    std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))
+}

@@ -1,0 +1,256 @@
+//! What answers an observation: a loaded [`robottt::Policy`], or the null policy (a
+//! hold-position chunk, no model) used by the transport bench. One adapter so the
+//! daemon loop does not care which.
+
+use std::path::Path;
+
+use robot_io::log::EpisodeReader;
+use robot_io::payload::ObservationSpec;
+use robottt::{Frame, Observation, Policy, TensorRef};
+
+/// The shapes the daemon serves.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Shape {
+    /// What an observation must look like.
+    pub spec: ObservationSpec,
+    /// Chunk length H.
+    pub horizon: usize,
+    /// Action dimension A.
+    pub action_dim: usize,
+    /// Camera names, in image order (log topics `/camera/<name>`).
+    pub camera_names: Vec<String>,
+}
+
+/// A policy or the null policy.
+pub enum Engine {
+    /// A checkpoint.
+    Policy {
+        /// The engine (boxed: it is large).
+        policy: Box<Policy>,
+        /// The instruction of every step.
+        instruction: String,
+        /// Noise seed, applied at start and at every reset.
+        seed: u64,
+    },
+    /// Answers the observed state (when it has the action's dimension) or zeros.
+    Null {
+        /// Shapes.
+        shape: Shape,
+        /// Steps since the last reset.
+        context_len: u64,
+    },
+}
+
+impl Engine {
+    /// Loads a checkpoint; `instruction` overrides the checkpoint's.
+    pub fn load(path: &Path, instruction: Option<String>, seed: u64) -> Result<Self, String> {
+        let mut policy = Policy::load(path).map_err(|e| e.to_string())?;
+        policy.set_seed(seed);
+        let instruction = instruction
+            .or_else(|| policy.metadata().instruction.clone())
+            .unwrap_or_default();
+        Ok(Engine::Policy {
+            policy: Box::new(policy),
+            instruction,
+            seed,
+        })
+    }
+
+    /// The null policy of these shapes.
+    pub fn null(shape: Shape) -> Self {
+        Engine::Null {
+            shape,
+            context_len: 0,
+        }
+    }
+
+    /// `"checkpoint"` or `"null"`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Engine::Policy { .. } => "checkpoint",
+            Engine::Null { .. } => "null",
+        }
+    }
+
+    /// The instruction (empty for the null policy).
+    pub fn instruction(&self) -> &str {
+        match self {
+            Engine::Policy { instruction, .. } => instruction,
+            Engine::Null { .. } => "",
+        }
+    }
+
+    /// The shapes served.
+    pub fn shape(&self) -> Shape {
+        match self {
+            Engine::Policy { policy, .. } => {
+                let c = policy.config();
+                Shape {
+                    spec: ObservationSpec {
+                        state_dim: c.state_dim as u32,
+                        n_cams: c.n_cams as u32,
+                        height: c.image_size as u32,
+                        width: c.image_size as u32,
+                    },
+                    horizon: c.horizon,
+                    action_dim: c.action_dim,
+                    camera_names: policy.metadata().camera_names.clone(),
+                }
+            }
+            Engine::Null { shape, .. } => shape.clone(),
+        }
+    }
+
+    /// One control step into `out` (`horizon × action_dim`). The caller has checked the
+    /// shapes and that the state is finite.
+    pub fn step(
+        &mut self,
+        images: &[u8],
+        state: &[f32],
+        is_first: bool,
+        out: &mut [f32],
+    ) -> Result<(), String> {
+        match self {
+            Engine::Policy {
+                policy,
+                instruction,
+                ..
+            } => {
+                let c = policy.config();
+                let shape = [c.n_cams, c.image_size, c.image_size, 3];
+                let obs = Observation {
+                    images: TensorRef::new(images, &shape),
+                    state: TensorRef::vector(state),
+                    instruction,
+                    is_first,
+                    noise: None,
+                };
+                policy.step_into(&obs, out).map_err(|e| e.to_string())
+            }
+            Engine::Null { shape, context_len } => {
+                if is_first {
+                    *context_len = 0;
+                }
+                *context_len += 1;
+                let a = shape.action_dim;
+                for row in out.chunks_exact_mut(a.max(1)) {
+                    if state.len() == a {
+                        row.copy_from_slice(state);
+                    } else {
+                        row.fill(0.0);
+                    }
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// A context-only step (images only): the state advances, no action.
+    pub fn observe_context(&mut self, images: &[u8], is_first: bool) -> Result<(), String> {
+        match self {
+            Engine::Policy {
+                policy,
+                instruction,
+                ..
+            } => {
+                let c = policy.config();
+                let shape = [c.n_cams, c.image_size, c.image_size, 3];
+                policy
+                    .observe_context(&Frame {
+                        images: TensorRef::new(images, &shape),
+                        instruction,
+                        is_first,
+                    })
+                    .map_err(|e| e.to_string())
+            }
+            Engine::Null { context_len, .. } => {
+                if is_first {
+                    *context_len = 0;
+                }
+                *context_len += 1;
+                Ok(())
+            }
+        }
+    }
+
+    /// Forgets the episode and reseeds the noise (so an episode is reproducible from
+    /// the checkpoint, the seed and its observations).
+    pub fn reset(&mut self) -> Result<(), String> {
+        match self {
+            Engine::Policy { policy, seed, .. } => {
+                policy.reset().map_err(|e| e.to_string())?;
+                policy.set_seed(*seed);
+                Ok(())
+            }
+            Engine::Null { context_len, .. } => {
+                *context_len = 0;
+                Ok(())
+            }
+        }
+    }
+
+    /// Steps since the last reset.
+    pub fn context_len(&self) -> u64 {
+        match self {
+            Engine::Policy { policy, .. } => policy.context_len(),
+            Engine::Null { context_len, .. } => *context_len,
+        }
+    }
+
+    /// Feeds every complete step of an MCAP episode log through `observe_context` (no
+    /// reset: the context extends the current episode). Returns the steps fed.
+    pub fn load_context(&mut self, path: &Path) -> Result<u64, String> {
+        let shape = self.shape();
+        let mut reader =
+            EpisodeReader::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let m = reader.meta().clone();
+        let got = (m.camera_names.len(), m.image_height, m.image_width);
+        let want = (
+            shape.spec.n_cams as usize,
+            shape.spec.height,
+            shape.spec.width,
+        );
+        if got != want {
+            return Err(format!(
+                "{}: {} camera(s) of {}x{}, the policy takes {} of {}x{}",
+                path.display(),
+                got.0,
+                got.2,
+                got.1,
+                want.0,
+                want.2,
+                want.1
+            ));
+        }
+        let mut fed = 0u64;
+        loop {
+            let step = match reader.next_step() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    return Err(format!("{} after {fed} steps fed: {e}", path.display()));
+                }
+            };
+            self.observe_context(&step.images, false)
+                .map_err(|e| format!("step {} of {}: {e}", step.index, path.display()))?;
+            fed += 1;
+        }
+        Ok(fed)
+    }
+
+    /// The temporal state as bytes (`Policy::state`).
+    pub fn snapshot(&self) -> Result<Vec<u8>, String> {
+        match self {
+            Engine::Policy { policy, .. } => Ok(policy.state()),
+            Engine::Null { .. } => Err("the null policy has no state to snapshot".into()),
+        }
+    }
+
+    /// Restores a [`Engine::snapshot`].
+    pub fn restore(&mut self, bytes: &[u8]) -> Result<(), String> {
+        match self {
+            Engine::Policy { policy, .. } => policy.restore(bytes).map_err(|e| e.to_string()),
+            Engine::Null { .. } => Err("the null policy has no state to restore".into()),
+        }
+    }
+}

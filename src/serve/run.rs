@@ -1,0 +1,240 @@
+//! The daemon wired to iceoryx2: the three services of `robottt/<robot>/...`, one
+//! WaitSet that sleeps until an observation or a control request arrives (or the next
+//! stats line is due), and iceoryx2's own SIGINT/SIGTERM handling
+//! (`SignalHandlingMode::HandleTerminationRequests`, the WaitSet's default): a signal
+//! ends the wait with `TerminationRequest`, the loop finishes the log and returns.
+
+use std::time::Duration;
+
+use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder, ipc};
+use iceoryx2::waitset::WaitSetRunResult;
+use robot_io::clock::Clock;
+use robot_io::guard::ActionGuard;
+use robot_io::log::EpisodeMeta;
+use robot_io::robot::{ActionLayout, RobotModel};
+use robot_io::service::{
+    ActionSender, ControlServer, ObservationReceiver, ServiceNames, cleanup_stale_nodes,
+    create_node,
+};
+
+use super::clock::SystemMonotonic;
+use super::config::{PolicyChoice, ServeConfig};
+use super::daemon::Daemon;
+use super::engine::{Engine, Shape};
+use super::logger::{LogTarget, Logger, run_name};
+use super::stats::fmt_ns;
+
+/// Loads the policy (or the null policy), the URDF limits and the log thread.
+pub fn build<C: Clock>(cfg: &ServeConfig, clock: C) -> Result<Daemon<C>, String> {
+    let model = RobotModel::from_urdf_file(&cfg.urdf)
+        .map_err(|e| format!("robot model {}: {e}", cfg.urdf.display()))?;
+    let layout = ActionLayout::yam_bimanual(&model).map_err(|e| {
+        format!(
+            "bimanual YAM action layout from {}: {e}",
+            cfg.urdf.display()
+        )
+    })?;
+    let engine = match &cfg.policy {
+        PolicyChoice::Checkpoint(p) => Engine::load(p, cfg.instruction.clone(), cfg.seed)?,
+        PolicyChoice::Null {
+            n_cams,
+            image_size,
+            state_dim,
+            horizon,
+        } => Engine::null(Shape {
+            spec: robot_io::payload::ObservationSpec {
+                state_dim: *state_dim,
+                n_cams: *n_cams,
+                height: *image_size,
+                width: *image_size,
+            },
+            horizon: *horizon as usize,
+            action_dim: layout.len(),
+            camera_names: (0..*n_cams).map(|i| format!("cam{i}")).collect(),
+        }),
+    };
+    let max_step = layout
+        .dims
+        .iter()
+        .map(|d| match d {
+            robot_io::robot::ActionDim::Joint(_) => cfg.max_velocity,
+            robot_io::robot::ActionDim::Gripper(_) => cfg.max_gripper_step,
+        })
+        .collect();
+    let guard = ActionGuard::new(layout, max_step).map_err(|e| e.to_string())?;
+    let shape = engine.shape();
+    let logger = match &cfg.log_dir {
+        Some(dir) => Some(Logger::start(
+            LogTarget {
+                dir: dir.clone(),
+                run: run_name(&cfg.robot),
+                meta: EpisodeMeta {
+                    robot: cfg.robot.clone(),
+                    task: cfg.task.clone(),
+                    instruction: engine.instruction().to_owned(),
+                    seed: cfg.seed,
+                    fps: cfg.fps,
+                    camera_names: shape.camera_names.clone(),
+                    image_height: shape.spec.height,
+                    image_width: shape.spec.width,
+                    state_dim: shape.spec.state_dim,
+                    action_dim: shape.action_dim as u32,
+                    action_horizon: shape.horizon as u32,
+                },
+            },
+            cfg.log_queue,
+        )?),
+        None => None,
+    };
+    Daemon::new(engine, guard, clock, cfg.stale_ns, logger)
+}
+
+/// The one-line stats report.
+pub fn stats_line<C: Clock>(d: &mut Daemon<C>) -> String {
+    let (written, dropped) = d.log_counts();
+    let ep = d.episode();
+    let c = d.counters();
+    let lat = match c.latency.quantiles([0.5, 0.99]) {
+        Some([p50, p99]) => format!("p50={} p99={}", fmt_ns(p50), fmt_ns(p99)),
+        None => "p50=- p99=-".into(),
+    };
+    let breakdown = c.holds_breakdown();
+    format!(
+        "steps={} ctx={} {lat} holds={}{} clamped={} publish_errors={} episode={ep} \
+         log_written={written} log_drops={dropped}",
+        c.steps,
+        c.context_steps,
+        c.holds(),
+        if breakdown.is_empty() {
+            String::new()
+        } else {
+            format!(" ({breakdown})")
+        },
+        c.clamped_steps,
+        c.publish_errors,
+    )
+}
+
+fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> String + '_ {
+    move |e| format!("{what}: {e:?}")
+}
+
+/// Serves until SIGINT/SIGTERM; `report` receives every line for stderr.
+pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<(), String> {
+    let clock = SystemMonotonic;
+    let mut daemon = build(cfg, clock)?;
+    let cleaned = cleanup_stale_nodes().map_err(|e| e.to_string())?;
+    if cleaned > 0 {
+        report(&format!(
+            "removed the iceoryx2 resources of {cleaned} dead node(s)"
+        ));
+    }
+    let node = create_node().map_err(|e| e.to_string())?;
+    let names = ServiceNames::new(&cfg.robot);
+    let shape = daemon.shape().clone();
+    let observations =
+        ObservationReceiver::open(&node, &names.observation).map_err(|e| e.to_string())?;
+    let actions = ActionSender::open(&node, &names.action, shape.horizon * shape.action_dim)
+        .map_err(|e| e.to_string())?;
+    let control = ControlServer::open(&node, &names.control).map_err(|e| e.to_string())?;
+    let waitset = WaitSetBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(ipc("creating the WaitSet"))?;
+    let _obs_guard = waitset
+        .attach_notification(observations.listener())
+        .map_err(ipc("attaching the observation listener"))?;
+    let _control_guard = waitset
+        .attach_notification(control.listener())
+        .map_err(ipc("attaching the control listener"))?;
+
+    let stats_every = cfg.stats_every_s.map(|s| (s * 1e9) as u64);
+    let mut next_stats = stats_every.map(|p| daemon.clock().now_ns().saturating_add(p));
+    report(&format!(
+        "ready: robot {} ({} policy), observations {} cameras {}x{} state_dim {}, chunks {}x{}, \
+         services {}, {}, {}",
+        cfg.robot,
+        match &cfg.policy {
+            PolicyChoice::Checkpoint(_) => "checkpoint",
+            PolicyChoice::Null { .. } => "null",
+        },
+        shape.spec.n_cams,
+        shape.spec.height,
+        shape.spec.width,
+        shape.spec.state_dim,
+        shape.horizon,
+        shape.action_dim,
+        names.observation,
+        names.action,
+        names.control,
+    ));
+
+    let mut publish = |h: &robot_io::payload::ActionHeader, chunk: &[f32]| {
+        actions
+            .send(h, chunk)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    };
+    loop {
+        let timeout = match next_stats {
+            Some(t) => Duration::from_nanos(t.saturating_sub(daemon.clock().now_ns())),
+            None => Duration::MAX,
+        };
+        let result = waitset
+            // Which attachment woke us does not matter: both are drained below.
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+            .map_err(ipc("waiting on the WaitSet"))?;
+        if result == WaitSetRunResult::TerminationRequest {
+            break;
+        }
+        // Drop the wake-ups first, then take every sample: one that arrives after the
+        // drain wakes the next wait.
+        if let Err(e) = observations.listener().try_wait(|_| {}) {
+            report(&format!("draining observation events: {e:?}"));
+        }
+        loop {
+            match observations.try_receive() {
+                Ok(Some(sample)) => {
+                    let t_recv = daemon.clock().now_ns();
+                    daemon.handle_observation(
+                        sample.user_header(),
+                        sample.payload(),
+                        t_recv,
+                        &mut publish,
+                    );
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    report(&format!("receiving an observation: {e}"));
+                    break;
+                }
+            }
+        }
+        if let Err(e) = control.serve_pending(|req| daemon.handle_control(req)) {
+            report(&format!("control service: {e}"));
+        }
+        if let Some(e) = daemon.take_error() {
+            report(&e);
+        }
+        if let Some(e) = daemon.logger().and_then(|l| l.counters().take_error()) {
+            report(&format!(
+                "episode log: {e} (log records are dropped, actions are not)"
+            ));
+        }
+        if let (Some(t), Some(p)) = (next_stats, stats_every) {
+            let now = daemon.clock().now_ns();
+            if now >= t {
+                report(&stats_line(&mut daemon));
+                next_stats = Some(now.saturating_add(p));
+            }
+        }
+    }
+    report(&format!("stopping: {}", stats_line(&mut daemon)));
+    let logging = daemon.logger().is_some();
+    daemon.shutdown()?;
+    report(if logging {
+        "episode log finished; bye"
+    } else {
+        "bye"
+    });
+    Ok(())
+}

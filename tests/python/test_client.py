@@ -1,0 +1,69 @@
+"""robottt.client without a daemon: the ctypes headers match robot-io's #[repr(C)] layout
+(docs/wire-format.md), observation dicts are checked before anything is sent, and a
+missing daemon is a clear timeout, not a hang."""
+
+from __future__ import annotations
+
+import ctypes
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+pytest.importorskip("iceoryx2")
+
+from robottt import client as rc  # noqa: E402
+
+
+def test_header_layouts_match_the_wire_format():
+    sizes = {rc.ObservationHeader: 176, rc.ActionHeader: 40, rc.ControlRequest: 264, rc.ControlResponse: 312}
+    for t, size in sizes.items():
+        assert ctypes.sizeof(t) == size, t
+    assert ctypes.alignment(rc.ObservationHeader) == 8 and ctypes.alignment(rc.ControlRequest) == 4
+    offsets = {"seq": 0, "stamp_ns": 8, "episode_id": 16, "flags": 24, "state_dim": 28, "state": 32, "n_cams": 160,
+               "height": 164, "width": 168, "reserved": 172}
+    for name, off in offsets.items():
+        assert getattr(rc.ObservationHeader, name).offset == off, name
+    for name, off in {"latency_ns": 16, "status": 24, "reason": 28, "horizon": 32, "action_dim": 36}.items():
+        assert getattr(rc.ActionHeader, name).offset == off, name
+    assert rc.ControlResponse.message.offset == 56
+    assert rc.ObservationHeader.type_name() == "robottt::ObservationHeader"
+    assert rc.ActionHeader.type_name() == "robottt::ActionHeader"
+    assert rc.ControlRequest.type_name() == "robottt::ControlRequest"
+    assert rc.ControlResponse.type_name() == "robottt::ControlResponse"
+    assert rc.REASONS[7] == "non_finite_state" and len(rc.REASONS) == 14
+
+
+def test_observation_dicts_are_checked_and_encoded():
+    with rc.RobotClient(f"pytest-client-{uuid.uuid4().hex[:8]}", timeout=0.2) as c:
+        img = np.zeros((2, 4, 6, 3), np.uint8)
+        state = np.arange(14, dtype=np.float64)  # converted to float32
+        h, images = c.header({"images": img, "state": state, "is_first": True})
+        assert (h.n_cams, h.height, h.width, h.state_dim, h.flags) == (2, 4, 6, 14, rc.FLAG_IS_FIRST)
+        assert list(h.state)[:14] == list(range(14)) and h.state[14] == 0.0
+        assert abs(h.stamp_ns - time.monotonic_ns()) < 1e9
+        assert images.flags["C_CONTIGUOUS"] and images.nbytes == 2 * 4 * 6 * 3
+        h, _ = c.header({"images": img, "context_only": True})
+        assert h.flags == rc.FLAG_CONTEXT_ONLY and h.state_dim == 0
+        with pytest.raises(ValueError, match="no 'state'"):
+            c.header({"images": img})
+        with pytest.raises(ValueError, match="at most 32"):
+            c.header({"images": img, "state": np.zeros(33)})
+        with pytest.raises(ValueError, match=r"\[n_cams, H, W, 3\]"):
+            c.header({"images": np.zeros((4, 6, 3), np.uint8), "state": state})
+        with pytest.raises(ValueError, match="at most 256"):
+            c.snapshot("x" * 300)
+
+
+def test_no_daemon_is_a_clear_timeout():
+    robot = f"pytest-nobody-{uuid.uuid4().hex[:8]}"
+    with rc.RobotClient(robot, timeout=0.3) as c:
+        t0 = time.monotonic()
+        with pytest.raises(rc.DaemonTimeout, match=f"--robot {robot}"):
+            c.step({"images": np.zeros((1, 2, 2, 3), np.uint8), "state": np.zeros(14, np.float32)})
+        with pytest.raises(rc.DaemonTimeout, match="control"):
+            c.stats()
+        assert time.monotonic() - t0 < 3
+    with pytest.raises(rc.DaemonError, match="closed"):
+        c.reset()

@@ -1,0 +1,446 @@
+"""End to end: ``robottt-serve`` as a subprocess, driven by ``robottt.client.RobotClient``.
+
+The daemon serves a randomly initialised tiny checkpoint with ``--seed``; the in-process
+``robottt._engine.Policy`` loaded from the same file, seeded the same, sees the same
+observations. The daemon draws the flow-matching noise from the policy's seeded
+generator (reseeded at every reset), so both produce the same chunks. Each test uses
+its own robot name (service names), log folder and daemon.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import threading
+import time
+import uuid
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+engine = pytest.importorskip("robottt._engine")
+pytest.importorskip("iceoryx2")
+
+from robottt import client as rc  # noqa: E402
+from robottt import episode_log  # noqa: E402
+from robottt.export import save_policy  # noqa: E402
+from robottt.model import PolicyConfig, RoboTTTPolicy  # noqa: E402
+
+torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[2]
+URDF = ROOT / "assets" / "yam_bimanual.urdf"
+INSTRUCTION = "put the red cube in the box"
+SEED = 7
+# Small and quick: 2 cameras of 24x24, d_model 64, 8-step chunks, 14-D state and action.
+SHRINK = dict(d_model=64, n_heads=2, horizon=8, image_size=24, max_lang_tokens=16, n_cams=2)
+
+
+def yam_limits() -> tuple[np.ndarray, np.ndarray]:
+    """Lower/upper limits of the 14-D action: URDF joints, grippers in [0, 1]."""
+    joints = {j.get("name"): j.find("limit") for j in ET.parse(URDF).getroot().iter("joint")}
+    lo, hi = [], []
+    for side in ("left", "right"):
+        for k in range(1, 7):
+            lim = joints[f"{side}_joint{k}"]
+            lo.append(float(lim.get("lower")))
+            hi.append(float(lim.get("upper")))
+        lo.append(0.0)
+        hi.append(1.0)
+    return np.array(lo), np.array(hi)
+
+
+def write_checkpoint(path: Path, action_std: float, seed: int = 0) -> PolicyConfig:
+    """A random tiny policy whose actions are (mid-range + action_std x net output)."""
+    torch.manual_seed(seed)
+    cfg = PolicyConfig.preset("tiny", **SHRINK)
+    lo, hi = yam_limits()
+    rng = np.random.default_rng(seed)
+    norm = {
+        "state": {"mean": [0.0] * cfg.state_dim, "std": (0.5 + rng.random(cfg.state_dim)).tolist()},
+        "action": {"mean": ((lo + hi) / 2).tolist(), "std": [action_std] * cfg.action_dim},
+    }
+    policy = RoboTTTPolicy(cfg, normalization=norm).eval()
+    with torch.no_grad():
+        for name, p in policy.named_parameters():
+            if name.endswith("gate_alpha"):
+                p.fill_(0.5)  # open the temporal branch so the state matters
+    save_policy(policy, path, camera_names=[f"cam{i}" for i in range(cfg.n_cams)])
+    return cfg
+
+
+LOWER, UPPER = yam_limits()
+MID = ((LOWER + UPPER) / 2).astype(np.float32)
+
+
+def observation(cfg: PolicyConfig, rng: np.random.Generator, t: int) -> dict:
+    """Random images; a state near mid-range (the guard's velocity limit counts from the
+    observed state at an episode's first step)."""
+    s = cfg.image_size
+    return {
+        "images": rng.integers(0, 256, size=(cfg.n_cams, s, s, 3), dtype=np.uint8),
+        "state": (MID + 0.1 * rng.normal(size=cfg.state_dim)).astype(np.float32),
+        "instruction": INSTRUCTION,
+        "is_first": t == 0,
+    }
+
+
+@pytest.fixture(scope="module")
+def serve_bin() -> Path:
+    """The robottt-serve binary, built (debug profile) if needed."""
+    cargo = shutil.which("cargo")
+    if cargo is None:
+        pytest.skip("cargo is not installed: cannot build robottt-serve")
+    subprocess.run([cargo, "build", "-q", "--bin", "robottt-serve"], cwd=ROOT, check=True)
+    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
+    exe = target / "debug" / "robottt-serve"
+    assert exe.is_file(), f"cargo build did not produce {exe}"
+    return exe
+
+
+class Daemon:
+    """A robottt-serve subprocess; its stderr collected line by line."""
+
+    def __init__(self, exe: Path, robot: str, *args: str):
+        self.robot = robot
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen(
+            [str(exe), "--robot", robot, "--stats-every-s", "0", *args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self.wait_for("ready", 60)
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, text: str, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in self.lines:
+                if text in line:
+                    return line
+            if self.proc.poll() is not None:
+                self._reader.join(5)
+                raise AssertionError(f"robottt-serve exited with {self.proc.returncode}:\n" + "\n".join(self.lines))
+            time.sleep(0.02)
+        raise AssertionError(f"no {text!r} from robottt-serve within {timeout} s:\n" + "\n".join(self.lines))
+
+    def stop(self, sig=signal.SIGTERM) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        rc_ = self.proc.wait(30)
+        self._reader.join(5)
+        self.proc.stderr.close()
+        return rc_
+
+    def kill9(self) -> None:
+        self.proc.kill()
+        self.proc.wait(30)
+        self._reader.join(5)
+        self.proc.stderr.close()
+
+
+def robot_name(tag: str) -> str:
+    return f"pytest-{tag}-{uuid.uuid4().hex[:8]}"
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    path = tmp_path_factory.mktemp("serve") / "in_limits.safetensors"
+    cfg = write_checkpoint(path, action_std=0.01)
+    return path, cfg
+
+
+def in_process(path: Path) -> "engine.Policy":
+    eng = engine.Policy.load(str(path))
+    eng.set_seed(SEED)
+    return eng
+
+
+def start(serve_bin, path, tmp_path, tag, *extra):
+    robot = robot_name(tag)
+    log_dir = tmp_path / "logs"
+    d = Daemon(serve_bin, robot, "--checkpoint", str(path), "--log-dir", str(log_dir), "--seed", str(SEED),
+               "--instruction", INSTRUCTION, "--max-velocity", "1.0", "--max-gripper-step", "1.0", *extra)
+    return d, log_dir
+
+
+def test_500_steps_match_the_engine_and_are_logged(serve_bin, ckpt, tmp_path):
+    path, cfg = ckpt
+    d, log_dir = start(serve_bin, path, tmp_path, "e2e")
+    eng = in_process(path)
+    rng = np.random.default_rng(1)
+    sent, chunks = [], []
+    try:
+        with rc.RobotClient(d.robot, timeout=10) as client:
+            for t in range(500):
+                obs = observation(cfg, rng, t)
+                reply = client.send(obs)
+                assert reply.ok, (t, reply.reason_name)
+                assert reply.observation_seq > (chunks[-1][0] if chunks else 0)
+                want = eng.step(obs)
+                # Same code, same inputs, same noise stream: the same floats.
+                np.testing.assert_array_equal(reply.chunk, want, err_msg=f"step {t}")
+                sent.append(obs)
+                chunks.append((reply.observation_seq, want))
+            stats = client.stats()
+        assert stats["steps"] == 500 and stats["holds"] == 0 and stats["ok"] == 500
+        assert stats["clamped"] == 0, "the in-limits checkpoint must pass the guard untouched"
+        assert stats["context_len"] == 500
+        assert 0 < stats["p50_ns"] <= stats["p99_ns"] <= stats["max_latency_ns"]
+    finally:
+        assert d.stop() == 0, "\n".join(d.lines)
+    assert any("episode log finished" in line for line in d.lines)
+
+    files = sorted(log_dir.glob("*.mcap"))
+    assert len(files) == 1, files
+    # The official reader: a finished file with a summary, one message per step per channel.
+    from mcap.reader import make_reader
+
+    counts: dict[str, int] = {}
+    with open(files[0], "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        for _schema, channel, _message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    for topic in ("/observation/state", "/camera/cam0", "/camera/cam1", "/action/chunk", "/action/applied",
+                  "/step", "/policy/latency"):
+        assert counts.get(topic) == 500, (topic, counts)
+
+    ep = episode_log.read_episode(files[0])
+    assert len(ep) == 500 and ep.truncation is None
+    assert ep.success is None  # SIGTERM: outcome unknown
+    np.testing.assert_array_equal(ep.state, np.stack([o["state"] for o in sent]))
+    np.testing.assert_array_equal(ep.images, np.stack([o["images"] for o in sent]))
+    np.testing.assert_array_equal(ep.action_chunk, np.stack([c for _, c in chunks]))
+    np.testing.assert_array_equal(ep.action, ep.action_chunk[:, 0, :])
+    assert bool(ep.is_first[0]) and not ep.is_first[1:].any()
+    assert ep.latency_ns is not None and (ep.latency_ns > 0).all()
+    assert ep.instruction == INSTRUCTION and ep.robot == d.robot
+
+
+def test_bad_input_gets_a_hold_with_its_reason_and_the_daemon_keeps_serving(serve_bin, ckpt, tmp_path):
+    path, cfg = ckpt
+    d, _ = start(serve_bin, path, tmp_path, "bad")
+    rng = np.random.default_rng(2)
+    try:
+        with rc.RobotClient(d.robot, timeout=10) as client:
+            first = client.step(observation(cfg, rng, 0))
+            assert first.shape == (cfg.horizon, cfg.action_dim)
+            s = cfg.image_size
+
+            def bad(change=None, **obs_change) -> rc.Reply:
+                """Sends an observation spoiled by ``obs_change`` (dict fields) or by
+                ``change(header, images)`` (which may return a replacement payload)."""
+                h, images = client.header({**observation(cfg, rng, 1), **obs_change})
+                payload = change(h, images) if change else None
+                r = client.send_raw(h, images if payload is None else payload)
+                assert not r.ok
+                return r
+
+            wrong_size = rng.integers(0, 255, (cfg.n_cams, s + 1, s, 3), dtype=np.uint8)
+            cases = {
+                "image_shape_mismatch": bad(images=wrong_size),
+                "state_dim_mismatch": bad(state=np.zeros(cfg.state_dim - 1, np.float32)),
+                "non_finite_state": bad(state=np.full(cfg.state_dim, np.nan, np.float32)),
+                "unknown_flags": bad(lambda h, im: setattr(h, "flags", 0x80)),
+                "payload_length_mismatch": bad(lambda h, im: im.reshape(-1)[:-1]),
+                "image_shape_out_of_bounds": bad(lambda h, im: setattr(h, "n_cams", 0)),
+                "state_dim_over_capacity": bad(lambda h, im: setattr(h, "state_dim", 40)),
+                "stale": bad(lambda h, im: setattr(h, "stamp_ns", time.monotonic_ns() - 5_000_000_000)),
+            }
+            for name, r in cases.items():
+                assert r.reason_name == name, (name, r.reason_name)
+                # The hold target is the last applied command, repeated over the chunk.
+                assert r.chunk is not None and np.array_equal(r.chunk, np.repeat(first[:1], cfg.horizon, 0))
+            # A sequence number that goes back.
+            client._seq -= 10
+            r = client.send(observation(cfg, rng, 1))
+            assert not r.ok and r.reason_name == "out_of_order"
+            client._seq += 20
+            with pytest.raises(rc.HoldError, match="non_finite_state"):
+                client.step({**observation(cfg, rng, 1), "state": np.array([np.inf] * cfg.state_dim, np.float32)})
+            # Still serving.
+            ok = client.step(observation(cfg, rng, 1))
+            assert ok.shape == (cfg.horizon, cfg.action_dim) and np.isfinite(ok).all()
+            stats = client.stats()
+            assert stats["holds"] == len(cases) + 2 and stats["ok"] == 2
+            # Context-only steps advance the state without an action.
+            assert client.step({"images": observation(cfg, rng, 1)["images"], "context_only": True}) is None
+            assert client.stats()["context_len"] == 3
+            # An unknown control command is refused with a message, not a crash.
+            with pytest.raises(rc.ControlError, match="unknown command"):
+                client._control(99)
+            with pytest.raises(rc.ControlError, match="cannot read"):
+                client.restore(str(tmp_path / "missing.bin"))
+    finally:
+        assert d.stop() == 0, "\n".join(d.lines)
+
+
+def test_guard_clamps_out_of_limit_actions_and_reports_it(serve_bin, tmp_path):
+    path = tmp_path / "wild.safetensors"
+    cfg = write_checkpoint(path, action_std=3.0, seed=3)
+    robot = robot_name("guard")
+    max_step = 0.05
+    d = Daemon(serve_bin, robot, "--checkpoint", str(path), "--log-dir", str(tmp_path / "logs"), "--seed", str(SEED),
+               "--instruction", INSTRUCTION, "--max-velocity", str(max_step), "--max-gripper-step", "0.1")
+    eng = in_process(path)
+    lo, hi = yam_limits()
+    rng = np.random.default_rng(4)
+    raw_out_of_limits = 0
+    try:
+        with rc.RobotClient(robot, timeout=10) as client:
+            prev = None
+            for t in range(20):
+                obs = observation(cfg, rng, t)
+                obs["state"] = ((lo + hi) / 2).astype(np.float32)
+                chunk = client.step(obs)
+                raw = eng.step(obs)
+                raw_out_of_limits += int(((raw < lo) | (raw > hi)).any())
+                assert ((chunk >= lo - 1e-6) & (chunk <= hi + 1e-6)).all()
+                start_row = obs["state"] if prev is None else prev
+                steps = np.abs(np.diff(np.vstack([start_row[None], chunk]), axis=0))
+                limit = np.array([max_step] * 6 + [0.1] + [max_step] * 6 + [0.1])
+                assert (steps <= limit + 1e-6).all(), steps.max(axis=0)
+                prev = chunk[0]
+            stats = client.stats()
+        assert raw_out_of_limits > 0
+        assert stats["clamped"] == 20 and stats["clamped_values"] > 0
+    finally:
+        assert d.stop() == 0
+    ep = episode_log.read_episode(next((tmp_path / "logs").glob("*.mcap")))
+    # The log keeps what the policy asked for (/action/chunk) and what was sent (/action/applied).
+    assert ((ep.action_chunk < lo) | (ep.action_chunk > hi)).any()
+    assert ((ep.action >= lo - 1e-6) & (ep.action <= hi + 1e-6)).all()
+
+
+def test_control_reset_context_snapshot_restore(serve_bin, ckpt, tmp_path):
+    path, cfg = ckpt
+    d, log_dir = start(serve_bin, path, tmp_path, "ctl")
+    eng = in_process(path)
+    rng = np.random.default_rng(5)
+    try:
+        with rc.RobotClient(d.robot, timeout=20) as client:
+            for t in range(5):
+                obs = observation(cfg, rng, t)
+                np.testing.assert_array_equal(client.step(obs), eng.step(obs))
+            snap = tmp_path / "state.bin"
+            r = client.snapshot(snap)
+            assert r["context_len"] == 5
+            assert snap.read_bytes() == eng.state()
+            saved = eng.state()
+            for t in range(3):
+                obs = observation(cfg, rng, 5 + t)
+                np.testing.assert_array_equal(client.step(obs), eng.step(obs))
+            assert client.restore(snap)["context_len"] == 5
+            eng.restore(saved)
+            obs = observation(cfg, rng, 8)
+            np.testing.assert_array_equal(client.step(obs), eng.step(obs))
+
+            # Context from an MCAP episode log: its frames through observe_context.
+            ctx = tmp_path / "context.mcap"
+            meta = {"robot": "yam-bimanual", "task": "demo", "instruction": INSTRUCTION, "seed": 0, "fps": 30.0,
+                    "camera_names": ["cam0", "cam1"], "image_height": cfg.image_size,
+                    "image_width": cfg.image_size, "state_dim": cfg.state_dim, "action_dim": cfg.action_dim,
+                    "action_horizon": 0}
+            frames = [observation(cfg, rng, t) for t in range(4)]
+            with episode_log.EpisodeLogWriter(ctx, meta) as w:
+                for t, f in enumerate(frames):
+                    w.write_step(t, state=np.zeros(cfg.state_dim, np.float32), images=f["images"],
+                                 is_first=t == 0, context_only=True, supervise=False, source=3)
+            r = client.load_context(ctx)
+            assert "fed 4 context steps" in r["message"] and r["context_len"] == 10
+            for f in frames:
+                eng.observe_context({"images": f["images"], "instruction": INSTRUCTION})
+            obs = observation(cfg, rng, 9)
+            np.testing.assert_array_equal(client.step(obs), eng.step(obs))
+            with pytest.raises(rc.ControlError, match="camera"):
+                bad_meta = dict(meta, camera_names=["cam0"])
+                bad = tmp_path / "one_cam.mcap"
+                with episode_log.EpisodeLogWriter(bad, bad_meta) as w:
+                    w.write_step(0, state=np.zeros(cfg.state_dim, np.float32), images=frames[0]["images"][:1],
+                                 is_first=True, context_only=True, supervise=False)
+                client.load_context(bad)
+
+            # Reset: W0 and the seed again, a new episode file.
+            r = client.reset()
+            assert r["context_len"] == 0
+            eng.reset()
+            eng.set_seed(SEED)
+            for t in range(3):
+                obs = observation(cfg, rng, t)
+                obs["is_first"] = False
+                np.testing.assert_array_equal(client.step(obs), eng.step(obs))
+    finally:
+        assert d.stop() == 0
+    files = sorted(log_dir.glob("*.mcap"))
+    assert [len(episode_log.read_episode(f)) for f in files] == [10, 3]
+
+
+def test_kill_9_leaves_a_readable_log_and_a_restart_serves_at_once(serve_bin, ckpt, tmp_path):
+    path, cfg = ckpt
+    d, log_dir = start(serve_bin, path, tmp_path, "kill")
+    robot = d.robot
+    rng = np.random.default_rng(6)
+    sent = []
+    with rc.RobotClient(robot, timeout=10) as client:
+        for t in range(200):
+            obs = observation(cfg, rng, t)
+            client.step(obs)
+            sent.append(obs)
+        d.kill9()
+        with pytest.raises(rc.DaemonTimeout, match="is robottt-serve running"):
+            client.timeout = 0.3
+            client.step(observation(cfg, rng, 1))
+
+    (cut,) = list(log_dir.glob("*.mcap"))
+    ep = episode_log.read_episode(cut)
+    # Flushed once a second of episode time (30 steps): at most the open chunk is lost.
+    assert 200 - 30 <= len(ep) <= 200 and ep.truncation is not None
+    np.testing.assert_array_equal(ep.state, np.stack([o["state"] for o in sent[: len(ep)]]))
+    np.testing.assert_array_equal(ep.images, np.stack([o["images"] for o in sent[: len(ep)]]))
+
+    fixed = tmp_path / "recovered.mcap"
+    episode_log.recover(cut, fixed)
+    from mcap.reader import make_reader
+
+    with open(fixed, "rb") as f:
+        steps = sum(1 for _s, ch, _m in make_reader(f).iter_messages() if ch.topic == "/step")
+    assert steps == len(ep)
+
+    # Same robot name: the dead daemon's iceoryx2 resources are cleaned (at the latest by
+    # the new daemon's node creation) and serving resumes at once.
+    t0 = time.monotonic()
+    d2 = Daemon(serve_bin, robot, "--checkpoint", str(path), "--seed", str(SEED), "--instruction", INSTRUCTION,
+                "--max-velocity", "1.0", "--max-gripper-step", "1.0")
+    try:
+        with rc.RobotClient(robot, timeout=10) as client:
+            chunk = client.step(observation(cfg, rng, 0))
+        assert chunk.shape == (cfg.horizon, cfg.action_dim) and np.isfinite(chunk).all()
+        assert time.monotonic() - t0 < 30, "\n".join(d2.lines)
+    finally:
+        assert d2.stop() == 0
+
+
+def test_sigint_finishes_the_log(serve_bin, ckpt, tmp_path):
+    path, cfg = ckpt
+    d, log_dir = start(serve_bin, path, tmp_path, "int")
+    rng = np.random.default_rng(8)
+    with rc.RobotClient(d.robot, timeout=10) as client:
+        for t in range(7):
+            client.step(observation(cfg, rng, t))
+    assert d.stop(signal.SIGINT) == 0
+    ep = episode_log.read_episode(next(log_dir.glob("*.mcap")), allow_truncated=False)
+    assert len(ep) == 7
