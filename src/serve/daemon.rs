@@ -499,3 +499,139 @@ pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>, String> {
     }
     std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use robot_io::clock::ManualClock;
+    use robot_io::payload::{FLAG_CONTEXT_ONLY, FLAG_IS_FIRST};
+    use robot_io::robot::{ActionLayout, RobotModel};
+
+    const URDF: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/yam_bimanual.urdf");
+
+    fn daemon(stale_ns: Option<u64>) -> Daemon<ManualClock> {
+        let layout =
+            ActionLayout::yam_bimanual(&RobotModel::from_urdf_file(URDF).unwrap()).unwrap();
+        let guard = ActionGuard::new(layout, vec![0.1; 14]).unwrap();
+        let engine = Engine::null(Shape {
+            spec: ObservationSpec {
+                state_dim: 14,
+                n_cams: 1,
+                height: 2,
+                width: 2,
+            },
+            horizon: 3,
+            action_dim: 14,
+            camera_names: vec!["cam0".into()],
+        });
+        Daemon::new(engine, guard, ManualClock::new(1_000_000), stale_ns, None).unwrap()
+    }
+
+    fn obs(seq: u64, stamp_ns: u64, flags: u32) -> ObservationHeader {
+        let spec = ObservationSpec {
+            state_dim: 14,
+            n_cams: 1,
+            height: 2,
+            width: 2,
+        };
+        let mut h = ObservationHeader::new(seq, stamp_ns, &[0.5; 14], &spec).unwrap();
+        h.flags = flags;
+        h
+    }
+
+    fn answer(
+        d: &mut Daemon<ManualClock>,
+        h: &ObservationHeader,
+        len: usize,
+    ) -> (ActionHeader, Vec<f32>) {
+        let mut got = Vec::new();
+        let mut publish = |a: &ActionHeader, c: &[f32]| {
+            got.push((*a, c.to_vec()));
+            Ok(())
+        };
+        let t = d.clock().now_ns();
+        d.handle_observation(h, &vec![0u8; len], t, &mut publish);
+        assert_eq!(got.len(), 1, "exactly one answer per observation");
+        got.remove(0)
+    }
+
+    #[test]
+    fn staleness_and_order_use_the_injected_clock() {
+        let mut d = daemon(Some(1000));
+        let (a, chunk) = answer(&mut d, &obs(1, 1_000_000, FLAG_IS_FIRST), 12);
+        assert_eq!((a.status, a.observation_seq), (STATUS_OK, 1));
+        assert_eq!(chunk, [0.5f32; 14].repeat(3));
+        d.clock().advance(1001);
+        let (a, chunk) = answer(&mut d, &obs(2, 1_000_000, 0), 12);
+        assert_eq!((a.status, a.reason), (STATUS_HOLD, Reason::Stale.code()));
+        assert_eq!(
+            chunk,
+            [0.5f32; 14].repeat(3),
+            "hold at the last applied command"
+        );
+        let now = d.clock().now_ns();
+        let (a, _) = answer(&mut d, &obs(2, now, 0), 12);
+        assert_eq!(a.reason, Reason::OutOfOrder.code());
+        // A new episode may restart the numbering.
+        let (a, _) = answer(&mut d, &obs(1, now, FLAG_IS_FIRST), 12);
+        assert_eq!(a.status, STATUS_OK);
+        assert_eq!(d.counters().holds(), 2);
+        assert_eq!(d.episode(), 1);
+    }
+
+    #[test]
+    fn context_only_advances_without_an_action() {
+        let mut d = daemon(None);
+        let mut h = obs(1, 0, FLAG_CONTEXT_ONLY | FLAG_IS_FIRST);
+        h.state_dim = 0; // a context-only observation may carry no state
+        let (a, chunk) = answer(&mut d, &h, 12);
+        assert_eq!((a.status, a.reason), (STATUS_HOLD, 0));
+        assert!(
+            chunk.is_empty(),
+            "no command applied yet, no state: no hold target"
+        );
+        assert_eq!(d.counters().context_steps, 1);
+        assert_eq!(d.counters().holds(), 0);
+        let (a, _) = answer(&mut d, &obs(2, 0, 0), 12);
+        assert_eq!(a.status, STATUS_OK);
+        let r = d.handle_control(&ControlRequest::new(Command::Stats, "").unwrap());
+        assert_eq!((r.status, r.context_len, r.steps), (0, 2, 2));
+        let r = d.handle_control(&ControlRequest::new(Command::Reset, "").unwrap());
+        assert_eq!((r.status, r.context_len), (0, 0));
+        let mut bad = ControlRequest::new(Command::Restore, "").unwrap();
+        assert_eq!(d.handle_control(&bad).status, CONTROL_FAILED);
+        bad.command = 42;
+        let r = d.handle_control(&bad);
+        assert_eq!(r.status, CONTROL_FAILED);
+        assert!(r.message().unwrap().contains("unknown command code 42"));
+    }
+
+    #[test]
+    fn stats_message_fits_even_with_huge_counters() {
+        let mut d = daemon(None);
+        let c = d.counters();
+        c.steps = u64::MAX;
+        c.context_steps = u64::MAX;
+        c.clamped_steps = u64::MAX;
+        c.clamped_values = u64::MAX;
+        c.latency.push(u64::MAX);
+        d.episode = u64::MAX;
+        let s = d.stats_json();
+        assert!(
+            s.len() <= robot_io::payload::TEXT_CAPACITY,
+            "{} bytes: {s}",
+            s.len()
+        );
+        let v: serde_json::Value = serde_json::from_str(&s).unwrap();
+        assert_eq!(v["ok"], u64::MAX);
+    }
+
+    #[test]
+    fn a_failing_publisher_is_counted_not_fatal() {
+        let mut d = daemon(None);
+        let mut publish = |_: &ActionHeader, _: &[f32]| Err("no shared memory".to_string());
+        d.handle_observation(&obs(1, 0, FLAG_IS_FIRST), &[0u8; 12], 0, &mut publish);
+        assert_eq!(d.counters().publish_errors, 1);
+        assert!(d.take_error().unwrap().contains("no shared memory"));
+    }
+}
