@@ -138,10 +138,10 @@ def capabilities() -> dict:
     except Exception as e:  # ImportError, or a module that does not match the built engine
         caps["episode_log"] = f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e})"
     try:
-        daemon_client_class()
-        caps["daemon"] = None
+        daemon_client_class()  # the client only; whether robottt-serve answers is checked at stage 5
+        caps["daemon client"] = None
     except DriverUnavailable as e:
-        caps["daemon"] = str(e)
+        caps["daemon client"] = str(e)
     return caps
 
 
@@ -288,7 +288,7 @@ def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict) -> dict
     out = {}
     for m in MIXERS:
         ckpt = Path(runs[m]["checkpoint"])
-        via_daemon = m == "ttt_mlp" and caps["daemon"] is None
+        via_daemon = m == "ttt_mlp" and caps["daemon client"] is None
         eargs = {"task": cfg.task, "task_kwargs": cfg.task_kwargs, "episodes": cfg.eval_episodes,
                  "seed": cfg.eval_seed, "execute": cfg.execute, "via_daemon": via_daemon}
         key = _key({"ckpt": hashlib.sha256(ckpt.read_bytes()).hexdigest(), "eval": eargs,
@@ -417,7 +417,7 @@ def run(cfg: DemoConfig) -> dict:
     _banner("1/6 setup")
     caps = capabilities()
     for what, why in caps.items():
-        print(f"  {what:12s} {'yes' if why is None else 'no: ' + why}", flush=True)
+        print(f"  {what:13s} {'yes' if why is None else 'no: ' + why}", flush=True)
 
     _banner(f"2/6 record {cfg.train_episodes} expert episodes of {cfg.task} {cfg.task_kwargs}")
     t = time.perf_counter()
