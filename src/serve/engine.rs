@@ -29,7 +29,7 @@ pub enum Engine {
         policy: Box<Policy>,
         /// The instruction of every step.
         instruction: String,
-        /// Noise seed, applied at start and at every reset.
+        /// Noise seed, applied at start, at every `is_first` step and at every reset.
         seed: u64,
     },
     /// Answers the observed state (when it has the action's dimension) or zeros.
@@ -114,8 +114,12 @@ impl Engine {
             Engine::Policy {
                 policy,
                 instruction,
-                ..
+                seed,
             } => {
+                if is_first {
+                    // Every episode draws the same noise stream.
+                    policy.set_seed(*seed);
+                }
                 let c = policy.config();
                 let shape = [c.n_cams, c.image_size, c.image_size, 3];
                 let obs = Observation {
@@ -151,8 +155,11 @@ impl Engine {
             Engine::Policy {
                 policy,
                 instruction,
-                ..
+                seed,
             } => {
+                if is_first {
+                    policy.set_seed(*seed);
+                }
                 let c = policy.config();
                 let shape = [c.n_cams, c.image_size, c.image_size, 3];
                 policy
@@ -173,8 +180,8 @@ impl Engine {
         }
     }
 
-    /// Forgets the episode and reseeds the noise (so an episode is reproducible from
-    /// the checkpoint, the seed and its observations).
+    /// Forgets the episode and reseeds the noise. With the reseeding at every `is_first`
+    /// step, an episode is reproducible from the checkpoint, the seed and its observations.
     pub fn reset(&mut self) -> Result<(), String> {
         match self {
             Engine::Policy { policy, seed, .. } => {

@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[2]
 URDF = ROOT / "assets" / "yam_bimanual.urdf"
 INSTRUCTION = "put the red cube in the box"
 SEED = 7
+RESTART_AT = 250  # an is_first observation in the middle of the 500
 # Small and quick: 2 cameras of 24x24, d_model 64, 8-step chunks, 14-D state and action.
 SHRINK = dict(d_model=64, n_heads=2, horizon=8, image_size=24, max_lang_tokens=16, n_cams=2)
 
@@ -186,9 +187,12 @@ def test_500_steps_match_the_engine_and_are_logged(serve_bin, ckpt, tmp_path):
         with rc.RobotClient(d.robot, timeout=10) as client:
             for t in range(500):
                 obs = observation(cfg, rng, t)
+                obs["is_first"] = t in (0, RESTART_AT)
                 reply = client.send(obs)
                 assert reply.ok, (t, reply.reason_name)
                 assert reply.observation_seq > (chunks[-1][0] if chunks else 0)
+                if obs["is_first"]:
+                    eng.set_seed(SEED)  # the daemon reseeds at every episode start
                 want = eng.step(obs)
                 # Same code, same inputs, same noise stream: the same floats.
                 np.testing.assert_array_equal(reply.chunk, want, err_msg=f"step {t}")
@@ -197,38 +201,40 @@ def test_500_steps_match_the_engine_and_are_logged(serve_bin, ckpt, tmp_path):
             stats = client.stats()
         assert stats["steps"] == 500 and stats["holds"] == 0 and stats["ok"] == 500
         assert stats["clamped"] == 0, "the in-limits checkpoint must pass the guard untouched"
-        assert stats["context_len"] == 500
+        assert stats["context_len"] == 500 - RESTART_AT
         assert 0 < stats["p50_ns"] <= stats["p99_ns"] <= stats["max_latency_ns"]
     finally:
         assert d.stop() == 0, "\n".join(d.lines)
     assert any("episode log finished" in line for line in d.lines)
 
+    # An is_first observation starts a new episode: two files of 250 steps.
     files = sorted(log_dir.glob("*.mcap"))
-    assert len(files) == 1, files
-    # The official reader: a finished file with a summary, one message per step per channel.
+    assert len(files) == 2, files
     from mcap.reader import make_reader
 
-    counts: dict[str, int] = {}
-    with open(files[0], "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        for _schema, channel, _message in reader.iter_messages():
-            counts[channel.topic] = counts.get(channel.topic, 0) + 1
-    for topic in ("/observation/state", "/camera/cam0", "/camera/cam1", "/action/chunk", "/action/applied",
-                  "/step", "/policy/latency"):
-        assert counts.get(topic) == 500, (topic, counts)
+    for k, f in enumerate(files):
+        # The official reader: a finished file with a summary, one message per step per channel.
+        counts: dict[str, int] = {}
+        with open(f, "rb") as fh:
+            reader = make_reader(fh)
+            assert reader.get_summary() is not None
+            for _schema, channel, _message in reader.iter_messages():
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        for topic in ("/observation/state", "/camera/cam0", "/camera/cam1", "/action/chunk", "/action/applied",
+                      "/step", "/policy/latency"):
+            assert counts.get(topic) == 250, (f, topic, counts)
 
-    ep = episode_log.read_episode(files[0])
-    assert len(ep) == 500 and ep.truncation is None
-    assert ep.success is None  # SIGTERM: outcome unknown
-    np.testing.assert_array_equal(ep.state, np.stack([o["state"] for o in sent]))
-    np.testing.assert_array_equal(ep.images, np.stack([o["images"] for o in sent]))
-    np.testing.assert_array_equal(ep.action_chunk, np.stack([c for _, c in chunks]))
-    np.testing.assert_array_equal(ep.action, ep.action_chunk[:, 0, :])
-    assert bool(ep.is_first[0]) and not ep.is_first[1:].any()
-    assert ep.latency_ns is not None and (ep.latency_ns > 0).all()
-    assert ep.instruction == INSTRUCTION and ep.robot == d.robot
+        ep = episode_log.read_episode(f)
+        part = slice(k * RESTART_AT, (k + 1) * RESTART_AT)
+        assert len(ep) == 250 and ep.truncation is None
+        assert ep.success is None  # SIGTERM: outcome unknown
+        np.testing.assert_array_equal(ep.state, np.stack([o["state"] for o in sent[part]]))
+        np.testing.assert_array_equal(ep.images, np.stack([o["images"] for o in sent[part]]))
+        np.testing.assert_array_equal(ep.action_chunk, np.stack([c for _, c in chunks[part]]))
+        np.testing.assert_array_equal(ep.action, ep.action_chunk[:, 0, :])
+        assert bool(ep.is_first[0]) and not ep.is_first[1:].any()
+        assert ep.latency_ns is not None and (ep.latency_ns > 0).all()
+        assert ep.instruction == INSTRUCTION and ep.robot == d.robot
 
 
 def test_bad_input_gets_a_hold_with_its_reason_and_the_daemon_keeps_serving(serve_bin, ckpt, tmp_path):
