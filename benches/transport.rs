@@ -1,0 +1,108 @@
+//! Transport floor: observation → action round trip through `robottt-serve --policy null`
+//! from a Rust client (robot-io's `Sender`/`Receiver`), 3 cameras 224 × 224 rgb8 + 14-D
+//! state out, a 16 × 14 chunk back (benches/transport.py measures the Python client and
+//! the websocket peer). `cargo bench --bench transport [-- N]`.
+#![allow(clippy::print_stdout, clippy::unwrap_used, clippy::print_stderr)]
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use robot_io::payload::{ObservationHeader, ObservationSpec, STATUS_OK};
+use robot_io::service::{ActionReceiver, ObservationSender, ServiceNames, create_node};
+
+fn main() {
+    let n: usize = std::env::args()
+        .skip(1)
+        .find_map(|a| a.parse().ok())
+        .unwrap_or(20_000);
+    let robot = format!("bench-rs-{}", std::process::id());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_robottt-serve"))
+        .args([
+            "--policy",
+            "null",
+            "--robot",
+            &robot,
+            "--stats-every-s",
+            "0",
+        ])
+        .args(["--max-velocity", "10", "--max-gripper-step", "1"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    for line in lines.by_ref() {
+        if line.unwrap().contains("ready") {
+            break;
+        }
+    }
+    std::thread::spawn(move || for _ in lines {});
+
+    let spec = ObservationSpec {
+        state_dim: 14,
+        n_cams: 3,
+        height: 224,
+        width: 224,
+    };
+    let node = create_node().unwrap();
+    let names = ServiceNames::new(&robot);
+    let tx = ObservationSender::open(&node, &names.observation, spec.payload_len()).unwrap();
+    let rx = ActionReceiver::open(&node, &names.action).unwrap();
+    let images: Vec<u8> = (0..spec.payload_len()).map(|i| (i % 251) as u8).collect();
+    let state: Vec<f32> = (0..14).map(|i| 0.1 + 0.02 * i as f32).collect();
+    let origin = Instant::now();
+    let warmup = n / 10;
+    let mut rtt = Vec::with_capacity(n);
+    for seq in 1..=(n + warmup) as u64 {
+        let stamp = robot_io::clock::Clock::now_ns(&Mono);
+        let h = ObservationHeader::new(seq, stamp, &state, &spec).unwrap();
+        let t0 = Instant::now();
+        tx.send(&h, &images).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            // `None` after a wake-up whose sample was already taken: wait again.
+            let Some(s) = rx.wait(Duration::from_millis(500)).unwrap() else {
+                assert!(Instant::now() < deadline, "no answer to observation {seq}");
+                continue;
+            };
+            if s.user_header().observation_seq == seq {
+                assert_eq!(s.user_header().status, STATUS_OK);
+                assert_eq!(s.payload().len(), 16 * 14);
+                break;
+            }
+        }
+        if seq as usize > warmup {
+            rtt.push(t0.elapsed().as_nanos() as u64);
+        }
+    }
+    let total = origin.elapsed();
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let _ = child.wait();
+    rtt.sort_unstable();
+    let q = |p: f64| rtt[((p * rtt.len() as f64) as usize).min(rtt.len() - 1)] as f64 / 1e3;
+    println!(
+        "iceoryx2 round trip, Rust client, n={}: p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us ({:.1} s)",
+        rtt.len(),
+        q(0.5),
+        q(0.9),
+        q(0.99),
+        q(1.0),
+        total.as_secs_f64()
+    );
+}
+
+/// CLOCK_MONOTONIC, as the daemon reads it.
+struct Mono;
+
+impl robot_io::clock::Clock for Mono {
+    fn now_ns(&self) -> u64 {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+        ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+    }
+}
