@@ -9,7 +9,7 @@ export MUJOCO_GL ?= egl
 .PHONY: setup test test-rust test-python lint demo bench clean-venv
 
 # Python venv with the trainer, sim and dev extras; the native module built in place.
-$(VENV)/.deps-stamp: pyproject.toml
+$(VENV)/.deps-stamp: pyproject.toml Makefile
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q "numpy>=1.24" "torch>=2.2" "safetensors>=0.4" "tqdm>=4.60" "matplotlib>=3.7" \

@@ -1,6 +1,6 @@
 """The wheel installs into a clean venv and runs without torch: `maturin build --release`,
 `python -m venv`, `pip install --no-deps` the wheel (+ numpy), then load and step a
-checkpoint written with the safetensors package. Slow (a release build): `-m slow`."""
+checkpoint written with the safetensors package. It reuses the release build of `make setup`, so it runs in the default suite."""
 
 import os
 import subprocess
@@ -12,7 +12,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.slow
 def test_wheel_in_clean_venv(tmp_path):
     wheels = tmp_path / "wheels"
     env = dict(os.environ, VIRTUAL_ENV=str(Path(sys.executable).parent.parent))

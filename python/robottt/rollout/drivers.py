@@ -186,7 +186,7 @@ class DaemonDriver(_NoiseMixin):
         return np.asarray(self.client.step(obs), dtype=np.float32).reshape(self.horizon, self.action_dim)
 
     def observe_context(self, obs: dict) -> None:
-        self.client.step(obs)
+        self.client.observe_context(obs)
 
     def close(self) -> None:
         close = getattr(self.client, "close", None)
