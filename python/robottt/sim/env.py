@@ -79,6 +79,19 @@ def _objects_xml(task: T.Task) -> str:
     return "".join(out)
 
 
+
+def _preload_torch_llvm() -> None:
+    """Loads torch's compiler stack before MuJoCo opens its EGL context.
+
+    Seen here: once Mesa (llvmpipe) has loaded its LLVM for EGL, a later import of
+    ``torch._dynamo`` (torch's optimizers do it, and it loads triton's LLVM) segfaults.
+    Importing it first is safe, so a process that already uses torch does that here.
+    """
+    import sys
+
+    if "torch" in sys.modules and "torch._dynamo" not in sys.modules:
+        import torch._dynamo  # noqa: F401
+
 class StationEnv:
     """One task on the bimanual YAM station (see the module docstring)."""
 
@@ -124,6 +137,7 @@ class StationEnv:
         self.lo, self.hi = yam.joint_limits()
         self._renderer = None
         if render:
+            _preload_torch_llvm()
             self._renderer = mujoco.Renderer(m, self.image_size, self.image_size)
             for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
                 self._renderer.scene.flags[f] = 0
