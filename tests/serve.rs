@@ -50,6 +50,15 @@ fn monotonic_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// [`monotonic_ns`] as a robot-io clock, for the client's spin.
+struct Mono;
+
+impl robot_io::clock::Clock for Mono {
+    fn now_ns(&self) -> u64 {
+        monotonic_ns()
+    }
+}
+
 struct Daemon {
     child: Child,
     lines: Arc<Mutex<Vec<String>>>,
@@ -113,6 +122,8 @@ struct Client {
     act: ActionReceiver,
     ctl: ControlClient,
     seq: u64,
+    /// Poll for an answer this long before sleeping on the event (0: sleep at once).
+    spin_ns: u64,
 }
 
 struct Answer {
@@ -130,6 +141,7 @@ impl Client {
             act: ActionReceiver::open(&node, &names.action).unwrap(),
             ctl: ControlClient::open(&node, &names.control).unwrap(),
             seq: 0,
+            spin_ns: 0,
         };
         // The node must outlive the ports: keep it alive with the process.
         std::mem::forget(node);
@@ -142,7 +154,11 @@ impl Client {
         self.obs.send(&h, images).unwrap();
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(20) {
-            if let Some(s) = self.act.wait(Duration::from_millis(500)).unwrap() {
+            let got = self
+                .act
+                .wait_spinning(&Mono, self.spin_ns, Duration::from_millis(500))
+                .unwrap();
+            if let Some(s) = got {
                 let a = *s.user_header();
                 assert_eq!(a.validate(s.payload().len()), Ok(()));
                 if a.observation_seq == h.seq {
@@ -178,6 +194,22 @@ fn layout() -> ActionLayout {
 
 #[test]
 fn null_policy_holds_position_and_answers_bad_input_with_reasons() {
+    // The default spin (200 µs) in the daemon, none in the client.
+    null_policy_case(&[], 0);
+}
+
+#[test]
+fn null_policy_without_spin() {
+    null_policy_case(&["--spin-us", "0"], 0);
+}
+
+#[test]
+fn null_policy_spinning_on_both_sides() {
+    null_policy_case(&["--spin-us", "1000"], 1_000_000);
+}
+
+/// The null-policy test with `daemon_args` added and the client spinning `client_spin_ns`.
+fn null_policy_case(daemon_args: &[&str], client_spin_ns: u64) {
     let robot = unique("null");
     let logs = tmpdir("null-logs");
     let spec = ObservationSpec {
@@ -199,9 +231,13 @@ fn null_policy_holds_position_and_answers_bad_input_with_reasons() {
             "4",
             "--log-dir",
             logs.to_str().unwrap(),
-        ],
+        ]
+        .into_iter()
+        .chain(daemon_args.iter().copied())
+        .collect::<Vec<_>>(),
     );
     let mut c = Client::new(&robot, spec.payload_len() + 64);
+    c.spin_ns = client_spin_ns;
     let images = vec![7u8; spec.payload_len()];
     let lay = layout();
     // A state inside the limits: the hold-position chunk is the state, four times.
@@ -406,6 +442,7 @@ fn bad_configuration_is_a_clear_error() {
         "--stale-ms",
         "--stats-every-s",
         "--policy",
+        "--spin-us",
     ] {
         assert!(help.contains(opt), "--help lacks {opt}");
     }

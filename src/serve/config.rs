@@ -21,6 +21,12 @@ pub const DEFAULT_STATS_EVERY_S: f64 = 10.0;
 pub const DEFAULT_LOG_QUEUE: usize = 64;
 /// Default control rate written to the log metadata, Hz.
 pub const DEFAULT_FPS: f64 = 30.0;
+/// Default spin before each sleep, µs (docs/serve.md "Spin, then sleep"): long enough to
+/// catch a client that answers a chunk with its next observation at once (tens of µs),
+/// short enough to cost at most 0.6% of a core at 30 Hz when the next one is 33 ms off.
+pub const DEFAULT_SPIN_US: u64 = 200;
+/// The largest spin accepted, µs (a tenth of a second of a burnt core per answer).
+pub const MAX_SPIN_US: u64 = 100_000;
 /// The URDF shipped with the repository.
 pub const SHIPPED_URDF: &str = "assets/yam_bimanual.urdf";
 
@@ -80,6 +86,11 @@ pub struct Cli {
     /// Steps the log queue holds before records are dropped [default: 64].
     #[arg(long, value_name = "N")]
     pub log_queue: Option<usize>,
+    /// Poll for the next observation or control request for up to N µs before sleeping
+    /// on the event (no vCPU wake-up for one that comes within it); burns this core for
+    /// up to N µs after each answer; 0 = sleep at once [default: 200].
+    #[arg(long, value_name = "N")]
+    pub spin_us: Option<u64>,
     /// Null policy: cameras per observation [default: 3].
     #[arg(long, value_name = "N")]
     pub null_cameras: Option<u32>,
@@ -112,6 +123,7 @@ pub struct FileConfig {
     task: Option<String>,
     fps: Option<f64>,
     log_queue: Option<usize>,
+    spin_us: Option<u64>,
     null_cameras: Option<u32>,
     null_image_size: Option<u32>,
     null_state_dim: Option<u32>,
@@ -165,6 +177,8 @@ pub struct ServeConfig {
     pub fps: f64,
     /// Log queue capacity.
     pub log_queue: usize,
+    /// Spin before each sleep, ns; 0 = none.
+    pub spin_ns: u64,
 }
 
 fn positive(what: &str, v: f64) -> Result<f64, String> {
@@ -273,6 +287,12 @@ impl ServeConfig {
         if log_queue == 0 {
             return Err("log_queue must be at least 1".into());
         }
+        let spin_us = pick!(spin_us).unwrap_or(DEFAULT_SPIN_US);
+        if spin_us > MAX_SPIN_US {
+            return Err(format!(
+                "spin_us must be at most {MAX_SPIN_US} (µs), got {spin_us}"
+            ));
+        }
         Ok(Self {
             policy,
             robot,
@@ -287,6 +307,7 @@ impl ServeConfig {
             task: pick!(task).unwrap_or_else(|| "serve".into()),
             fps,
             log_queue,
+            spin_ns: spin_us * 1_000,
         })
     }
 }
@@ -314,9 +335,17 @@ mod tests {
         assert_eq!(c.robot, "r1");
         assert_eq!(c.max_gripper_step, DEFAULT_MAX_GRIPPER_STEP);
         assert_eq!(c.stats_every_s, Some(DEFAULT_STATS_EVERY_S));
+        assert_eq!(c.spin_ns, DEFAULT_SPIN_US * 1_000);
         let c = ServeConfig::merge(&cli(&["--robot", "r2", "--stale-ms", "5"]), &file).unwrap();
         assert_eq!(c.robot, "r2");
         assert_eq!(c.stale_ns, Some(5_000_000));
+        let spin: FileConfig = toml::from_str("policy = \"null\"\nspin_us = 50\n").unwrap();
+        assert_eq!(
+            ServeConfig::merge(&cli(&[]), &spin).unwrap().spin_ns,
+            50_000
+        );
+        let c = ServeConfig::merge(&cli(&["--spin-us", "0"]), &spin).unwrap();
+        assert_eq!(c.spin_ns, 0);
     }
 
     #[test]
@@ -329,6 +358,7 @@ mod tests {
         assert!(err(&["--policy", "null", "--robot", "a/b"]).contains("robot name"));
         assert!(err(&["--policy", "null", "--null-cameras", "0"]).contains("null_cameras"));
         assert!(err(&["--policy", "null", "--checkpoint", "x"]).contains("takes no --checkpoint"));
+        assert!(err(&["--policy", "null", "--spin-us", "100001"]).contains("spin_us"));
         let c =
             ServeConfig::merge(&cli(&["--policy", "null", "--stats-every-s", "0"]), &none).unwrap();
         assert_eq!(c.stats_every_s, None);

@@ -3,6 +3,12 @@
 //! stats line is due), and iceoryx2's own SIGINT/SIGTERM handling
 //! (`SignalHandlingMode::HandleTerminationRequests`, the WaitSet's default): a signal
 //! ends the wait with `TerminationRequest`, the loop finishes the log and returns.
+//!
+//! Before each sleep the loop first polls the observation subscriber and the control
+//! server for up to `--spin-us` (robot-io's `spin_poll`): on a VM a vCPU that halted in
+//! the WaitSet takes on the order of 100 µs to wake, so an observation that comes within
+//! the spin is served without that wake-up. The spin burns this core for up to the
+//! budget after every answer; `--spin-us 0` sleeps at once, as before.
 
 use std::time::Duration;
 
@@ -14,7 +20,7 @@ use robot_io::log::EpisodeMeta;
 use robot_io::robot::{ActionLayout, RobotModel};
 use robot_io::service::{
     ActionSender, ControlServer, ObservationReceiver, ServiceNames, cleanup_stale_nodes,
-    create_node,
+    create_node, spin_poll,
 };
 
 use super::clock::SystemMonotonic;
@@ -151,7 +157,7 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<(), Stri
     let mut next_stats = stats_every.map(|p| daemon.clock().now_ns().saturating_add(p));
     report(&format!(
         "ready: robot {} ({} policy), observations {} cameras {}x{} state_dim {}, chunks {}x{}, \
-         services {}, {}, {}",
+         spin {} us, services {}, {}, {}",
         cfg.robot,
         match &cfg.policy {
             PolicyChoice::Checkpoint(_) => "checkpoint",
@@ -163,6 +169,7 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<(), Stri
         shape.spec.state_dim,
         shape.horizon,
         shape.action_dim,
+        cfg.spin_ns / 1_000,
         names.observation,
         names.action,
         names.control,
@@ -175,9 +182,23 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<(), Stri
             .map_err(|e| e.to_string())
     };
     loop {
-        let timeout = match next_stats {
-            Some(t) => Duration::from_nanos(t.saturating_sub(daemon.clock().now_ns())),
-            None => Duration::MAX,
+        // Spin (bounded, and never past the next stats line), then sleep in the WaitSet.
+        // If something came within the spin the WaitSet is only asked, without waiting,
+        // whether a signal asked us to stop, so SIGTERM ends a busy stream too. A poll
+        // error ends the spin; the receive below reports it.
+        let until_stats = next_stats.map(|t| t.saturating_sub(daemon.clock().now_ns()));
+        let spin_ns = until_stats.map_or(cfg.spin_ns, |d| d.min(cfg.spin_ns));
+        let ready = spin_poll(daemon.clock(), spin_ns, || {
+            Ok::<_, robot_io::Error>(
+                (observations.has_samples()? || control.has_pending()?).then_some(()),
+            )
+        })
+        .unwrap_or(None)
+        .is_some();
+        let timeout = match (ready, next_stats) {
+            (true, _) => Duration::ZERO,
+            (false, Some(t)) => Duration::from_nanos(t.saturating_sub(daemon.clock().now_ns())),
+            (false, None) => Duration::MAX,
         };
         let result = waitset
             // Which attachment woke us does not matter: both are drained below.

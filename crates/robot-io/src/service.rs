@@ -8,6 +8,13 @@
 //! [`Receiver::wait`]. The control service is request-response ([`ControlServer`],
 //! [`ControlClient`]) with an event of the same name that clients and the server
 //! notify after sending, so neither side polls.
+//!
+//! Spin, then block: on a VM a vCPU that halted in that sleep takes on the order of
+//! 100 µs to wake (docs/serve.md "Measured"), more than the whole transport. A reader
+//! that expects an answer soon can first poll for a bounded budget ([`spin_poll`],
+//! [`Receiver::wait_spinning`]) and sleep on the event only when nothing came within it.
+//! The poll burns the calling core for up to the budget per wait; a budget of 0 is the
+//! plain blocking wait.
 
 use std::fmt::Debug;
 use std::time::Duration;
@@ -24,6 +31,7 @@ use iceoryx2::prelude::{CallbackProgression, ZeroCopySend, ipc};
 use iceoryx2::sample::Sample;
 use iceoryx2::service::service_name::ServiceName;
 
+use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::payload::{
     ActionHeader, ControlRequest, ControlResponse, ObservationHeader, ObservationSpec, Reason,
@@ -31,6 +39,33 @@ use crate::payload::{
 
 fn ipc_err(what: &str, e: impl Debug) -> Error {
     Error::Ipc(format!("{what}: {e:?}"))
+}
+
+/// Polls `poll` in a tight loop (`std::hint::spin_loop` between polls) until it yields
+/// a value or an error, or until `budget_ns` have passed on `clock` since the call;
+/// `Ok(None)` then. A budget of 0 returns `Ok(None)` at once without polling; any other
+/// budget polls at least once, and once more after the budget is spent (so a value
+/// that came at the last moment is not missed). Blocks nothing: the caller sleeps on
+/// its event afterwards.
+pub fn spin_poll<T, E>(
+    clock: &impl Clock,
+    budget_ns: u64,
+    mut poll: impl FnMut() -> std::result::Result<Option<T>, E>,
+) -> std::result::Result<Option<T>, E> {
+    if budget_ns == 0 {
+        return Ok(None);
+    }
+    let start = clock.now_ns();
+    loop {
+        let spent = clock.now_ns().saturating_sub(start) >= budget_ns;
+        if let Some(v) = poll()? {
+            return Ok(Some(v));
+        }
+        if spent {
+            return Ok(None);
+        }
+        std::hint::spin_loop();
+    }
 }
 
 /// The three service names of a robot.
@@ -203,6 +238,13 @@ where
         &self.listener
     }
 
+    /// Whether a sample is waiting (does not block, takes nothing).
+    pub fn has_samples(&self) -> Result<bool> {
+        self.subscriber
+            .has_samples()
+            .map_err(|e| ipc_err("looking for samples", e))
+    }
+
     /// The next sample if one is waiting (does not block).
     pub fn try_receive(&self) -> Result<Option<Sample<ipc::Service, [T], H>>> {
         self.subscriber
@@ -228,6 +270,22 @@ where
             .timed_wait(|_| {}, timeout)
             .map_err(|e| ipc_err("waiting for an event", e))?;
         self.try_receive()
+    }
+
+    /// [`wait`](Self::wait), after polling for a sample for up to `spin_ns` on `clock`
+    /// ([`spin_poll`]): a sample that comes within the spin is taken without sleeping,
+    /// so without a wake-up. Then sleeps up to `timeout` as `wait` does. Burns the core
+    /// for up to `spin_ns` when nothing comes; `spin_ns` 0 is exactly `wait`.
+    pub fn wait_spinning(
+        &self,
+        clock: &impl Clock,
+        spin_ns: u64,
+        timeout: Duration,
+    ) -> Result<Option<Sample<ipc::Service, [T], H>>> {
+        if let Some(s) = spin_poll(clock, spin_ns, || self.try_receive())? {
+            return Ok(Some(s));
+        }
+        self.wait(timeout)
     }
 }
 
@@ -300,6 +358,13 @@ impl ControlServer {
     /// The listener clients notify, to attach to the daemon's `WaitSet`.
     pub fn listener(&self) -> &Listener<ipc::Service> {
         &self.listener
+    }
+
+    /// Whether a request is waiting (does not block, takes nothing).
+    pub fn has_pending(&self) -> Result<bool> {
+        self.server
+            .has_requests()
+            .map_err(|e| ipc_err("looking for requests", e))
     }
 
     /// Answers every waiting request with `handler`; returns how many were answered.
@@ -389,5 +454,77 @@ impl ControlClient {
             .receive()
             .map_err(|e| ipc_err("receiving a response", e))?
             .map(|r| *r.payload()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::ManualClock;
+    use std::cell::Cell;
+
+    #[test]
+    fn spin_poll_returns_what_comes_within_the_budget() {
+        let clock = ManualClock::new(1_000);
+        let polls = Cell::new(0u32);
+        // Each poll takes 1 µs; the value is there at the fifth.
+        let got = spin_poll(&clock, 100_000, || {
+            polls.set(polls.get() + 1);
+            clock.advance(1_000);
+            Ok::<_, ()>((polls.get() == 5).then_some(42))
+        });
+        assert_eq!(got, Ok(Some(42)));
+        assert_eq!(polls.get(), 5);
+        assert_eq!(clock.now_ns(), 6_000, "no poll after the value came");
+    }
+
+    #[test]
+    fn spin_poll_gives_up_after_the_budget() {
+        let clock = ManualClock::new(0);
+        let polls = Cell::new(0u32);
+        // 1 µs a poll, a 10 µs budget: polls at 0..=10 µs, then gives up.
+        let got = spin_poll(&clock, 10_000, || {
+            polls.set(polls.get() + 1);
+            clock.advance(1_000);
+            Ok::<Option<()>, ()>(None)
+        });
+        assert_eq!(got, Ok(None));
+        assert_eq!(polls.get(), 11);
+        // A clock that stands still never ends the spin by itself: a value ends it.
+        let still = ManualClock::new(0);
+        let n = Cell::new(0u32);
+        let got = spin_poll(&still, 1, || {
+            n.set(n.get() + 1);
+            Ok::<_, ()>((n.get() == 1000).then_some(()))
+        });
+        assert_eq!((got, n.get()), (Ok(Some(())), 1000));
+    }
+
+    #[test]
+    fn spin_poll_zero_budget_does_not_poll_and_errors_end_it() {
+        let clock = ManualClock::new(0);
+        let got = spin_poll(&clock, 0, || -> std::result::Result<Option<()>, ()> {
+            panic!("polled with a zero budget")
+        });
+        assert_eq!(got, Ok(None));
+        let polls = Cell::new(0u32);
+        let got = spin_poll(&clock, 1_000_000, || {
+            polls.set(polls.get() + 1);
+            Err::<Option<()>, _>("gone")
+        });
+        assert_eq!((got, polls.get()), (Err("gone"), 1));
+    }
+
+    #[test]
+    fn spin_poll_on_the_os_clock_ends_near_its_budget() {
+        // A measured bound that cannot flake: at least the budget (the clock is
+        // monotonic); the upper bound is generous for a preempted CI machine.
+        let clock = crate::clock::MonotonicClock::new();
+        let t0 = std::time::Instant::now();
+        let got = spin_poll(&clock, 2_000_000, || Ok::<Option<()>, ()>(None));
+        let took = t0.elapsed();
+        assert_eq!(got, Ok(None));
+        assert!(took >= Duration::from_millis(2), "{took:?}");
+        assert!(took < Duration::from_secs(5), "{took:?}");
     }
 }
