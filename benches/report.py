@@ -228,7 +228,9 @@ def evaluate_targets(rows: list, mixers: dict, torch_res: Optional[dict]) -> lis
                 if r.get(f"{key}_over_engine") is not None:
                     ratios.append((r[f"{key}_over_engine"], m, int(c)))
         if not ratios:
-            why = "not run" if torch_res is None else (torch_res.get("compile_error") if key == "compiled" else None)
+            why = "PyTorch part not run" if torch_res is None else None
+            if torch_res is not None and key == "compiled":
+                why = torch_res.get("compile_error") or (None if torch_res.get("compile") else "--no-torch-compile")
             t.append(dict(target=f"engine ≥ {goal:g}× {name}", measured=f"n/a ({why})" if why else "not measured",
                           met=None))
             continue
@@ -268,10 +270,11 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
     except RuntimeError:  # already set in this process
         pass
     contexts = sorted(set(int(c) for c in contexts))
-    out = {"method": (f"engine builds the context ({build} steps), state_tensors() loaded into PyTorch, "
-                      f"checked by one step with the same noise, then {steps} steps timed interleaved"),
-           "build": build, "threads": threads, "torch_version": torch.__version__, "steps": steps,
-           "contexts": contexts, "load_before": os.getloadavg(), "compile_error": None, "results": {}}
+    method = (f"the engine builds the context ({build} steps), its state_tensors() are loaded into PyTorch "
+              f"and checked by one step with the same noise, then {steps} steps are timed interleaved")
+    out = {"method": method, "build": build, "threads": threads, "torch_version": torch.__version__,
+           "steps": steps, "contexts": contexts, "compile": use_compile, "compile_error": None,
+           "load_before": os.getloadavg(), "results": {}}
     warmup = 3
     t_start = time.perf_counter()
     for mixer in mixers:
@@ -315,7 +318,18 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
                 out.setdefault("compile_s", {})[mixer] = time.perf_counter() - t0
                 impls["compiled"] = compiled
             except Exception as e:  # noqa: BLE001 - any compile failure is reported, not fatal
-                out["compile_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
+                out["compile_error"] = compile_failure(e)
+
+        def step_or_drop(k: str, p, o: dict):
+            """A step of implementation k; a compiled policy that fails later is dropped, reported."""
+            if k != "compiled":
+                return p.step(o)
+            try:
+                return p.step(o)
+            except Exception as e:  # noqa: BLE001
+                out["compile_error"] = compile_failure(e)
+                impls.pop("compiled", None)
+                return None
         res = out["results"][mixer] = {}
         bar = tqdm(total=contexts[-1], desc=f"torch vs engine: {mixer} context", unit="step",
                    disable=not progress, dynamic_ncols=True)
@@ -337,23 +351,35 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
                 check = dict(pool[(t + 7) % len(pool)], is_first=False)
                 a_eng = eng.step(check)
                 scale = max(float(np.abs(a_eng).max()), 1e-12)
-                err = {k: float(np.abs(p.step(check).astype(np.float64) - a_eng).max()) / scale
-                       for k, p in impls.items()}
+                err = {}
+                for k, p in list(impls.items()):
+                    a = step_or_drop(k, p, check)
+                    if a is not None:
+                        err[k] = float(np.abs(a.astype(np.float64) - a_eng).max()) / scale
+                # The check is sharp: the eager policy stepped from W0 instead misses by far.
+                saved = eager.inference_state
+                eager.inference_state = dataclasses.replace(eager.initial_state(1), steps=steps_t)
+                err_w0 = float(np.abs(eager.step(check).astype(np.float64) - a_eng).max()) / scale
+                eager.inference_state = saved
                 times = {k: [] for k in (*impls, "engine")}
                 bar.set_postfix_str(f"timing at {context_label(c)}")
                 for i in range(warmup + steps):
                     o = dict(pool[(t + 11 + i) % len(pool)], is_first=False)
                     for k, p in (*impls.items(), ("engine", eng)):
                         a0 = time.perf_counter()
-                        p.step(o)
+                        done = step_or_drop(k, p, o) is not None
                         dt = time.perf_counter() - a0
-                        if i >= warmup:
+                        if i >= warmup and done:
                             times[k].append(dt)
                 eng.restore(snap)  # the context grows on from exactly c steps
+                if eng.context_len != c:
+                    raise RuntimeError(f"engine context_len {eng.context_len} after restore, expected {c}")
+                times = {k: v for k, v in times.items() if k in impls or k == "engine"}
                 r = {f"{k}_p50_ms": percentile(v, 0.5) * 1e3 for k, v in times.items()}
                 r.update({f"{k}_p90_ms": percentile(v, 0.9) * 1e3 for k, v in times.items()})
                 r["check_rel_err"] = err
                 r["check_ok"] = all(e <= tol for e in err.values())
+                r["check_rel_err_from_w0"] = err_w0
                 for k in impls:
                     r[f"{k}_over_engine"] = r[f"{k}_p50_ms"] / r["engine_p50_ms"] if r["check_ok"] else None
                 r.setdefault("compiled_p50_ms", None)
@@ -365,7 +391,16 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
     return out
 
 
+def compile_failure(e: Exception) -> str:
+    first = str(e).splitlines()[0][:200] if str(e) else ""
+    return f"{type(e).__name__}: {first}" if first else type(e).__name__
+
+
 # ---- outputs --------------------------------------------------------------------------------
+
+def ratio_cell(x: Optional[float]) -> str:
+    return "n/a" if x is None else f"{x:.2f}×"
+
 
 def markdown(rows: list, mixers: dict, targets: list, machine: Optional[dict], torch_res: Optional[dict],
              notes: list, quick: bool) -> str:
@@ -402,20 +437,25 @@ def markdown(rows: list, mixers: dict, targets: list, machine: Optional[dict], t
                  f"{torch_res['threads']} thread(s); load average {torch_res['load_before'][0]:.2f} before, "
                  f"{torch_res['load_after'][0]:.2f} after ({torch_res['wall_s']:.0f} s). "
                  "The engine is timed through its Python binding (`robottt._engine.Policy.step`).")
-        if torch_res.get("compile_error"):
+        if not torch_res.get("compile"):
+            L.append("torch.compile: not run (--no-torch-compile).")
+        elif torch_res.get("compile_error"):
             L.append(f"torch.compile: n/a ({torch_res['compile_error']}).")
         elif torch_res.get("compile_s"):
             L.append("torch.compile (inductor, vl / cross_kv / head.evaluate compiled; compile time "
                      + ", ".join(f"{m} {v:.0f} s" for m, v in torch_res["compile_s"].items()) + ", not timed).")
+        bench = {(r["mixer"], r["context"]): r["p50_ms"] for r in rows}
         L += ["", "| mixer | context | eager p50 ms | compile p50 ms | engine p50 ms | eager/engine | "
-              "compile/engine | check (max rel err) |", "|---|---|---|---|---|---|---|---|"]
+              "compile/engine | engine p50 in cargo bench | check (max rel err) |", "|---|---|---|---|---|---|---|---|---|"]
         for m, per in torch_res["results"].items():
             for c, r in per.items():
+                b = bench.get((m, int(c)))
                 errs = ", ".join(f"{k} {v:.1e}" for k, v in r["check_rel_err"].items())
+                errs += f"; from W0 instead: {r['check_rel_err_from_w0']:.1e}"
                 L.append(f"| {m} | {context_label(int(c))} | {fmt(r['eager_p50_ms'])} | "
                          f"{fmt(r['compiled_p50_ms'], none='n/a')} | {fmt(r['engine_p50_ms'])} | "
-                         f"{fmt(r['eager_over_engine'], none='n/a')}× | {fmt(r['compiled_over_engine'], none='n/a')}× | "
-                         f"{'ok' if r['check_ok'] else '**FAILED**'} ({errs}) |")
+                         f"{ratio_cell(r['eager_over_engine'])} | {ratio_cell(r['compiled_over_engine'])} | "
+                         f"{fmt(b, '.2f', 'not measured')} | {'ok' if r['check_ok'] else '**FAILED**'} ({errs}) |")
     L += ["", "## Targets (issue 8)", "", "| target | measured | |", "|---|---|---|"]
     for t in targets:
         L.append(f"| {t['target']} | {t['measured']} | {met_word(t['met'])} |")

@@ -119,3 +119,21 @@ def test_quick_files_and_a_missing_machine_file(tmp_path):
     assert s["ratio_label"] == "256/32" and s["ratio"] == pytest.approx(5.256 / 5.032)
     assert all(r["pct_of_peak"] is None for r in summary["points"])
     assert any("machine.json missing" in n for n in summary["notes"])
+
+
+def test_torch_part_transfers_the_engine_state():
+    """The PyTorch comparison at tiny contexts: the engine's state after 2 and 5 real steps,
+    loaded into the PyTorch policy, gives the engine's action (and W0 would not)."""
+    pytest.importorskip("torch")
+    pytest.importorskip("robottt._engine")
+    res = report.run_torch(["ttt_mlp"], [2, 5], threads=1, steps=2, build="context", tol=1e-4,
+                           use_compile=False, progress=False)
+    assert res["contexts"] == [2, 5] and res["compile_error"] is None
+    for c in ("2", "5"):
+        r = res["results"]["ttt_mlp"][c]
+        assert r["check_ok"], r["check_rel_err"]
+        assert r["check_rel_err"]["eager"] <= 1e-4
+        assert r["check_rel_err_from_w0"] > 1e-2
+        assert r["eager_p50_ms"] > 0 and r["engine_p50_ms"] > 0
+        assert r["eager_over_engine"] == pytest.approx(r["eager_p50_ms"] / r["engine_p50_ms"])
+        assert r["compiled_p50_ms"] is None
