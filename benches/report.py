@@ -2,7 +2,7 @@
 reads its per-step JSON, steps the same kind of checkpoint in PyTorch (eager and
 torch.compile) at 1K and 8K context, and writes a table, a plot and a summary.
 
-    .venv/bin/python benches/report.py                  # full bench (~15 min) + PyTorch (~5 min)
+    .venv/bin/python benches/report.py                  # full bench (~15 min) + PyTorch (5-7 min)
     .venv/bin/python benches/report.py --quick          # smoke: contexts 32..256
     .venv/bin/python benches/report.py --no-run --no-torch   # re-read the last bench's files
 
@@ -235,9 +235,8 @@ def evaluate_targets(rows: list, mixers: dict, torch_res: Optional[dict]) -> lis
                           met=None))
             continue
         r, m, c = min(ratios)
-        t.append(dict(target=f"engine ≥ {goal:g}× {name}",
-                      measured=f"worst {r:.2f}× ({m} {context_label(c)}); "
-                               + ", ".join(f"{mm} {context_label(cc)} {rr:.2f}×" for rr, mm, cc in sorted(ratios, key=lambda x: (x[1], x[2]))),
+        each = ", ".join(f"{mm} {context_label(cc)} {rr:.2f}×" for rr, mm, cc in sorted(ratios, key=lambda x: x[1:]))
+        t.append(dict(target=f"engine ≥ {goal:g}× {name}", measured=f"worst {r:.2f}× ({m} {context_label(c)}); {each}",
                       met=r >= goal))
     pct = [r for r in rows if r["pct_of_peak"] is not None]
     if not pct:
@@ -371,6 +370,7 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
                         dt = time.perf_counter() - a0
                         if i >= warmup and done:
                             times[k].append(dt)
+                bar.set_postfix_str(f"measured {context_label(c)}")
                 eng.restore(snap)  # the context grows on from exactly c steps
                 if eng.context_len != c:
                     raise RuntimeError(f"engine context_len {eng.context_len} after restore, expected {c}")
