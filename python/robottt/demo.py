@@ -9,8 +9,10 @@ On the CPU, with no arguments, from a fresh clone (docs/demo.md):
    with the same recipe and number of steps, in parallel, one process (one torch thread)
    per core;
 4. **export** both to ``model.safetensors`` (the trainer does; checked by the validating loader);
-5. **evaluate** both closed loop on held-out seeds (the TTT policy through ``robottt-serve``
-   when its client exists, else in process);
+5. **evaluate** both closed loop on held-out seeds: the TTT policy through ``robottt-serve``
+   (built with cargo if needed, started with the TTT checkpoint, one daemon per rollout
+   worker, stopped at the end; if it cannot be built or started the demo says why and
+   evaluates in process), the baseline in process;
 6. **report**: one table, ``demo_out/results.json``, plots (training curves, success per
    policy) and a GIF of a TTT episode.
 
@@ -66,6 +68,7 @@ class DemoConfig:
     eval_seed: int = 100_000
     execute: int = 8
     workers: int = 2
+    serve_seed: int = 0
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -278,44 +281,111 @@ def stage_export_check(runs: dict) -> None:
         print(f"{m}: {r['checkpoint']} loads and validates", flush=True)
 
 
-def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict) -> dict:
-    """Closed-loop evaluation of both checkpoints (the TTT one through the daemon when it
-    exists); cached by checkpoint content and evaluation arguments."""
-    from robottt.rollout.drivers import DriverUnavailable
+def _eval_key(cfg: DemoConfig, ckpt: Path, via_daemon: bool) -> str:
+    eargs = {"task": cfg.task, "task_kwargs": cfg.task_kwargs, "episodes": cfg.eval_episodes,
+             "seed": cfg.eval_seed, "execute": cfg.execute, "via_daemon": via_daemon}
+    if via_daemon:
+        from robottt.rollout.serve import SIM_GUARD_ARGS
+
+        eargs["serve_args"] = list(SIM_GUARD_ARGS) + ["--seed", str(cfg.serve_seed)]
+    return _key({"ckpt": hashlib.sha256(ckpt.read_bytes()).hexdigest(), "eval": eargs,
+                 "src": _source_hash("rollout", "sim", "model")})
+
+
+def _evaluate_one(cfg: DemoConfig, ckpt: Path, d: Path, m: str, via_daemon: bool, robots=None) -> dict:
     from robottt.rollout.evaluate import evaluate, write_results
     from robottt.sim import viewer
+
+    kw = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute=cfg.execute, workers=cfg.workers,
+              out_dir=d, task_kwargs=cfg.task_kwargs, keep_episodes=True, progress=cfg.progress,
+              desc=f"eval {m}{' (daemon)' if via_daemon else ''}")
+    res = evaluate(ckpt, cfg.task, via_daemon=via_daemon, robots=robots, **kw)
+    episodes = res.pop("_episodes")
+    write_results(res, d / "results.json")
+    pick = next((e for e in episodes if e.success), episodes[0])
+    viewer.to_gif(pick, d / "sample.gif", scale=3)
+    return res
+
+
+def _cached_eval(d: Path) -> Optional[dict]:
+    if (d / "results.json").exists() and (d / "sample.gif").exists():
+        res = json.loads((d / "results.json").read_text())
+        res["eval_dir"] = str(d)
+        return res
+    return None
+
+
+def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict) -> dict:
+    """Closed-loop evaluation of both checkpoints, cached by checkpoint content and evaluation
+    arguments. The TTT policy goes through ``robottt-serve``: the daemon is built if needed
+    (cargo, idempotent), started with the TTT checkpoint (one daemon per worker), the
+    episodes run through ``robottt.client``, and the daemons are stopped whatever happens.
+    If the daemon cannot be had (no client, no cargo, a failed build or start), the reason
+    is printed and the TTT policy is evaluated in process (``"via_daemon": false``)."""
+    from robottt.rollout.drivers import DriverUnavailable
 
     out = {}
     for m in MIXERS:
         ckpt = Path(runs[m]["checkpoint"])
-        via_daemon = m == "ttt_mlp" and caps["daemon client"] is None
-        eargs = {"task": cfg.task, "task_kwargs": cfg.task_kwargs, "episodes": cfg.eval_episodes,
-                 "seed": cfg.eval_seed, "execute": cfg.execute, "via_daemon": via_daemon}
-        key = _key({"ckpt": hashlib.sha256(ckpt.read_bytes()).hexdigest(), "eval": eargs,
-                    "src": _source_hash("rollout", "sim", "model")})
-        d = cache / f"eval-{m}-{key}"
-        if (d / "results.json").exists() and (d / "sample.gif").exists():
+        want_daemon = m == "ttt_mlp"
+        if want_daemon and caps["daemon client"] is not None:
+            print(f"daemon client unavailable ({caps['daemon client']}); evaluating {m} in process", flush=True)
+            want_daemon = False
+        if want_daemon:
+            d = cache / f"eval-{m}-daemon-{_eval_key(cfg, ckpt, True)}"
+            cached = _cached_eval(d)
+            if cached is not None:
+                print(f"reusing {m} evaluation {d / 'results.json'} (through robottt-serve)", flush=True)
+                out[m] = cached
+                continue
+            try:
+                out[m] = _evaluate_via_daemon(cfg, ckpt, d, m)
+                out[m]["eval_dir"] = str(d)
+                continue
+            except (DriverUnavailable, _daemon_errors()) as e:
+                print(f"robottt-serve unavailable: {type(e).__name__}: {e}\n-> evaluating {m} in process instead "
+                      f"(results.json says \"via_daemon\": false)", flush=True)
+        d = cache / f"eval-{m}-{_eval_key(cfg, ckpt, False)}"
+        cached = _cached_eval(d)
+        if cached is not None:
             print(f"reusing {m} evaluation {d / 'results.json'}", flush=True)
-            out[m] = json.loads((d / "results.json").read_text())
-            out[m]["eval_dir"] = str(d)
+            out[m] = cached
             continue
-        kw = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute=cfg.execute, workers=cfg.workers,
-                  out_dir=d, task_kwargs=cfg.task_kwargs, keep_episodes=True, progress=cfg.progress,
-                  desc=f"eval {m}")
-        try:
-            res = evaluate(ckpt, cfg.task, via_daemon=via_daemon, **kw)
-        except DriverUnavailable as e:
-            if not via_daemon:
-                raise
-            print(f"daemon evaluation unavailable ({e}); evaluating {m} in process", flush=True)
-            res = evaluate(ckpt, cfg.task, via_daemon=False, **kw)
-        episodes = res.pop("_episodes")
-        write_results(res, d / "results.json")
-        pick = next((e for e in episodes if e.success), episodes[0])
-        viewer.to_gif(pick, d / "sample.gif", scale=3)
-        res["eval_dir"] = str(d)
-        out[m] = res
+        out[m] = _evaluate_one(cfg, ckpt, d, m, via_daemon=False)
+        out[m]["eval_dir"] = str(d)
     return out
+
+
+def _daemon_errors() -> type:
+    """The client's error base class (a daemon that stops answering mid-run), if importable."""
+    try:
+        from robottt.client import DaemonError
+
+        return DaemonError
+    except Exception:  # the client is not usable in this build: nothing of it can be raised
+        from robottt.rollout.drivers import DriverUnavailable
+
+        return DriverUnavailable
+
+
+def _evaluate_via_daemon(cfg: DemoConfig, ckpt: Path, d: Path, m: str) -> dict:
+    from robottt.rollout.evaluate import write_results
+    from robottt.rollout.serve import serve_binary, serve_many
+
+    exe = serve_binary(quiet=not cfg.progress)
+    n = min(cfg.workers, cfg.eval_episodes)
+    t = time.perf_counter()
+    print(f"starting {n} robottt-serve daemon(s) with {ckpt} (one per rollout worker; logs in {d / 'daemon_logs'})",
+          flush=True)
+    with serve_many(exe, ckpt, n, log_dir=d / "daemon_logs", seed=cfg.serve_seed, prefix="demo") as daemons:
+        print(f"  ready in {time.perf_counter() - t:.1f} s: robots {', '.join(x.robot for x in daemons)}", flush=True)
+        res = _evaluate_one(cfg, ckpt, d, m, via_daemon=True, robots=[x.robot for x in daemons])
+    codes = [x.returncode for x in daemons]
+    print(f"  robottt-serve stopped (exit status {', '.join(map(str, codes))})", flush=True)
+    res["daemon"] = {"binary": str(exe), "robots": [x.robot for x in daemons], "args": daemons[0].args[1:],
+                     "exit_codes": codes, "log_dir": str(d / "daemon_logs")}
+    write_results(res, d / "results.json")
+    return res
 
 
 def _wilson(k: int, n: int, z: float = 1.96) -> tuple:
@@ -347,6 +417,8 @@ def stage_report(cfg: DemoConfig, out: Path, cache: Path, runs: dict, evals: dic
                      for m, e in evals.items()},
         "latency_ms": {"p50": lat["p50"], "p99": lat["p99"]},
         "via_daemon": bool(ttt["via_daemon"]),
+        "daemon": ttt.get("daemon"),
+        "daemon_stats": ttt.get("daemon_stats"),
         "train_minutes": t_train / 60.0,
         "chance": 1.0 / int(cfg.task_kwargs.get("n_targets", 4)) if cfg.task == "reach-cued" else None,
         "train": {"episodes": cfg.train_episodes, "steps": cfg.steps, "batch_size": cfg.batch_size,

@@ -1,8 +1,13 @@
-"""The demo pipeline, fast: record → train (both mixers, in parallel) → export → evaluate → report,
-with a narrowed tiny config, a few episodes and a few steps; then a second run reuses it all."""
+"""The demo pipeline, fast: record → train (both mixers, in parallel) → export → evaluate (the
+TTT policy through a robottt-serve the demo starts and stops, the baseline in process) →
+report, with a narrowed tiny config, a few episodes and a few steps; then a second run
+reuses it all, and a run whose daemon cannot start falls back to evaluating in process."""
 
 import json
 import os
+import shutil
+import uuid
+from pathlib import Path
 
 import pytest
 
@@ -11,6 +16,19 @@ torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
 from robottt.demo import MIXERS, DemoConfig, _key, data_spec, run, train_args  # noqa: E402
+from robottt.rollout.serve import DaemonUnavailable, ServeProcess, serve_binary  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def serve_exe():
+    """The daemon the demo will use (built with cargo, release, if needed), or None where this
+    machine cannot have one (no cargo, not a checkout): then the demo's fallback is tested."""
+    try:
+        return serve_binary(quiet=True)
+    except DaemonUnavailable as e:
+        if shutil.which("cargo") is None and "ROBOTTT_SERVE" not in os.environ:
+            pytest.skip(f"no robottt-serve on this machine: {e}")
+        raise  # cargo (or ROBOTTT_SERVE) is here: the daemon path must work
 
 
 def fast_config(out) -> DemoConfig:
@@ -25,10 +43,20 @@ def fast_config(out) -> DemoConfig:
     )
 
 
-def test_demo_pipeline_end_to_end_and_cached(tmp_path, capsys):
+def test_serve_process_reports_a_failed_start(serve_exe, tmp_path):
+    bad = tmp_path / "not-a-checkpoint.safetensors"
+    bad.write_bytes(b"nonsense")
+    with pytest.raises(DaemonUnavailable, match="exited with status 1 before it was ready"):
+        ServeProcess(serve_exe, bad, f"pytest-pipeline-{uuid.uuid4().hex[:8]}")
+
+
+def test_demo_pipeline_end_to_end_and_cached(serve_exe, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("ROBOTTT_SERVE", str(serve_exe))  # what the fixture found (or built)
     cfg = fast_config(tmp_path / "demo_out")
     res = run(cfg)
     out = tmp_path / "demo_out"
+    log = capsys.readouterr().out
+    assert "robottt-serve stopped (exit status 0)" in log, log
 
     # results.json: the documented schema, consistent with the per-policy rollouts.
     saved = json.loads((out / "results.json").read_text())
@@ -44,7 +72,23 @@ def test_demo_pipeline_end_to_end_and_cached(tmp_path, capsys):
         steps = [json.loads(line)["step"] for line in (out / f"metrics_{m}.jsonl").read_text().splitlines()]
         assert steps == [1, 2, 3]
     assert saved["latency_ms"]["p50"] > 0 and saved["latency_ms"]["p99"] >= saved["latency_ms"]["p50"]
-    assert isinstance(saved["via_daemon"], bool) and saved["train_minutes"] > 0
+    assert saved["train_minutes"] > 0
+
+    # The TTT policy went through the daemon the demo started, and the daemon was stopped
+    # cleanly; it answered every step with a policy chunk and logged every episode to MCAP.
+    assert saved["via_daemon"] is True
+    ttt = json.loads((out / "rollout_ttt_mlp.json").read_text())
+    assert ttt["engine"] == "daemon" and ttt["via_daemon"] is True
+    assert json.loads((out / "rollout_none.json").read_text())["via_daemon"] is False
+    assert saved["daemon"]["exit_codes"] == [0] and saved["daemon"]["binary"] == str(serve_exe)
+    lengths = [e["length"] for e in ttt["per_episode"]]
+    (stats,) = saved["daemon_stats"].values()
+    assert stats["ok"] == sum(lengths) and stats["holds"] == 0
+    logs = sorted((Path(saved["daemon"]["log_dir"]) / "daemon0").glob("*.mcap"))
+    assert len(logs) == cfg.eval_episodes, logs
+    from robottt.episode_log import read_episode
+
+    assert sorted(len(read_episode(str(p))) for p in logs) == sorted(lengths)
     assert saved == {k: v for k, v in res.items()}
     for name in ("training_curves.png", "success.png", "sample_ttt_mlp.gif"):
         assert (out / name).stat().st_size > 0, name
@@ -53,7 +97,6 @@ def test_demo_pipeline_end_to_end_and_cached(tmp_path, capsys):
     ckpts = [saved["policies"][m]["checkpoint"] for m in MIXERS]
     assert ckpts[0] != ckpts[1]
     mtimes = [os.stat(c).st_mtime_ns for c in ckpts]
-    capsys.readouterr()
     again = run(cfg)
     log = capsys.readouterr().out
     for m in MIXERS:
@@ -68,3 +111,13 @@ def test_demo_pipeline_end_to_end_and_cached(tmp_path, capsys):
     changed = fast_config(tmp_path / "demo_out")
     changed.train_episodes = 4
     assert _key(data_spec(changed)) != _key(data_spec(cfg))
+
+    # A daemon that cannot be had (here: a binary that does not exist) is said, and the TTT
+    # policy is evaluated in process instead; the run still completes.
+    monkeypatch.setenv("ROBOTTT_SERVE", str(tmp_path / "no-such-robottt-serve"))
+    other = fast_config(tmp_path / "demo_out")
+    other.eval_seed = cfg.eval_seed + 10
+    fallback = run(other)
+    log = capsys.readouterr().out
+    assert "robottt-serve unavailable" in log and "evaluating ttt_mlp in process instead" in log
+    assert fallback["via_daemon"] is False and fallback["policies"]["ttt_mlp"]["episodes"] == 2

@@ -135,7 +135,11 @@ def test_run_episode_applies_the_adopted_chunk_and_times_every_step(env):
     home = MarkerDriver().home[0]
     t = np.arange(len(ep))
     plan_t, k = (t // 3) * 3, t % 3
-    np.testing.assert_allclose(ep.action[:, 0], home + 0.01 * plan_t + 0.001 * k, atol=1e-6)
+    # The adopted chunk's rows are applied once the go lamp is on; before it the station's
+    # interlock holds the arms at home (the chunks are adopted and logged all the same).
+    wait = FAST["cue_steps"] + FAST["delay_steps"]
+    expected = np.where(t < wait, home, home + 0.01 * plan_t + 0.001 * k)
+    np.testing.assert_allclose(ep.action[:, 0], expected, atol=1e-6)
     # Every step's own chunk is logged, also between re-plans.
     np.testing.assert_allclose(ep.action_chunk[:, 0, 0], home + 0.01 * t, atol=1e-6)
     assert res.latency_ms == pytest.approx([1.0] * len(ep))
@@ -223,26 +227,32 @@ def test_leak_warning_when_an_open_loop_chunk_spans_the_delay():
 
 def test_fixed_layout_hides_the_cue_from_a_memoryless_policy():
     """With ``layout_seed`` only the cue varies; after the cue phase the frames are the same
-    whatever the cue was, so a policy without memory cannot beat chance."""
+    whatever the cue was, and (the hold interlock) so is the pose, even when the policy's
+    commands during cue and delay depend on the cue: a policy without memory sees the same
+    observation at the go signal for every cue, so it cannot beat chance."""
     from robottt.sim import yam
 
     e = make("reach-cued", seed=0, cameras=("top",), image_size=48, layout_seed=3, **FAST)
     try:
-        firsts, acts, cues, pads = [], [], set(), []
+        firsts, acts, states, cues, pads = [], [], [], set(), []
         for seed in range(12):
             obs, _ = e.reset(seed=seed)
             cues.add(e.layout.cue)
             pads.append(e.layout.pads.copy())
             firsts.append(obs["images"])
-            for _ in range(FAST["cue_steps"] + FAST["delay_steps"]):
-                obs, *_ = e.step(yam.home_action())
+            for t in range(FAST["cue_steps"] + FAST["delay_steps"]):
+                a = yam.home_action()
+                a[0 if e.layout.cue < 2 else 7] += 0.2 * (e.layout.cue + 1)  # a cue-dependent command
+                obs, *_ = e.step(a)
             acts.append(obs["images"])
+            states.append(obs["state"])
         assert len(cues) >= 3
         for p in pads[1:]:
             np.testing.assert_array_equal(pads[0], p)
         assert any(not np.array_equal(firsts[0], f) for f in firsts[1:])  # the cue shows at first
-        for a in acts[1:]:
+        for a, s in zip(acts[1:], states[1:]):
             np.testing.assert_array_equal(acts[0], a)  # and is gone when acting starts
+            np.testing.assert_array_equal(states[0], s)  # the body does not carry it either
     finally:
         e.close()
 

@@ -86,6 +86,50 @@ def test_same_seed_same_episode(name, kw):
     assert len(c) != len(a) or any(not np.array_equal(x[0]["images"], y[0]["images"]) for x, y in zip(a, c))
 
 
+def test_reach_cued_interlock_holds_the_arms_until_the_go_lamp():
+    """The hold interlock: during cue and delay reach-cued applies the home pose whatever the
+    policy commands, so the pose (and every frame) at the go signal is the same for every
+    cue, even for a policy whose commands depend on the cue. Without the interlock the same
+    commands move the arm: the body would carry the cue past the delay."""
+    kw = {"n_targets": 4, "cue_steps": 3, "delay_steps": 4, "layout_seed": 3}
+    home = yam.home_action()
+
+    def wild(cue, t):  # cue-dependent commands, large enough to move any joint
+        a = home.copy()
+        a[[0, 1, 7, 8]] += 0.25 * (cue + 1) * np.array([1.0, -0.5, -1.0, 0.5]) * min(1.0, 0.3 * (t + 1))
+        return a
+
+    for hold in (True, False):
+        env = make("reach-cued", seed=0, cameras=("top",), image_size=32, hold_until_go=hold, **kw)
+        at_go = []
+        for cue in range(4):
+            obs, info = env.reset(seed=5, options={"cue": cue})
+            applied = []
+            for t in range(kw["cue_steps"] + kw["delay_steps"]):
+                assert env.phase in ("cue", "delay")
+                obs, _, term, trunc, info = env.step(wild(cue, t))
+                assert not (term or trunc)
+                applied.append(info["applied_action"])
+            assert env.phase == "act"
+            at_go.append((obs["state"].copy(), obs["images"].copy()))
+            if hold:
+                np.testing.assert_allclose(np.array(applied), np.repeat(home[None], len(applied), 0), atol=1e-6)
+                np.testing.assert_allclose(obs["state"], home, atol=2e-3)
+            # In the act phase the commands are applied again.
+            obs, _, _, _, info = env.step(wild(cue, 99))
+            np.testing.assert_allclose(info["applied_action"], np.clip(wild(cue, 99), env.lo, env.hi), atol=1e-6)
+        env.close()
+        states = np.array([s for s, _ in at_go])
+        if hold:
+            for s, img in at_go[1:]:
+                np.testing.assert_array_equal(s, at_go[0][0])
+                np.testing.assert_array_equal(img, at_go[0][1])
+        else:
+            assert np.abs(states[3] - states[0]).max() > 0.1, "without the interlock the commands move the arm"
+    with pytest.raises(ValueError, match="hold_until_go"):
+        make("reach-cued", seed=0, render=False, hold_until_go=1)
+
+
 @pytest.mark.parametrize("name,kw,cues", [
     ("reach-cued", {"n_targets": 4}, (0, 3)),
     ("sequence-recall", {"k": 3}, ([0, 5, 2], [7, 1, 4])),

@@ -20,6 +20,9 @@ def parse_args(argv=None):
     p.add_argument("--engine", default="auto", choices=["auto", "rust", "torch"],
                    help="auto: the Rust engine where built, else torch")
     p.add_argument("--via-daemon", action="store_true", help="through robottt-serve (robottt.client)")
+    p.add_argument("--robot", action="append", default=None,
+                   help="--via-daemon: the robot name a running robottt-serve serves (repeat it for one daemon "
+                        "per worker; default yam-bimanual)")
     p.add_argument("--workers", type=int, default=2, help="worker processes, one policy each")
     p.add_argument("--out", type=Path, default=Path("rollout_out"), help="results.json and episodes/ go here")
     p.add_argument("--n-targets", type=int, help="reach-cued: number of pads")
@@ -40,7 +43,7 @@ def main(argv=None) -> int:
     try:
         res = evaluate(a.checkpoint, task=a.task, episodes=a.episodes, seed=a.seed, execute=a.execute,
                        engine=a.engine, via_daemon=a.via_daemon, workers=a.workers, out_dir=a.out,
-                       task_kwargs=kw, progress=not a.no_progress)
+                       task_kwargs=kw, progress=not a.no_progress, robots=a.robot)
     except (ValueError, DriverUnavailable) as e:
         print(f"robottt.rollout: error: {e}", file=sys.stderr)
         return 2

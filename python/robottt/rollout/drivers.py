@@ -160,7 +160,10 @@ class DaemonDriver(_NoiseMixin):
     """A running ``robottt-serve``: observations out, action chunks back over iceoryx2.
 
     The daemon owns the policy (it was started with the checkpoint); this side only needs
-    the checkpoint's metadata for the chunk shape.
+    the checkpoint's metadata for the chunk shape. The daemon draws its own noise (seeded
+    with its ``--seed`` at every episode start, docs/serve.md), so the noise this driver
+    puts in an observation is ignored there. A hold answer (the daemon refused the
+    observation) is executed as the robot would: its hold chunk, counted in ``holds``.
     """
 
     name = "daemon"
@@ -178,12 +181,22 @@ class DaemonDriver(_NoiseMixin):
             ) from None
         cfg = info["config"]
         self._init_noise(cfg["horizon"], cfg["action_dim"], seed)
+        self.holds = 0
 
     def reset(self) -> None:
         self.client.reset()
 
     def step(self, obs: dict) -> np.ndarray:
-        return np.asarray(self.client.step(obs), dtype=np.float32).reshape(self.horizon, self.action_dim)
+        from robottt.client import HoldError
+
+        try:
+            chunk = self.client.step(obs)
+        except HoldError as e:
+            if e.hold is None:
+                raise
+            self.holds += 1
+            chunk = e.hold
+        return np.asarray(chunk, dtype=np.float32).reshape(self.horizon, self.action_dim)
 
     def observe_context(self, obs: dict) -> None:
         self.client.observe_context(obs)
@@ -209,9 +222,10 @@ def resolve_engine(engine: str) -> str:
 
 def make_driver(checkpoint, engine: str = "auto", via_daemon: bool = False, seed: int = 0,
                 threads: int = 1, robot: Optional[str] = "yam-bimanual"):
-    """The driver for ``checkpoint``: through the daemon, the Rust engine or PyTorch."""
+    """The driver for ``checkpoint``: through the daemon (serving ``robot``, default
+    ``yam-bimanual``), the Rust engine or PyTorch."""
     if via_daemon:
-        return DaemonDriver(checkpoint, seed=seed, robot=robot)
+        return DaemonDriver(checkpoint, seed=seed, robot=robot or "yam-bimanual")
     engine = resolve_engine(engine)
     if engine == "rust":
         return EngineDriver(checkpoint, seed=seed)

@@ -65,7 +65,8 @@ def leak_warning(task: str, task_kwargs: dict, execute: int) -> Optional[str]:
 _W: dict = {}
 
 
-def _worker_init(spec: dict) -> None:
+def _worker_init(spec: dict, robots=None) -> None:
+    """``robots``: a queue of daemon robot names (via the daemon); each worker takes its own."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
@@ -74,7 +75,8 @@ def _worker_init(spec: dict) -> None:
 
     _W["env"] = make(spec["task"], seed=0, cameras=tuple(spec["cameras"]), image_size=spec["image_size"],
                      **spec["task_kwargs"])
-    _W["driver"] = make_driver(spec["checkpoint"], engine=spec["engine"], via_daemon=spec["via_daemon"])
+    robot = robots.get(timeout=60) if spec["via_daemon"] else None
+    _W["driver"] = make_driver(spec["checkpoint"], engine=spec["engine"], via_daemon=spec["via_daemon"], robot=robot)
     _W["writer"] = episode_writer()[0] if spec["log_dir"] else None
     _W["spec"] = spec
 
@@ -90,13 +92,17 @@ def _worker_job(seed: int):
 
 
 def _run_jobs(spec: dict, seeds: Sequence[int], workers: int, progress: bool, desc: str):
+    import queue
+
     from tqdm import tqdm
 
     out = []
     bar = tqdm(total=len(seeds), desc=desc, unit="ep", disable=not progress, dynamic_ncols=True)
     ok = 0
     if workers == 1:
-        _worker_init(spec)
+        robots = queue.Queue()
+        robots.put(spec["robots"][0])
+        _worker_init(spec, robots)
         try:
             for s in seeds:
                 out.append(_worker_job(s))
@@ -104,9 +110,15 @@ def _run_jobs(spec: dict, seeds: Sequence[int], workers: int, progress: bool, de
                 bar.update(1)
                 bar.set_postfix(success=f"{ok}/{len(out)}")
         finally:
+            if "driver" in _W:
+                _W["driver"].close()
             _W.clear()
     else:
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(spec,)) as pool:
+        ctx = mp.get_context("spawn")
+        robots = ctx.Queue()
+        for r in spec["robots"][:workers]:
+            robots.put(r)
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(spec, robots)) as pool:
             for r in pool.imap_unordered(_worker_job, list(seeds)):
                 out.append(r)
                 ok += r[0].success
@@ -146,11 +158,15 @@ def summarize(results: Sequence[EpisodeResult]) -> dict:
 def evaluate(checkpoint, task: str = "reach-cued", episodes: int = 50, seed: int = 100_000, execute: int = 8,
              engine: str = "auto", via_daemon: bool = False, workers: int = 2, out_dir=None,
              task_kwargs: Optional[dict] = None, keep_episodes: bool = False, progress: bool = True,
-             desc: Optional[str] = None) -> dict:
+             desc: Optional[str] = None, robots: Optional[Sequence[str]] = None) -> dict:
     """Evaluate ``checkpoint`` closed loop; returns the results dict (and, with
     ``keep_episodes``, the in-memory episodes under ``"_episodes"``, not written to JSON).
 
     ``out_dir``: where the episode logs go (``<out_dir>/episodes/``); None: no logs.
+    ``via_daemon``: through running ``robottt-serve`` daemons serving ``checkpoint``, one
+    per worker, under the robot names ``robots`` (default ``["yam-bimanual"]``): a daemon
+    holds one policy state, so there are at most ``len(robots)`` workers. The daemons'
+    counters (``stats``) go into the results as ``daemon_stats``.
     """
     from robottt.sim import TASK_NAMES
 
@@ -166,8 +182,13 @@ def evaluate(checkpoint, task: str = "reach-cued", episodes: int = 50, seed: int
     if not 1 <= execute <= cfg["horizon"]:
         raise ValueError(f"execute must be in [1, horizon={cfg['horizon']}], got {execute}")
     engine_name = "daemon" if via_daemon else resolve_engine(engine)
-    # Fail here, not in every worker: build one driver (and drop it) to check it loads.
-    make_driver(checkpoint, engine=engine_name if not via_daemon else "auto", via_daemon=via_daemon).close()
+    robots = list(robots) if robots else ["yam-bimanual"]
+    if via_daemon:
+        workers = min(workers, len(robots))
+    # Fail here, not in every worker: build one driver per daemon (and drop it) to check it answers.
+    for robot in (robots[:workers] if via_daemon else [None]):
+        make_driver(checkpoint, engine=engine_name if not via_daemon else "auto", via_daemon=via_daemon,
+                    robot=robot).close()
     writer, note = episode_writer()
     log_dir = None
     if out_dir is not None and writer is not None:
@@ -178,7 +199,8 @@ def evaluate(checkpoint, task: str = "reach-cued", episodes: int = 50, seed: int
     spec = {"checkpoint": str(checkpoint), "task": task, "task_kwargs": task_kwargs,
             "cameras": list(info["camera_names"]), "image_size": int(cfg["image_size"]),
             "engine": engine_name if not via_daemon else "auto", "via_daemon": via_daemon, "execute": int(execute),
-            "log_dir": None if log_dir is None else str(log_dir), "keep_episodes": keep_episodes}
+            "log_dir": None if log_dir is None else str(log_dir), "keep_episodes": keep_episodes,
+            "robots": robots}
     seeds = list(range(seed, seed + episodes))
     t0 = time.perf_counter()
     runs = _run_jobs(spec, seeds, min(workers, episodes), progress, desc or f"rollout {cfg['mixer']}")
@@ -201,12 +223,23 @@ def evaluate(checkpoint, task: str = "reach-cued", episodes: int = 50, seed: int
         "wall_s": wall,
         "per_episode": [r.to_dict() for r in results],
     }
+    if via_daemon:
+        out["daemon_stats"] = {r: _daemon_stats(checkpoint, r) for r in robots[: min(workers, episodes)]}
     warn = leak_warning(task, task_kwargs, execute)
     if warn:
         out["warning"] = warn
     if keep_episodes:
         out["_episodes"] = [e for _, e in runs]
     return out
+
+
+def _daemon_stats(checkpoint, robot: str) -> dict:
+    """The daemon's counters after the run (policy steps, holds, clamped steps, latency)."""
+    drv = make_driver(checkpoint, via_daemon=True, robot=robot)
+    try:
+        return {k: v for k, v in drv.client.stats().items() if isinstance(v, (int, float, str, bool)) and k != "message"}
+    finally:
+        drv.close()
 
 
 def write_results(results: dict, path) -> Path:

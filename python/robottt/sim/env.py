@@ -278,6 +278,8 @@ class StationEnv:
             self._hand["pos"] = hand_pos
             self.data.mocap_pos[self._hand_mocap] = hand_pos
             self._hand_grip = grip
+        elif self.phase in ("cue", "delay") and getattr(self.task, "hold_until_go", False):
+            a = yam.home_action()  # the interlock: the arms wait at home for the go lamp
         elif self.dagger:
             a, source = self._dagger_filter(a)
         self.last_action = a

@@ -114,6 +114,12 @@ class ReachCued(Task):
     ``layout_seed``: if given, every episode has the pad layout of that seed (a fixed
     station) and only the cue follows the episode seed; the task then asks for memory
     alone, not for reaching pads anywhere on the table.
+
+    ``hold_until_go`` (default True): an interlock, as a real station's would be: during
+    the cue and the delay the arms are held at home whatever the policy commands (the
+    applied action is the home pose). Without it a policy that moves during the cue can
+    keep the cue in its own pose and read it back after the lit pad goes dark, so a
+    memoryless policy could beat chance through its body (docs/demo.md).
     """
 
     name = "reach-cued"
@@ -121,7 +127,7 @@ class ReachCued(Task):
     preroll_instruction = "touch the pad the hand touched"
 
     def __init__(self, n_targets: int = 4, cue_steps: int = 10, delay_steps: int = 10, act_steps: int = 45,
-                 layout_seed=None) -> None:
+                 layout_seed=None, hold_until_go: bool = True) -> None:
         n_slots = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y) * 2
         if not 2 <= int(n_targets) <= n_slots:
             raise ValueError(f"n_targets must be in [2, {n_slots}], got {n_targets}")
@@ -133,6 +139,9 @@ class ReachCued(Task):
         self.n_pads = int(n_targets)
         self.cue_steps, self.delay_steps, self.act_steps = int(cue_steps), int(delay_steps), int(act_steps)
         self.layout_seed = None if layout_seed is None else int(layout_seed)
+        if not isinstance(hold_until_go, bool):
+            raise ValueError(f"hold_until_go must be a bool, got {hold_until_go!r}")
+        self.hold_until_go = hold_until_go
 
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
