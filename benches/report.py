@@ -49,6 +49,7 @@ from typing import Optional
 ROOT = Path(__file__).resolve().parent.parent
 MIXERS = ("ttt_mlp", "ttt_linear", "gdn", "kv_attention", "none")
 FLAT_MIXERS = ("ttt_mlp", "ttt_linear", "gdn")  # the fixed-size states: latency must stay flat
+BENCH_INSTRUCTION = "put the red part in the left socket"
 TARGET = dict(flat_ratio=1.03, tail=1.5, eager=5.0, compiled=2.0, peak_pct=40.0)
 
 
@@ -396,6 +397,43 @@ def compile_failure(e: Exception) -> str:
     return f"{type(e).__name__}: {first}" if first else type(e).__name__
 
 
+def torch_flop_counts(pairs: list, instruction: str) -> dict:
+    """{(mixer, context): FLOPs of one step} counted by torch's FlopCounterMode on the eager
+    policy (matmul-type ops: 2·m·n·k each), a check of the bench's count from the config.
+
+    Only kv_attention's count depends on the context (attention over the cache, linear in
+    its length): it is counted at contexts 1 and 2 and extended linearly; the others are
+    counted once after a few steps.
+    """
+    import numpy as np
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from robottt.model import PolicyConfig, RoboTTTPolicy
+
+    out = {}
+    for mixer in dict.fromkeys(m for m, _ in pairs):
+        cfg = PolicyConfig.preset("small", mixer=mixer)
+        policy = RoboTTTPolicy(cfg).eval()
+        s = cfg.image_size
+        o = {"images": np.random.default_rng(0).integers(0, 256, (cfg.n_cams, s, s, 3), dtype=np.uint8),
+             "state": np.zeros(cfg.state_dim, np.float32), "instruction": instruction, "is_first": True}
+        counts = {}
+        with torch.inference_mode():
+            for k in (1, 2):
+                policy.reset()
+                policy.step(o)
+                for _ in range(k - 1):
+                    policy.step(dict(o, is_first=False))
+                with FlopCounterMode(display=False) as fc:
+                    policy.step(dict(o, is_first=False))
+                counts[k] = float(fc.get_total_flops())
+        for m, c in pairs:
+            if m == mixer:
+                out[(m, c)] = counts[1] + (c - 1) * (counts[2] - counts[1])
+    return out
+
+
 # ---- outputs --------------------------------------------------------------------------------
 
 def ratio_cell(x: Optional[float]) -> str:
@@ -413,15 +451,24 @@ def markdown(rows: list, mixers: dict, targets: list, machine: Optional[dict], t
     L.append(f"Load average when the report was written: {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f} "
              f"({os.cpu_count()} CPUs){' — quick run (small contexts)' if quick else ''}.")
     L += ["", "p50, p99: nearest-rank percentiles of the steps measured after really running `context` steps. "
-          "GFLOP/s = FLOPs of one step / p50.", ""]
+          "GFLOP/step: the bench's count from the config; GFLOP/s = that / p50"
+          + ("; torch-counted: torch's FlopCounterMode on the eager step, a check." if
+             any(r.get("torch_counted_flops") for r in rows) else "."), ""]
     has_crit = any(r["criterion_median_ms"] is not None for r in rows)
+    has_count = any(r.get("torch_counted_flops") for r in rows)
     head = ["mixer", "context", "steps", "p50 ms", "p99 ms", "p99/p50", "fast weights", "KV cache",
-            "GFLOP/s", "% peak"] + (["criterion median ms"] if has_crit else [])
+            "GFLOP/step", "GFLOP/s", "% peak"] + (["torch-counted GFLOP/step"] if has_count else []) \
+        + (["criterion median ms"] if has_crit else [])
     L += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["mixer"], context_label(r["context"]), str(r["n_steps"]), fmt(r["p50_ms"], ".3f"),
                  fmt(r["p99_ms"], ".3f"), fmt(r["p99_over_p50"]), human_bytes(r["fast_weights_bytes"]),
-                 human_bytes(r["kv_cache_bytes"]), fmt(r["gflops"], ".1f"), fmt(r["pct_of_peak"], ".1f")]
+                 human_bytes(r["kv_cache_bytes"]),
+                 fmt(r["flops_per_step"] / 1e9 if r["flops_per_step"] else None, ".3f"),
+                 fmt(r["gflops"], ".1f"), fmt(r["pct_of_peak"], ".1f")]
+        if has_count:
+            c = r.get("torch_counted_flops")
+            cells.append(fmt(c / 1e9 if c else None, ".3f"))
         if has_crit:
             cells.append(fmt(r["criterion_median_ms"], ".3f"))
         L.append("| " + " | ".join(cells) + " |")
@@ -500,6 +547,25 @@ def plot(rows: list, mixers: dict, torch_res: Optional[dict], machine: Optional[
     plt.close(fig)
 
 
+def add_flop_check(rows: list, notes: list) -> None:
+    """rows[i]["torch_counted_flops"]: torch's count of the same step (see torch_flop_counts)."""
+    instr = {r.get("instruction") for r in rows}
+    instruction = instr.pop() if len(instr) == 1 and None not in instr else BENCH_INSTRUCTION
+    if None in {r.get("instruction") for r in rows}:
+        notes.append(f"FLOP check: the bench files name no instruction; counted with {BENCH_INSTRUCTION!r} "
+                     "(that of benches/policy_step.rs)")
+    counts = torch_flop_counts([(r["mixer"], r["context"]) for r in rows], instruction)
+    off = []
+    for r in rows:
+        r["torch_counted_flops"] = counts.get((r["mixer"], r["context"]))
+        if r["flops_per_step"] and r["torch_counted_flops"]:
+            q = r["flops_per_step"] / r["torch_counted_flops"]
+            if abs(q - 1) > 0.10:
+                off.append(f"{r['mixer']} {context_label(r['context'])} {q:.2f}")
+    if off:
+        notes.append("bench FLOPs / torch-counted FLOPs off by more than 10%: " + ", ".join(off))
+
+
 def main(argv: Optional[list] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -538,6 +604,7 @@ def main(argv: Optional[list] = None) -> int:
                               args.torch_tol, args.torch_compile, progress=not args.no_progress)
         if not all(r["check_ok"] for per in torch_res["results"].values() for r in per.values()):
             notes.append("the state-transfer check failed at some point: its ratios are left out")
+        add_flop_check(rows, notes)
 
     targets = evaluate_targets(rows, mixers, torch_res)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -97,7 +97,7 @@ def test_report_table_from_bench_files(tmp_path):
     assert met["≥ 40% of GEMM peak at every point"] is False
 
     md = (out / "latency_vs_context.md").read_text()
-    assert "| ttt_mlp | 8K | 100 | 10.200 | 12.240 | 1.20 |" in md
+    assert "| ttt_mlp | 8K | 100 | 10.200 | 12.240 | 1.20 | 2.0 MiB | 0 B | 0.400 | 39.2 | 39.2 |" in md
     assert "| gdn | 8K/1K | 1.100 | yes |" in md
     assert "2K/1K (largest/smallest measured; 8K/1K absent)" in md
     assert "**missed**" in md and "Not run (`--no-torch`)" in md
