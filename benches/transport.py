@@ -10,10 +10,13 @@ out, a 16 x 14 float32 chunk back, one request at a time, from a Python client.
 - ``websocket``: ``benches/ws_peer.py`` (websockets + msgpack with numpy arrays, as the
   openpi policy server) on 127.0.0.1, driven by its synchronous websockets client.
 
-    .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--json out.json]
+    .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--spin-us 0,200] [--json out.json]
 
-Prints p50 / p99 / max per transport, the daemon's own latency (receive -> publish, from
-the action headers) and the ratio of the p99s.
+Each ``--spin-us`` value is one iceoryx2 run: the daemon's ``--spin-us`` and the client's
+``spin_us`` (busy-poll before sleeping on the event; 0 = sleep at once); ``200:0`` gives
+the daemon 200 us and the client none. Prints p50 / p99
+/ max per transport, the daemon's own latency (receive -> publish, from the action
+headers), the CPU both processes used per round trip, and the ratios to the websocket.
 """
 
 from __future__ import annotations
@@ -69,14 +72,20 @@ def serve_binary() -> Path:
     return target / "release" / "robottt-serve"
 
 
-def bench_iceoryx2(n: int, warmup: int) -> tuple[dict, dict]:
+def cpu_s(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far, s (``/proc/<pid>/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_iceoryx2(n: int, warmup: int, spin_us: int, client_spin_us: int) -> tuple[dict, dict]:
     from robottt.client import RobotClient
 
     robot = f"bench-{uuid.uuid4().hex[:8]}"
     proc = subprocess.Popen(
         [str(serve_binary()), "--policy", "null", "--robot", robot, "--null-cameras", str(N_CAMS),
          "--null-image-size", str(SIDE), "--null-state-dim", str(STATE_DIM), "--null-horizon", str(HORIZON),
-         "--stats-every-s", "0", "--max-velocity", "10", "--max-gripper-step", "1"],
+         "--stats-every-s", "0", "--max-velocity", "10", "--max-gripper-step", "1", "--spin-us", str(spin_us)],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     lines: list[str] = []
@@ -90,8 +99,10 @@ def bench_iceoryx2(n: int, warmup: int) -> tuple[dict, dict]:
     obs = observations(n + warmup)
     rtt, daemon_ns = [], []
     try:
-        with RobotClient(robot, timeout=5) as client:
+        with RobotClient(robot, timeout=5, spin_us=client_spin_us) as client:
             for i, o in enumerate(obs):
+                if i == warmup:
+                    cpu0 = cpu_s(os.getpid()) + cpu_s(proc.pid)
                 t0 = time.perf_counter_ns()
                 r = client.send(o)
                 t1 = time.perf_counter_ns()
@@ -100,12 +111,15 @@ def bench_iceoryx2(n: int, warmup: int) -> tuple[dict, dict]:
                 if i >= warmup:
                     rtt.append(t1 - t0)
                     daemon_ns.append(r.latency_ns)
+            cpu = cpu_s(os.getpid()) + cpu_s(proc.pid) - cpu0
     finally:
         proc.terminate()
         proc.wait(30)
         reader.join(5)
         proc.stderr.close()
-    return percentiles(np.array(rtt)), percentiles(np.array(daemon_ns))
+    ice = percentiles(np.array(rtt))
+    ice["cpu_us_per_rtt"] = cpu / n * 1e6
+    return ice, percentiles(np.array(daemon_ns))
 
 
 def bench_websocket(n: int, warmup: int) -> dict:
@@ -126,6 +140,8 @@ def bench_websocket(n: int, warmup: int) -> dict:
     rtt = []
     try:
         for i, o in enumerate(obs):
+            if i == warmup:
+                cpu0 = cpu_s(os.getpid()) + cpu_s(proc.pid)
             t0 = time.perf_counter_ns()
             chunk = client.infer({"images": o["images"], "state": o["state"], "prompt": o["instruction"]})
             t1 = time.perf_counter_ns()
@@ -133,33 +149,51 @@ def bench_websocket(n: int, warmup: int) -> dict:
                 raise SystemExit(f"bad answer from ws_peer: {chunk.shape}")
             if i >= warmup:
                 rtt.append(t1 - t0)
+        cpu = cpu_s(os.getpid()) + cpu_s(proc.pid) - cpu0
     finally:
         client.close()
         proc.terminate()
         proc.wait(30)
         proc.stdout.close()
-    return percentiles(np.array(rtt))
+    ws = percentiles(np.array(rtt))
+    ws["cpu_us_per_rtt"] = cpu / n * 1e6
+    return ws
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5000, help="timed round trips per transport")
     p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--spin-us", default="0,200",
+                   help="comma-separated spin budgets (us), DAEMON[:CLIENT] (the client's defaults to the "
+                        "daemon's), one iceoryx2 run each")
     p.add_argument("--json", type=Path, help="also write the figures here")
     a = p.parse_args(argv)
-    ice, daemon = bench_iceoryx2(a.n, a.warmup)
+    spins = [v.strip() for v in a.spin_us.split(",")]
+    load = os.getloadavg()
+    runs = {}
+    for s in spins:
+        d, _, c = s.partition(":")
+        runs[s] = bench_iceoryx2(a.n, a.warmup, int(d), int(c or d))
     ws = bench_websocket(a.n, a.warmup)
-    rows = [("iceoryx2 (robottt-serve, Python client)", ice), ("  daemon receive->publish", daemon),
-            ("websocket+msgpack (openpi-style, loopback)", ws)]
+    rows = []
+    for s, (ice, daemon) in runs.items():
+        rows += [(f"iceoryx2 (Python client), spin {s} us", ice), ("  daemon receive->publish", daemon)]
+    rows.append(("websocket+msgpack (openpi-style, loopback)", ws))
     print(f"transport round trip, 3 x {SIDE}x{SIDE} rgb8 + {STATE_DIM}-D state -> {HORIZON}x{ACTION_DIM} f32, "
-          f"null policy, n={a.n}")
-    print(f"{'':46s} {'p50':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s}  (us)")
+          f"null policy, n={a.n}, load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(f"{'':46s} {'p50':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s} {'cpu/rtt':>9s}  (us)")
     for name, r in rows:
-        print(f"{name:46s} {r['p50_us']:9.1f} {r['p90_us']:9.1f} {r['p99_us']:9.1f} {r['max_us']:9.1f}")
-    ratio = {"p50": ws["p50_us"] / ice["p50_us"], "p99": ws["p99_us"] / ice["p99_us"]}
-    print(f"websocket / iceoryx2: p50 {ratio['p50']:.1f}x, p99 {ratio['p99']:.1f}x")
+        cpu = f"{r['cpu_us_per_rtt']:9.1f}" if "cpu_us_per_rtt" in r else f"{'':9s}"
+        print(f"{name:46s} {r['p50_us']:9.1f} {r['p90_us']:9.1f} {r['p99_us']:9.1f} {r['max_us']:9.1f} {cpu}")
+    ratio = {}
+    for s, (ice, _) in runs.items():
+        ratio[s] = {"p50": ws["p50_us"] / ice["p50_us"], "p99": ws["p99_us"] / ice["p99_us"]}
+        print(f"websocket / iceoryx2 (spin {s} us): p50 {ratio[s]['p50']:.1f}x, p99 {ratio[s]['p99']:.1f}x")
     if a.json:
-        a.json.write_text(json.dumps({"iceoryx2": ice, "daemon": daemon, "websocket": ws, "ratio": ratio}, indent=2))
+        out = {"load_average": load, "websocket": ws,
+               "iceoryx2": {s: {"round_trip": ice, "daemon": d, "ratio": ratio[s]} for s, (ice, d) in runs.items()}}
+        a.json.write_text(json.dumps(out, indent=2))
     return 0
 
 

@@ -6,6 +6,7 @@
 //! Each `--spin-us` value (default `0,200`) is one run: the daemon started with that
 //! `--spin-us`, the client polling for the answer for as long before it sleeps on the
 //! event (robot-io's `Receiver::wait_spinning`); 0 is the plain blocking wait.
+//! `DAEMON:CLIENT` (e.g. `200:0`) gives the two sides different budgets.
 #![allow(clippy::print_stdout, clippy::unwrap_used, clippy::print_stderr)]
 
 use std::io::{BufRead, BufReader};
@@ -18,7 +19,7 @@ use robot_io::service::{ActionReceiver, ObservationSender, ServiceNames, create_
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut n = 20_000usize;
-    let mut spins = vec![0u64, 200];
+    let mut spins = parse_list("0,200");
     let mut i = 0;
     while i < args.len() {
         let a = &args[i];
@@ -37,12 +38,22 @@ fn main() {
     }
 }
 
-fn parse_list(v: &str) -> Vec<u64> {
-    v.split(',').map(|x| x.trim().parse().unwrap()).collect()
+/// `0,200,200:0`: spin budgets, µs, each `DAEMON[:CLIENT]` (the client's defaults to
+/// the daemon's).
+fn parse_list(v: &str) -> Vec<(u64, u64)> {
+    v.split(',')
+        .map(|x| match x.trim().split_once(':') {
+            Some((d, c)) => (d.parse().unwrap(), c.parse().unwrap()),
+            None => {
+                let d = x.trim().parse().unwrap();
+                (d, d)
+            }
+        })
+        .collect()
 }
 
-fn run(n: usize, spin_us: u64) {
-    let robot = format!("bench-rs-{}-{spin_us}", std::process::id());
+fn run(n: usize, (spin_us, client_spin_us): (u64, u64)) {
+    let robot = format!("bench-rs-{}-{spin_us}-{client_spin_us}", std::process::id());
     let mut child = Command::new(env!("CARGO_BIN_EXE_robottt-serve"))
         .args([
             "--policy",
@@ -93,7 +104,7 @@ fn run(n: usize, spin_us: u64) {
         loop {
             // `None` after a wake-up whose sample was already taken: wait again.
             let Some(s) = rx
-                .wait_spinning(&Mono, spin_us * 1_000, Duration::from_millis(500))
+                .wait_spinning(&Mono, client_spin_us * 1_000, Duration::from_millis(500))
                 .unwrap()
             else {
                 assert!(Instant::now() < deadline, "no answer to observation {seq}");
@@ -116,7 +127,7 @@ fn run(n: usize, spin_us: u64) {
     rtt.sort_unstable();
     let q = |p: f64| rtt[((p * rtt.len() as f64) as usize).min(rtt.len() - 1)] as f64 / 1e3;
     println!(
-        "iceoryx2 round trip, Rust client, spin {spin_us} us, n={}: p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us ({:.1} s, {:.2} s CPU)",
+        "iceoryx2 round trip, Rust client, spin daemon {spin_us} us client {client_spin_us} us, n={}: p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us ({:.1} s, {:.2} s CPU)",
         rtt.len(),
         q(0.5),
         q(0.9),

@@ -1,9 +1,16 @@
 """A Python client of ``robottt-serve`` over iceoryx2 shared memory (docs/serve.md).
 
 ``RobotClient("yam-bimanual")`` publishes observations on ``robottt/<robot>/observation``
-(zero-copy: the images are written once, into shared memory), sleeps on the event of
+(zero-copy: the images are written once, into shared memory), waits on
 ``robottt/<robot>/action`` until the daemon's answer to *that* observation arrives, and
 talks to ``robottt/<robot>/control`` for reset, context loading, snapshots and stats.
+
+Waiting for an answer first busy-polls the action subscriber for up to ``spin_us``
+(default :data:`DEFAULT_SPIN_US`), then sleeps on the action event: on a VM a vCPU that
+halted in that sleep takes on the order of 100 µs to wake, more than the transport
+itself, so an answer that comes within the spin is taken without a wake-up. The spin
+burns the calling core for up to ``spin_us`` per step when the answer is slower (a real
+policy); ``spin_us=0`` sleeps at once.
 
 The headers are ``ctypes`` structures with the same fields, layout and iceoryx2 type
 names as the ``#[repr(C)]`` payloads of ``robot-io`` (docs/wire-format.md).
@@ -23,6 +30,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import os
 import time
 from dataclasses import dataclass
 from typing import Optional
@@ -43,6 +51,7 @@ __all__ = [
     "ControlResponse",
     "DaemonError",
     "DaemonTimeout",
+    "DEFAULT_SPIN_US",
     "HoldError",
     "ObservationHeader",
     "REASONS",
@@ -62,6 +71,11 @@ FLAG_CONTEXT_ONLY = 1 << 1
 
 STATUS_OK = 0
 STATUS_HOLD = 1
+
+#: Default busy-poll before sleeping on the action event, µs (docs/serve.md "Spin, then
+#: sleep"): the daemon's answer to the null policy comes in about 20 µs, a small policy's
+#: in a few hundred; a slower one costs this much CPU per step for nothing.
+DEFAULT_SPIN_US = 200
 
 CMD_RESET, CMD_LOAD_CONTEXT, CMD_SNAPSHOT, CMD_RESTORE, CMD_STATS = 1, 2, 3, 4, 5
 
@@ -211,18 +225,48 @@ def _service_name(name: str):
     return iox2.ServiceName.new(name)
 
 
+_yield = getattr(os, "sched_yield", lambda: None)
+
+
+def spin_poll(poll, budget_ns: int, clock=time.monotonic_ns):
+    """Calls ``poll()`` in a busy loop until it returns something other than ``None``
+    (returned) or ``budget_ns`` have passed on ``clock`` since the call (``None``).
+
+    A budget of 0 (or less) returns ``None`` at once without polling; any other budget
+    polls at least once, and once more after the budget is spent. Exceptions of ``poll``
+    propagate. Keeps the calling core busy for up to the budget; between polls it yields
+    (``os.sched_yield``) so a loaded machine's other tasks (the daemon among them) get
+    the core, as robot-io's ``spin_poll`` does.
+    """
+    if budget_ns <= 0:
+        return None
+    start = clock()
+    while True:
+        spent = clock() - start >= budget_ns
+        value = poll()
+        if value is not None:
+            return value
+        if spent:
+            return None
+        _yield()
+
+
 class RobotClient:
     """Client of a ``robottt-serve`` serving ``robot`` (see the module docstring).
 
-    ``timeout`` (s) bounds every wait for the daemon. Use as a context manager or call
-    :meth:`close`.
+    ``timeout`` (s) bounds every wait for the daemon. ``spin_us`` (µs, default
+    :data:`DEFAULT_SPIN_US`, 0 = none) is the busy-poll for an answer before sleeping on
+    the action event. Use as a context manager or call :meth:`close`.
     """
 
-    def __init__(self, robot: str = "yam-bimanual", *, timeout: float = 5.0):
+    def __init__(self, robot: str = "yam-bimanual", *, timeout: float = 5.0, spin_us: float = DEFAULT_SPIN_US):
         if timeout <= 0:
             raise ValueError(f"timeout must be positive, got {timeout}")
+        if not 0 <= spin_us <= 100_000:
+            raise ValueError(f"spin_us must be in [0, 100000] (µs), got {spin_us}")
         self.robot = robot
         self.timeout = float(timeout)
+        self.spin_us = float(spin_us)
         self.episode_id = 0
         # Increasing across client restarts, as the daemon requires within an episode.
         self._seq = time.monotonic_ns()
@@ -344,17 +388,28 @@ class RobotClient:
         if r.reason != 0:
             raise HoldError(r.reason, r.chunk, r.observation_seq)
 
+    def _take_reply(self, seq: int) -> Optional[Reply]:
+        """The answer to observation ``seq`` if it is waiting; older answers are dropped."""
+        while True:
+            sample = self._act_sub.receive()
+            if sample is None:
+                return None
+            try:
+                reply = self._reply(sample)
+            finally:
+                sample.delete()
+            if reply is not None and reply.observation_seq == seq:
+                return reply
+
     def _wait_action(self, seq: int) -> Reply:
         deadline = time.monotonic() + self.timeout
+        reply = spin_poll(lambda: self._take_reply(seq), int(self.spin_us * 1000))
+        if reply is not None:
+            return reply
         while True:
-            while True:
-                sample = self._act_sub.receive()
-                if sample is None:
-                    break
-                reply = self._reply(sample)
-                sample.delete()
-                if reply is not None and reply.observation_seq == seq:
-                    return reply
+            reply = self._take_reply(seq)
+            if reply is not None:
+                return reply
             left = deadline - time.monotonic()
             if left <= 0:
                 raise DaemonTimeout(

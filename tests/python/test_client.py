@@ -67,3 +67,49 @@ def test_no_daemon_is_a_clear_timeout():
         assert time.monotonic() - t0 < 3
     with pytest.raises(rc.DaemonError, match="closed"):
         c.reset()
+
+
+class FakeClock:
+    """A clock that moves ``step`` ns at every reading."""
+
+    def __init__(self, step: int):
+        self.now, self.step, self.reads = 0, step, 0
+
+    def __call__(self) -> int:
+        self.reads += 1
+        self.now += self.step
+        return self.now
+
+
+def test_spin_poll_returns_early_and_gives_up_after_its_budget():
+    clock = FakeClock(1_000)  # 1 us a reading
+    polls = []
+
+    def ready_at_fifth():
+        polls.append(clock.now)
+        return "reply" if len(polls) == 5 else None
+
+    assert rc.spin_poll(ready_at_fifth, 1_000_000, clock) == "reply"
+    assert len(polls) == 5
+    # Never ready: polls until 10 us have passed on the clock, once more, then None.
+    clock, n = FakeClock(1_000), []
+    assert rc.spin_poll(lambda: n.append(1), 10_000, clock) is None
+    assert len(n) == 10
+    # A zero budget does not poll at all (the plain blocking wait).
+    assert rc.spin_poll(lambda: pytest.fail("polled with a zero budget"), 0, clock) is None
+    # On the real clock it ends at or after its budget, and not long after (generous bound).
+    t0 = time.monotonic_ns()
+    assert rc.spin_poll(lambda: None, 2_000_000) is None
+    assert 2_000_000 <= time.monotonic_ns() - t0 < 2_000_000_000
+
+
+def test_spin_us_is_checked_and_a_spinning_client_still_times_out():
+    robot = f"pytest-spin-{uuid.uuid4().hex[:8]}"
+    with pytest.raises(ValueError, match="spin_us"):
+        rc.RobotClient(robot, spin_us=-1)
+    with pytest.raises(ValueError, match="spin_us"):
+        rc.RobotClient(robot, spin_us=200_000)
+    with rc.RobotClient(robot, timeout=0.2, spin_us=50_000) as c:
+        assert c.spin_us == 50_000
+        with pytest.raises(rc.DaemonTimeout):
+            c.step({"images": np.zeros((1, 2, 2, 3), np.uint8), "state": np.zeros(14, np.float32)})

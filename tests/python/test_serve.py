@@ -237,12 +237,15 @@ def test_500_steps_match_the_engine_and_are_logged(serve_bin, ckpt, tmp_path):
         assert ep.instruction == INSTRUCTION and ep.robot == d.robot
 
 
-def test_bad_input_gets_a_hold_with_its_reason_and_the_daemon_keeps_serving(serve_bin, ckpt, tmp_path):
+@pytest.mark.parametrize("spin_us", [0, 300], ids=["no-spin", "spin-300us"])
+def test_bad_input_gets_a_hold_with_its_reason_and_the_daemon_keeps_serving(serve_bin, ckpt, tmp_path, spin_us):
+    # The same answers whether the daemon and the client spin before they sleep or not.
     path, cfg = ckpt
-    d, _ = start(serve_bin, path, tmp_path, "bad")
+    d, _ = start(serve_bin, path, tmp_path, "bad", "--spin-us", str(spin_us))
+    assert f"spin {spin_us} us" in d.wait_for("ready", 1)
     rng = np.random.default_rng(2)
     try:
-        with rc.RobotClient(d.robot, timeout=10) as client:
+        with rc.RobotClient(d.robot, timeout=10, spin_us=spin_us) as client:
             first = client.step(observation(cfg, rng, 0))
             assert first.shape == (cfg.horizon, cfg.action_dim)
             s = cfg.image_size
