@@ -270,7 +270,8 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
     except RuntimeError:  # already set in this process
         pass
     contexts = sorted(set(int(c) for c in contexts))
-    method = (f"the engine builds the context ({build} steps), its state_tensors() are loaded into PyTorch "
+    how = "full steps" if build == "step" else "context-only steps: observe_context, one evaluation at τ = 0"
+    method = (f"the engine really runs the context ({how}), its state_tensors() are loaded into PyTorch "
               f"and checked by one step with the same noise, then {steps} steps are timed interleaved")
     out = {"method": method, "build": build, "threads": threads, "torch_version": torch.__version__,
            "steps": steps, "contexts": contexts, "compile": use_compile, "compile_error": None,
@@ -446,7 +447,10 @@ def markdown(rows: list, mixers: dict, targets: list, machine: Optional[dict], t
     if machine:
         L.append(f"Machine: {machine.get('cpu', '?')}; engine threads {machine.get('threads', '?')}; "
                  f"measured f32 GEMM peak {machine.get('gemm_peak_gflops', float('nan')):.1f} GFLOP/s "
-                 f"({machine.get('gemm', '?')}, same run).")
+                 f"({machine.get('gemm', '?')}, same run"
+                 + (f"; faer {machine['gemm_faer_gflops']:.1f}, engine kernel {machine['gemm_engine_gflops']:.1f}"
+                    if "gemm_faer_gflops" in machine and "gemm_engine_gflops" in machine else "")
+                 + (f"; ISA {machine['isa']}" if machine.get("isa") else "") + ").")
     la = os.getloadavg()
     L.append(f"Load average when the report was written: {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f} "
              f"({os.cpu_count()} CPUs){' — quick run (small contexts)' if quick else ''}.")
