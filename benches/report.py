@@ -610,6 +610,9 @@ def main(argv: Optional[list] = None) -> int:
             notes.append("the state-transfer check failed at some point: its ratios are left out")
         add_flop_check(rows, notes)
 
+    few = [f"{r['mixer']} {context_label(r['context'])} ({r['n_steps']})" for r in rows if r["n_steps"] < 100]
+    if few:
+        notes.append("fewer than 100 measured steps, so p99 is the slowest step: " + ", ".join(few))
     targets = evaluate_targets(rows, mixers, torch_res)
     args.out.mkdir(parents=True, exist_ok=True)
     md = markdown(rows, mixers, targets, machine, torch_res, notes, args.quick)
