@@ -540,6 +540,8 @@ def plot(rows: list, mixers: dict, torch_res: Optional[dict], machine: Optional[
     ys = [r["p50_ms"] for r in rows]
     if min(ys) > 0 and max(r["p99_ms"] for r in rows) / min(ys) > 10:
         ax.set_yscale("log")
+    else:
+        ax.set_ylim(bottom=0)  # flatness reads true against zero
     ax.set_xlabel("context (steps run before the measured steps)")
     ax.set_ylabel("step latency (ms)")
     who = f", {machine.get('threads', '?')} thread(s)" if machine else ""
