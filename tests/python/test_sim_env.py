@@ -65,7 +65,8 @@ def test_bad_actions_and_options_raise():
 
 
 def test_actions_are_clamped_to_the_limits():
-    env = make("reach-cued", seed=0, cameras=("top",), image_size=32)
+    # Without the reach-cued interlock, which would apply the home pose during the cue.
+    env = make("reach-cued", seed=0, cameras=("top",), image_size=32, hold_until_go=False)
     env.reset()
     _, _, _, _, info = env.step(np.full(14, 10.0))
     lo, hi = yam.joint_limits()
