@@ -275,7 +275,8 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
               f"and checked by one step with the same noise, then {steps} steps are timed interleaved")
     out = {"method": method, "build": build, "threads": threads, "torch_version": torch.__version__,
            "steps": steps, "contexts": contexts, "compile": use_compile, "compile_error": None,
-           "load_before": os.getloadavg(), "results": {}}
+           "load_before": os.getloadavg(), "results": {},
+           "engine_module": f"{_engine.__file__}, built {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(os.path.getmtime(_engine.__file__)))}"}
     warmup = 3
     t_start = time.perf_counter()
     for mixer in mixers:
@@ -487,7 +488,9 @@ def markdown(rows: list, mixers: dict, targets: list, machine: Optional[dict], t
         L.append(f"Method: {torch_res['method']}. torch {torch_res['torch_version']}, "
                  f"{torch_res['threads']} thread(s); load average {torch_res['load_before'][0]:.2f} before, "
                  f"{torch_res['load_after'][0]:.2f} after ({torch_res['wall_s']:.0f} s). "
-                 "The engine is timed through its Python binding (`robottt._engine.Policy.step`).")
+                 "The engine is timed through its Python binding (`robottt._engine.Policy.step`, "
+                 f"{torch_res.get('engine_module', '?')}: rebuild it with `maturin develop --release` to time "
+                 "the same code as the cargo bench).")
         if not torch_res.get("compile"):
             L.append("torch.compile: not run (--no-torch-compile).")
         elif torch_res.get("compile_error"):
