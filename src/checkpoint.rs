@@ -192,14 +192,14 @@ impl Metadata {
             }
             Some(s) => match serde_json::from_str::<Vec<String>>(s) {
                 Ok(v) => {
-                    if let Some(c) = &config {
-                        if v.len() != c.n_cams {
-                            problems.push(format!(
-                                "{KEY_CAMERAS} names {} camera(s), config has n_cams = {}",
-                                v.len(),
-                                c.n_cams
-                            ));
-                        }
+                    if let Some(c) = &config
+                        && v.len() != c.n_cams
+                    {
+                        problems.push(format!(
+                            "{KEY_CAMERAS} names {} camera(s), config has n_cams = {}",
+                            v.len(),
+                            c.n_cams
+                        ));
                     }
                     Some(v)
                 }

@@ -196,28 +196,28 @@ impl PolicyConfig {
             }
         }
         if p.is_empty() {
-            if self.d_model % self.n_heads != 0 {
+            if !self.d_model.is_multiple_of(self.n_heads) {
                 p.push(format!(
                     "d_model ({}) must be divisible by n_heads ({})",
                     self.d_model, self.n_heads
                 ));
             }
-            if self.d_model % 2 != 0 {
+            if !self.d_model.is_multiple_of(2) {
                 p.push(format!("d_model ({}) must be even", self.d_model));
             }
-            if self.image_size % self.patch_size != 0 {
+            if !self.image_size.is_multiple_of(self.patch_size) {
                 p.push(format!(
                     "image_size ({}) must be divisible by patch_size ({})",
                     self.image_size, self.patch_size
                 ));
             }
         }
-        if let Some(lr) = self.ttt_base_lr {
-            if lr.is_nan() || lr <= 0.0 || lr.is_infinite() {
-                p.push(format!(
-                    "ttt_base_lr must be null or a positive number, got {lr}"
-                ));
-            }
+        if let Some(lr) = self.ttt_base_lr
+            && (lr.is_nan() || lr <= 0.0 || lr.is_infinite())
+        {
+            p.push(format!(
+                "ttt_base_lr must be null or a positive number, got {lr}"
+            ));
         }
         let [lo, hi] = self.gdn_a_init;
         if lo.is_nan() || hi.is_nan() || lo <= 0.0 || lo >= hi {
@@ -287,9 +287,130 @@ impl PolicyConfig {
     }
 }
 
+/// Matrix-product FLOPs of one control step (2·m·k·n per product; elementwise work,
+/// norms and softmax not counted), by part. See [`PolicyConfig::step_flops`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepFlops {
+    /// VL encoder: patch embedding and the transformer layers.
+    pub vl: f64,
+    /// Cross-attention keys/values of the VL tokens (once per step, every block).
+    pub cross_kv: f64,
+    /// The K head evaluations without the temporal mixer.
+    pub head: f64,
+    /// The temporal mixer in the K evaluations.
+    pub mixer: f64,
+}
+
+impl StepFlops {
+    /// All of it.
+    pub fn total(&self) -> f64 {
+        self.vl + self.cross_kv + self.head + self.mixer
+    }
+}
+
+impl PolicyConfig {
+    /// FLOPs of one action step ([`crate::Policy::step`], K evaluations) with an
+    /// instruction of `lang_bytes` bytes after `context` earlier steps (only
+    /// `kv_attention` depends on it: its attention reads `context · n` cached tokens).
+    pub fn step_flops(&self, lang_bytes: usize, context: u64) -> StepFlops {
+        let f = |m: usize, k: usize, n: usize| 2.0 * m as f64 * k as f64 * n as f64;
+        let (dm, hid) = (self.d_model, self.mlp_ratio * self.d_model);
+        let p = self.patch_size;
+        let img = self.n_cams * self.n_patches() * (1 + self.hist_frames);
+        let m = img + lang_bytes.min(self.max_lang_tokens);
+        // VL: patch embedding; per layer q, k, v, o, scores and values, FFN.
+        let vl = f(img, 3 * p * p, dm)
+            + self.vl_layers as f64
+                * (4.0 * f(m, dm, dm) + 2.0 * f(m, dm, m) + 2.0 * f(m, dm, hid));
+        let blocks = self.dit_blocks as f64;
+        let cross_kv = blocks * 2.0 * f(m, dm, dm);
+        let n = 1 + self.n_registers + self.horizon;
+        let (hz, a, s) = (self.horizon, self.action_dim, self.state_dim);
+        // Per evaluation: action embedding, blocks (self-attention, cross-attention with
+        // cached k/v, FFN; AdaLN modulations are precomputed per τ), action_out.
+        let per_eval_head = f(hz, a, dm)
+            + f(hz, 2 * dm, dm)
+            + f(hz, dm, dm)
+            + blocks
+                * (4.0 * f(n, dm, dm)
+                    + 2.0 * f(n, dm, n)
+                    + 2.0 * f(n, dm, dm)
+                    + 2.0 * f(n, dm, m)
+                    + 2.0 * f(n, dm, hid))
+            + f(hz, dm, a);
+        let (nh, d) = (self.n_heads, dm / self.n_heads.max(1));
+        let proj = |count: f64| count * f(n, dm, dm);
+        let gate = if self.ttt_use_gate { 1.0 } else { 0.0 };
+        let per_eval_mixer = blocks
+            * match self.mixer {
+                MixerKind::None => 0.0,
+                // q, k, v, (g), o and η; per head forward, gradient, update, read-out.
+                MixerKind::TttLinear => {
+                    proj(4.0 + gate) + f(n, dm, nh) + nh as f64 * (2.0 * f(n, d, d) + f(d, n, d))
+                }
+                MixerKind::TttMlp => {
+                    let h4 = 4 * d;
+                    proj(4.0 + gate)
+                        + f(n, dm, nh)
+                        + nh as f64
+                            * (2.0 * (f(n, d, h4) + f(n, h4, d))
+                                + f(n, d, h4)
+                                + f(h4, n, d)
+                                + f(d, n, h4))
+                }
+                // q, k, v, g, o, α/β; per token and head kᵀS, the rank-1 updates, Sᵀq.
+                MixerKind::Gdn => {
+                    proj(5.0) + 2.0 * f(n, dm, nh) + (n * nh) as f64 * 4.0 * f(1, d, d)
+                }
+                // q, k, v, o; attention over the cache and the step's own tokens.
+                MixerKind::KvAttention => {
+                    let keys = context as usize * n + n;
+                    proj(4.0) + 2.0 * f(n, dm, keys)
+                }
+            };
+        let k = self.num_inference_steps as f64;
+        let state = f(1, s, dm) + f(1, dm, dm);
+        StepFlops {
+            vl,
+            cross_kv,
+            head: k * per_eval_head + state,
+            mixer: k * per_eval_mixer,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn step_flops_match_a_hand_count_and_grow_only_for_kv_attention() {
+        // `small` ttt_mlp, 35-byte instruction: hand count (m = 192 + 35 VL tokens, n = 21
+        // head tokens): VL 838.5M, cross k/v 238.0M, head 4 × 182.1M, TTT-MLP 4 × 4 × 33.1M.
+        let c = PolicyConfig::preset("small", MixerKind::TttMlp).unwrap();
+        let f = c.step_flops(35, 0);
+        assert!((f.total() / 2.334e9 - 1.0).abs() < 0.005, "{f:?}");
+        assert!((f.mixer / 529.0e6 - 1.0).abs() < 0.005, "{f:?}");
+        let total = |m: MixerKind, ctx: u64| {
+            PolicyConfig::preset("small", m)
+                .unwrap()
+                .step_flops(35, ctx)
+                .total()
+        };
+        assert!(total(MixerKind::None, 0) < total(MixerKind::TttLinear, 0));
+        assert!(total(MixerKind::TttLinear, 0) < total(MixerKind::TttMlp, 0));
+        for m in [
+            MixerKind::TttMlp,
+            MixerKind::TttLinear,
+            MixerKind::Gdn,
+            MixerKind::None,
+        ] {
+            assert_eq!(total(m, 0), total(m, 8192));
+        }
+        let kv = |ctx| total(MixerKind::KvAttention, ctx);
+        assert!(kv(8192) > kv(1024));
+        assert!(((kv(2048) - kv(1024)) - (kv(1024) - kv(0))).abs() < 1.0);
+    }
 
     #[test]
     fn reads_python_json_and_refuses_unknown_fields() {

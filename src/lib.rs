@@ -26,9 +26,11 @@ pub mod policy;
 pub mod vl_encoder;
 
 pub use checkpoint::{Metadata, Normalization, Stats};
-pub use config::PolicyConfig;
+pub use config::{PolicyConfig, StepFlops};
 pub use error::{Error, Problems, Result};
-pub use policy::{ActionChunk, Frame, NamedState, Observation, Policy, StateData, TensorRef};
+pub use policy::{
+    ActionChunk, Frame, NamedState, Observation, Policy, StateBytes, StateData, TensorRef,
+};
 pub use ttt_core::MixerKind;
 
 pub use flow_head;

@@ -13,7 +13,10 @@ use std::path::{Path, PathBuf};
 
 use flow_head::sampler::sample;
 use flow_head::{EvalScratch, FlowHead, NoiseRng, TimeCond, euler_taus};
-use ttt_core::{FastWeightState, Matrix, Pending, SafetensorsFile, WeightSource, Weights};
+use ttt_core::{
+    AttentionScratch, FastWeightState, KvCache, Matrix, Pending, SafetensorsFile, WeightSource,
+    Weights,
+};
 
 use crate::checkpoint::Metadata;
 use crate::config::PolicyConfig;
@@ -148,6 +151,24 @@ pub struct NamedState {
     pub data: StateData,
 }
 
+/// Memory of the temporal state, in bytes (every block together).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StateBytes {
+    /// Fixed-size state: TTT fast weights or the GDN matrix (constant in the context).
+    pub fast_weights: usize,
+    /// The `kv_attention` key/value cache in use (grows with the context).
+    pub kv_cache: usize,
+    /// The image history of `hist_frames` (constant).
+    pub history: usize,
+}
+
+impl StateBytes {
+    /// All of it.
+    pub fn total(&self) -> usize {
+        self.fast_weights + self.kv_cache + self.history
+    }
+}
+
 /// Everything that changes from step to step.
 #[derive(Debug, Clone)]
 struct Runtime {
@@ -174,6 +195,10 @@ pub struct Policy {
     rng: NoiseRng,
     vl_scratch: VlScratch,
     eval_scratch: EvalScratch,
+    /// This step's VL tokens and, per block, their cross-attention keys/values.
+    vl_tokens: Matrix,
+    cross: Vec<KvCache>,
+    kv_scratch: AttentionScratch,
     x: Matrix,
     q_hat: Vec<f32>,
 }
@@ -243,6 +268,9 @@ impl Policy {
             rng: NoiseRng::new(0),
             vl_scratch: VlScratch::default(),
             eval_scratch: EvalScratch::default(),
+            vl_tokens: Matrix::default(),
+            cross: Vec::new(),
+            kv_scratch: AttentionScratch::default(),
         })
     }
 
@@ -275,6 +303,16 @@ impl Policy {
     /// Steps since the last reset (acting and context-only), the context length.
     pub fn context_len(&self) -> u64 {
         self.rt.steps
+    }
+
+    /// Memory held by the temporal state now.
+    pub fn state_bytes(&self) -> StateBytes {
+        let layers = &self.rt.fast.layers;
+        StateBytes {
+            fast_weights: layers.iter().map(|l| l.fixed_bytes()).sum(),
+            kv_cache: layers.iter().map(|l| l.kv_bytes()).sum(),
+            history: self.rt.history.len(),
+        }
     }
 
     fn check_images(&self, images: &TensorRef<'_, u8>) -> Result<()> {
@@ -317,8 +355,9 @@ impl Policy {
         Ok(())
     }
 
-    /// The VL tokens of the current frame (with history) and the instruction.
-    fn encode(&mut self, images: &[u8], instruction: &str) -> Result<Matrix> {
+    /// The VL tokens of the current frame (with history) and the instruction, and their
+    /// cross-attention keys/values (into `self.vl_tokens`, `self.cross`).
+    fn encode(&mut self, images: &[u8], instruction: &str) -> Result<()> {
         let k = self.meta.config.hist_frames;
         let fl = self.meta.config.frame_len();
         let mut frames: Vec<&[u8]> = Vec::with_capacity(k + 1);
@@ -330,8 +369,15 @@ impl Policy {
                 images
             });
         }
-        self.vl
-            .forward(&frames, instruction.as_bytes(), &mut self.vl_scratch)
+        self.vl.forward_into(
+            &frames,
+            instruction.as_bytes(),
+            &mut self.vl_tokens,
+            &mut self.vl_scratch,
+        )?;
+        self.head
+            .cross_kv_into(&self.vl_tokens, &mut self.cross, &mut self.kv_scratch)?;
+        Ok(())
     }
 
     /// Commits the last evaluation and pushes the frame into the history.
@@ -388,8 +434,7 @@ impl Policy {
             });
         }
         self.begin(obs.is_first)?;
-        let vl = self.encode(obs.images.data, obs.instruction)?;
-        let cross = self.head.cross_kv(&vl)?;
+        self.encode(obs.images.data, obs.instruction)?;
         let norm = &self.meta.normalization;
         for (i, q) in self.q_hat.iter_mut().enumerate() {
             *q = (obs.state.data[i] - norm.state.mean[i]) / norm.state.std[i];
@@ -404,7 +449,7 @@ impl Policy {
             &tok,
             &mut self.x,
             &self.conds,
-            &cross,
+            &self.cross,
             &self.rt.fast.layers,
             &mut self.rt.pendings,
             &mut self.eval_scratch,
@@ -423,12 +468,11 @@ impl Policy {
     pub fn observe_context(&mut self, frame: &Frame<'_>) -> Result<()> {
         self.check_images(&frame.images)?;
         self.begin(frame.is_first)?;
-        let vl = self.encode(frame.images.data, frame.instruction)?;
-        let cross = self.head.cross_kv(&vl)?;
+        self.encode(frame.images.data, frame.instruction)?;
         self.head.evaluate(
             None,
             &self.ctx_cond,
-            &cross,
+            &self.cross,
             &self.rt.fast.layers,
             &mut self.rt.pendings,
             &mut self.eval_scratch,

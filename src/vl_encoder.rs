@@ -5,8 +5,8 @@
 //! token and position embeddings; `vl_layers` pre-norm transformer layers over
 //! `[language; frame t; frame t−1; …]`, then `norm_out`.
 
-use ttt_core::activation::gelu_tanh;
-use ttt_core::{Attention, LayerNorm, Linear, Matrix, Weights};
+use ttt_core::kernels::gelu_tanh_inplace;
+use ttt_core::{Attention, AttentionScratch, LayerNorm, Linear, Matrix, Weights};
 
 use crate::config::PolicyConfig;
 use crate::error::Result;
@@ -38,15 +38,14 @@ impl VlLayer {
 
     /// # Shapes: x [m, D] → x [m, D]
     fn forward(&self, x: &mut Matrix, s: &mut VlScratch) -> Result<()> {
-        let a = self.norm1.forward(x)?;
-        let y = self.attn.forward_self(&a)?;
-        add(x, &y);
+        s.a.clone_from(x);
+        self.norm1.forward_inplace(&mut s.a)?;
+        self.attn.forward_self_into(&s.a, &mut s.out, &mut s.attn)?;
+        add(x, &s.out);
         s.a.clone_from(x);
         self.norm2.forward_inplace(&mut s.a)?;
         self.fc1.forward_into(&s.a, &mut s.hidden)?;
-        for v in s.hidden.data_mut() {
-            *v = gelu_tanh(*v);
-        }
+        gelu_tanh_inplace(s.hidden.data_mut());
         self.fc2.forward_into(&s.hidden, &mut s.out)?;
         add(x, &s.out);
         Ok(())
@@ -67,6 +66,7 @@ pub struct VlScratch {
     a: Matrix,
     hidden: Matrix,
     out: Matrix,
+    attn: AttentionScratch,
 }
 
 /// The VL encoder.
@@ -191,11 +191,26 @@ impl VlEncoder {
     ///
     /// # Shapes: frames F × [n_cams, Hi, Wi, 3] u8, lang [L] bytes → [L + F·n_cams·Np, D]
     pub fn forward(&self, frames: &[&[u8]], lang: &[u8], s: &mut VlScratch) -> Result<Matrix> {
+        let mut x = Matrix::default();
+        self.forward_into(frames, lang, &mut x, s)?;
+        Ok(x)
+    }
+
+    /// [`VlEncoder::forward`] into `x`, reusing its buffer and `s`'s.
+    pub fn forward_into(
+        &self,
+        frames: &[&[u8]],
+        lang: &[u8],
+        x: &mut Matrix,
+        s: &mut VlScratch,
+    ) -> Result<()> {
         let lang = &lang[..lang.len().min(self.max_lang)];
         self.patchify(frames, s);
         self.patch_embed.forward_into(&s.patches, &mut s.emb)?;
         let (dm, l) = (self.d_model, lang.len());
-        let mut x = Matrix::zeros(l + s.emb.rows(), dm);
+        if x.shape() != [l + s.emb.rows(), dm] {
+            x.reset_zeros(l + s.emb.rows(), dm);
+        }
         for (i, &b) in lang.iter().enumerate() {
             let row = x.row_mut(i);
             for ((o, e), p) in row
@@ -226,9 +241,9 @@ impl VlEncoder {
             }
         }
         for layer in &self.layers {
-            layer.forward(&mut x, s)?;
+            layer.forward(x, s)?;
         }
-        self.norm_out.forward_inplace(&mut x)?;
-        Ok(x)
+        self.norm_out.forward_inplace(x)?;
+        Ok(())
     }
 }

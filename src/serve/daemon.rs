@@ -145,10 +145,10 @@ impl<C: Clock> Daemon<C> {
             return Err(Reason::OutOfOrder);
         }
         self.last_seq = Some(h.seq);
-        if let Some(max) = self.stale_ns {
-            if h.is_stale(&self.clock, max) {
-                return Err(Reason::Stale);
-            }
+        if let Some(max) = self.stale_ns
+            && h.is_stale(&self.clock, max)
+        {
+            return Err(Reason::Stale);
         }
         Ok(())
     }

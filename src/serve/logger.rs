@@ -173,18 +173,18 @@ struct Open {
 }
 
 fn finish(open: &mut Option<Open>, counters: &LogCounters) {
-    if let Some(mut o) = open.take() {
-        if let Some(mut w) = o.writer.take() {
-            let outcome = Outcome {
-                success: None,
-                stages_completed: 0,
-            };
-            match w.finish(&outcome) {
-                Ok(_) => {
-                    counters.files_finished.fetch_add(1, Ordering::Relaxed);
-                }
-                Err(e) => counters.error(format!("finishing {}: {e}", o.path.display())),
+    if let Some(mut o) = open.take()
+        && let Some(mut w) = o.writer.take()
+    {
+        let outcome = Outcome {
+            success: None,
+            stages_completed: 0,
+        };
+        match w.finish(&outcome) {
+            Ok(_) => {
+                counters.files_finished.fetch_add(1, Ordering::Relaxed);
             }
+            Err(e) => counters.error(format!("finishing {}: {e}", o.path.display())),
         }
     }
 }

@@ -9,10 +9,10 @@
 //! `AdaLN(h) = LN₀(h)·(1 + scale) + shift`; the six (shift, scale) chunks come from
 //! `adaln(silu(c))` in the order sa, ca, ffn ([`crate::TimeCond`] holds them per τ).
 
-use ttt_core::activation::gelu_tanh;
+use ttt_core::kernels::gelu_tanh_inplace;
 use ttt_core::{
-    Attention, Gate, KvCache, LayerNorm, Linear, Matrix, Mixer, MixerConfig, MixerKind, MixerState,
-    Pending, TemporalMixer, Weights,
+    Attention, AttentionScratch, Gate, KvCache, LayerNorm, Linear, Matrix, Mixer, MixerConfig,
+    MixerKind, MixerState, Pending, TemporalMixer, Weights,
 };
 
 use crate::adaln::modulate_into;
@@ -38,8 +38,10 @@ impl TemporalBranch {
 #[derive(Debug, Clone, Default)]
 pub struct BlockScratch {
     a: Matrix,
+    y: Matrix,
     ff: Matrix,
     ff_out: Matrix,
+    attn: AttentionScratch,
 }
 
 /// A DiT block.
@@ -103,6 +105,16 @@ impl DitBlock {
         Ok(self.cross_attn.kv(vl)?)
     }
 
+    /// [`DitBlock::cross_kv`] into `cache`, reusing its buffers and `s`'s.
+    pub fn cross_kv_into(
+        &self,
+        vl: &Matrix,
+        cache: &mut KvCache,
+        s: &mut AttentionScratch,
+    ) -> Result<()> {
+        Ok(self.cross_attn.kv_into(vl, cache, s)?)
+    }
+
     /// One block in place. `modulation` is [`DitBlock::modulation`] of this evaluation's τ;
     /// `temporal` is the state entering the step and the evaluation's pending update
     /// (required iff the block has a temporal branch; the state is not modified).
@@ -128,12 +140,14 @@ impl DitBlock {
         let n = h.rows();
         // Self-attention.
         modulate_into(h, 0..n, chunk(0), chunk(1), self.eps, &mut s.a)?;
-        let y = self.self_attn.forward_self(&s.a)?;
-        add_inplace(h, &y);
+        self.self_attn
+            .forward_self_into(&s.a, &mut s.y, &mut s.attn)?;
+        add_inplace(h, &s.y);
         // Cross-attention to the VL tokens.
         modulate_into(h, 0..n, chunk(2), chunk(3), self.eps, &mut s.a)?;
-        let y = self.cross_attn.forward_cross(&s.a, cross)?;
-        add_inplace(h, &y);
+        self.cross_attn
+            .forward_cross_into(&s.a, cross, &mut s.y, &mut s.attn)?;
+        add_inplace(h, &s.y);
         // Gated temporal branch.
         match (&self.temporal, temporal) {
             (Some(t), Some((state, pending))) => {
@@ -161,9 +175,7 @@ impl DitBlock {
         // FFN.
         modulate_into(h, 0..n, chunk(4), chunk(5), self.eps, &mut s.a)?;
         self.fc1.forward_into(&s.a, &mut s.ff)?;
-        for v in s.ff.data_mut() {
-            *v = gelu_tanh(*v);
-        }
+        gelu_tanh_inplace(s.ff.data_mut());
         self.fc2.forward_into(&s.ff, &mut s.ff_out)?;
         add_inplace(h, &s.ff_out);
         Ok(())

@@ -111,13 +111,13 @@ impl HeadConfig {
             }
         }
         if problems.is_empty() {
-            if self.d_model % self.n_heads != 0 {
+            if !self.d_model.is_multiple_of(self.n_heads) {
                 problems.push(format!(
                     "d_model {} not divisible by n_heads {}",
                     self.d_model, self.n_heads
                 ));
             }
-            if self.d_model % 2 != 0 {
+            if !self.d_model.is_multiple_of(2) {
                 problems.push(format!("d_model {} must be even", self.d_model));
             }
         }

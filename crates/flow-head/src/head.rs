@@ -6,7 +6,8 @@
 //! tokens are `no_action + action_pos[h]` (evaluated at τ = 0).
 
 use ttt_core::{
-    KvCache, Linear, Matrix, MixerConfig, MixerKind, MixerState, Pending, TemporalMixer, Weights,
+    AttentionScratch, KvCache, Linear, Matrix, MixerConfig, MixerKind, MixerState, Pending,
+    TemporalMixer, Weights,
 };
 
 use crate::adaln::modulate_into;
@@ -210,7 +211,23 @@ impl FlowHead {
     ///
     /// # Shapes: vl [m, D] → per block k, v [m, D]
     pub fn cross_kv(&self, vl: &Matrix) -> Result<Vec<KvCache>> {
-        self.blocks.iter().map(|b| b.cross_kv(vl)).collect()
+        let mut caches = Vec::new();
+        self.cross_kv_into(vl, &mut caches, &mut AttentionScratch::default())?;
+        Ok(caches)
+    }
+
+    /// [`FlowHead::cross_kv`] into `caches` (one per block), reusing their buffers.
+    pub fn cross_kv_into(
+        &self,
+        vl: &Matrix,
+        caches: &mut Vec<KvCache>,
+        s: &mut AttentionScratch,
+    ) -> Result<()> {
+        caches.resize_with(self.blocks.len(), KvCache::default);
+        for (b, c) in self.blocks.iter().zip(caches.iter_mut()) {
+            b.cross_kv_into(vl, c, s)?;
+        }
+        Ok(())
     }
 
     /// The state token `state_mlp(q̂)`.

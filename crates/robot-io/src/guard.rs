@@ -207,7 +207,7 @@ impl ActionGuard {
     /// the whole chunk is executable step by step.
     pub fn apply_chunk(&self, chunk: &mut [f32], previous: Option<&[f32]>) -> Result<GuardReport> {
         let a = self.layout.len();
-        if a == 0 || chunk.len() % a != 0 {
+        if a == 0 || !chunk.len().is_multiple_of(a) {
             return Err(Error::InvalidInput(format!(
                 "chunk of {} values is not a whole number of {a}-D actions",
                 chunk.len()

@@ -3,26 +3,16 @@
 //! Cross-attention keys/values are computed once ([`Attention::kv`]) and reused.
 
 use faer::Accum;
-use faer::reborrow::ReborrowMut;
 
 use crate::error::{Error, Result};
 use crate::linear::Linear;
 use crate::tensor::{Matrix, gemm};
 use crate::weights::Weights;
 
-/// Softmax of one row in place (max-subtracted).
+/// Softmax of one row in place (max-subtracted; [`crate::kernels::softmax_inplace`]).
 #[inline]
 pub fn softmax_row(row: &mut [f32]) {
-    let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut s = 0.0;
-    for v in row.iter_mut() {
-        *v = (*v - m).exp();
-        s += *v;
-    }
-    let inv = 1.0 / s;
-    for v in row.iter_mut() {
-        *v *= inv;
-    }
+    crate::kernels::softmax_inplace(row)
 }
 
 /// Reusable buffers of [`attend_into`].
@@ -31,110 +21,143 @@ pub struct AttnScratch {
     scores: Matrix,
 }
 
+/// Keys and values of a context in the layout the products read: keys transposed
+/// `Kᵀ [D, m]` (head h = rows `h·d ..`), values head-major `[nh · m, d]` (head h = rows
+/// `h·m ..`). Both are then row-contiguous right-hand sides with no 2–4 KiB row stride
+/// ([`crate::kernels`]). Computed once and reused (cross-attention to the VL tokens).
+#[derive(Debug, Clone, Default)]
+pub struct KvCache {
+    kt: Matrix,
+    vh: Matrix,
+    n_heads: usize,
+    len: usize,
+}
+
+impl KvCache {
+    /// From keys and values `[m, D]` (heads in contiguous column blocks).
+    pub fn new(k: &Matrix, v: &Matrix, n_heads: usize) -> Result<Self> {
+        let mut c = Self::default();
+        c.fill(k, v, n_heads)?;
+        Ok(c)
+    }
+
+    /// Refills from keys and values `[m, D]`, reusing the buffers.
+    pub fn fill(&mut self, k: &Matrix, v: &Matrix, n_heads: usize) -> Result<()> {
+        let (m, dm) = (k.rows(), k.cols());
+        if n_heads == 0 || dm % n_heads != 0 || v.shape() != k.shape() || m == 0 {
+            return Err(Error::Shape {
+                op: "KvCache".into(),
+                expected: format!("k, v [m ≥ 1, D] with D divisible by n_heads = {n_heads}"),
+                got: format!("k {:?}, v {:?}", k.shape(), v.shape()),
+            });
+        }
+        let d = dm / n_heads;
+        if self.kt.shape() != [dm, m] {
+            self.kt.reset_zeros(dm, m);
+            self.vh.reset_zeros(n_heads * m, d);
+        }
+        for j in 0..m {
+            let kr = k.row(j);
+            for (c, &x) in kr.iter().enumerate() {
+                self.kt.data_mut()[c * m + j] = x;
+            }
+            let vr = v.row(j);
+            for h in 0..n_heads {
+                self.vh
+                    .row_mut(h * m + j)
+                    .copy_from_slice(&vr[h * d..(h + 1) * d]);
+            }
+        }
+        self.n_heads = n_heads;
+        self.len = m;
+        Ok(())
+    }
+
+    /// Context tokens m.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True when empty (never, once built).
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Width D.
+    pub fn width(&self) -> usize {
+        self.kt.rows()
+    }
+
+    /// Key `j`, all heads `[D]` (gathered; for tests).
+    pub fn key(&self, j: usize) -> Vec<f32> {
+        (0..self.kt.rows()).map(|c| self.kt.at(c, j)).collect()
+    }
+
+    /// Value `j`, all heads `[D]` (gathered; for tests).
+    pub fn value(&self, j: usize) -> Vec<f32> {
+        (0..self.n_heads)
+            .flat_map(|h| self.vh.row(h * self.len + j).to_vec())
+            .collect()
+    }
+}
+
 /// `softmax(q_h k_hᵀ / √d) v_h` per head, written into `out` (no output projection).
-/// The `m` keys may be split in two blocks (`k1, v1` then `k2, v2`, e.g. a KV cache and
-/// the step's own tokens); pass empty matrices (`[0, D]`) for an absent block.
 ///
-/// # Shapes: q [n, D], k1/v1 [m1, D], k2/v2 [m2, D], m1 + m2 ≥ 1 → out [n, D]
-#[allow(clippy::too_many_arguments)]
+/// # Shapes: q [n, D], kv of m tokens, width D → out [n, D]
 pub fn attend_into(
     q: &Matrix,
-    k1: &Matrix,
-    v1: &Matrix,
-    k2: &Matrix,
-    v2: &Matrix,
-    n_heads: usize,
+    kv: &KvCache,
     out: &mut Matrix,
     scratch: &mut AttnScratch,
 ) -> Result<()> {
-    let (n, dm) = (q.rows(), q.cols());
-    let (m1, m2) = (k1.rows(), k2.rows());
-    let ok = |m: &Matrix, rows: usize| m.shape() == [rows, dm];
-    if n_heads == 0
-        || dm % n_heads != 0
-        || !ok(v1, m1)
-        || !ok(v2, m2)
-        || k1.cols() != dm
-        || k2.cols() != dm
-        || m1 + m2 == 0
-    {
+    let (n, dm, m, nh) = (q.rows(), q.cols(), kv.len, kv.n_heads);
+    if nh == 0 || m == 0 || kv.width() != dm {
         return Err(Error::Shape {
             op: "attention".into(),
-            expected: format!(
-                "q [n, D], k/v [m, D] with m ≥ 1 and D divisible by n_heads = {n_heads}"
-            ),
-            got: format!(
-                "q {:?}, k1 {:?}, v1 {:?}, k2 {:?}, v2 {:?}",
-                q.shape(),
-                k1.shape(),
-                v1.shape(),
-                k2.shape(),
-                v2.shape()
-            ),
+            expected: format!("q [n, {}] against {m} cached keys", kv.width()),
+            got: format!("q {:?}", q.shape()),
         });
     }
-    let d = dm / n_heads;
+    let d = dm / nh;
     let scale = 1.0 / (d as f32).sqrt();
     if out.shape() != [n, dm] {
         out.reset_zeros(n, dm);
     }
-    let m = m1 + m2;
     if scratch.scores.shape() != [n, m] {
         scratch.scores.reset_zeros(n, m);
     }
-    for h in 0..n_heads {
+    for h in 0..nh {
         let c = h * d;
-        let qh = q.cols_view(c, d);
-        {
-            let mut s = scratch.scores.as_mut();
-            if m1 > 0 {
-                gemm(
-                    s.rb_mut().subcols_mut(0, m1),
-                    Accum::Replace,
-                    qh,
-                    k1.cols_view(c, d).transpose(),
-                    scale,
-                );
-            }
-            if m2 > 0 {
-                gemm(
-                    s.subcols_mut(m1, m2),
-                    Accum::Replace,
-                    qh,
-                    k2.cols_view(c, d).transpose(),
-                    scale,
-                );
-            }
-        }
+        gemm(
+            scratch.scores.as_mut(),
+            Accum::Replace,
+            q.cols_view(c, d),
+            kv.kt.as_ref().subrows(c, d),
+            scale,
+        );
         for i in 0..n {
             softmax_row(scratch.scores.row_mut(i));
         }
-        let s = scratch.scores.as_ref();
-        let mut o = out.as_mut().subcols_mut(c, d);
-        if m1 > 0 {
-            gemm(
-                o.rb_mut(),
-                Accum::Replace,
-                s.subcols(0, m1),
-                v1.cols_view(c, d),
-                1.0,
-            );
-        }
-        if m2 > 0 {
-            let acc = if m1 > 0 { Accum::Add } else { Accum::Replace };
-            gemm(o, acc, s.subcols(m1, m2), v2.cols_view(c, d), 1.0);
-        }
+        gemm(
+            out.as_mut().subcols_mut(c, d),
+            Accum::Replace,
+            scratch.scores.as_ref(),
+            kv.vh.as_ref().subrows(h * m, m),
+            1.0,
+        );
     }
     Ok(())
 }
 
-/// Keys and values of a context, computed once and reused (cross-attention to VL tokens).
-#[derive(Debug, Clone)]
-pub struct KvCache {
-    /// Keys `[m, D]`.
-    pub k: Matrix,
-    /// Values `[m, D]`.
-    pub v: Matrix,
+/// Reusable buffers of [`Attention`]'s forwards.
+#[derive(Debug, Clone, Default)]
+pub struct AttentionScratch {
+    q: Matrix,
+    k: Matrix,
+    v: Matrix,
+    att: Matrix,
+    own: KvCache,
+    attn: AttnScratch,
 }
 
 /// Multi-head attention with `q_proj, k_proj, v_proj, o_proj`.
@@ -157,7 +180,7 @@ impl Attention {
         n_heads: usize,
     ) -> Result<Self> {
         let dm = q_proj.out_dim();
-        if n_heads == 0 || dm % n_heads != 0 {
+        if n_heads == 0 || !dm.is_multiple_of(n_heads) {
             return Err(Error::Config(format!(
                 "attention width {dm} not divisible by n_heads {n_heads}"
             )));
@@ -215,40 +238,70 @@ impl Attention {
 
     /// Keys and values of `ctx`, to reuse across evaluations.
     ///
-    /// # Shapes: ctx [m, D_kv] → k, v [m, D]
+    /// # Shapes: ctx [m, D_kv] → m keys and values of width D
     pub fn kv(&self, ctx: &Matrix) -> Result<KvCache> {
-        Ok(KvCache {
-            k: self.k_proj.forward(ctx)?,
-            v: self.v_proj.forward(ctx)?,
-        })
+        let mut cache = KvCache::default();
+        self.kv_into(ctx, &mut cache, &mut AttentionScratch::default())?;
+        Ok(cache)
+    }
+
+    /// [`Attention::kv`] into `cache`, reusing its buffers and `s`'s.
+    pub fn kv_into(
+        &self,
+        ctx: &Matrix,
+        cache: &mut KvCache,
+        s: &mut AttentionScratch,
+    ) -> Result<()> {
+        self.k_proj.forward_into(ctx, &mut s.k)?;
+        self.v_proj.forward_into(ctx, &mut s.v)?;
+        cache.fill(&s.k, &s.v, self.n_heads)
     }
 
     /// Attention of `x`'s queries to cached keys/values.
     ///
     /// # Shapes: x [n, D], kv [m, D] → [n, D]
     pub fn forward_cross(&self, x: &Matrix, kv: &KvCache) -> Result<Matrix> {
-        let q = self.q_proj.forward(x)?;
-        let mut out = Matrix::zeros(q.rows(), q.cols());
-        let empty = Matrix::zeros(0, q.cols());
-        attend_into(
-            &q,
-            &kv.k,
-            &kv.v,
-            &empty,
-            &empty,
-            self.n_heads,
-            &mut out,
-            &mut AttnScratch::default(),
-        )?;
-        self.o_proj.forward(&out)
+        let mut out = Matrix::default();
+        self.forward_cross_into(x, kv, &mut out, &mut AttentionScratch::default())?;
+        Ok(out)
+    }
+
+    /// [`Attention::forward_cross`] into `out`, reusing `s`.
+    pub fn forward_cross_into(
+        &self,
+        x: &Matrix,
+        kv: &KvCache,
+        out: &mut Matrix,
+        s: &mut AttentionScratch,
+    ) -> Result<()> {
+        self.q_proj.forward_into(x, &mut s.q)?;
+        attend_into(&s.q, kv, &mut s.att, &mut s.attn)?;
+        self.o_proj.forward_into(&s.att, out)
     }
 
     /// Self-attention over all tokens of `x` (no mask).
     ///
     /// # Shapes: x [n, D] → [n, D]
     pub fn forward_self(&self, x: &Matrix) -> Result<Matrix> {
-        let kv = self.kv(x)?;
-        self.forward_cross(x, &kv)
+        let mut out = Matrix::default();
+        self.forward_self_into(x, &mut out, &mut AttentionScratch::default())?;
+        Ok(out)
+    }
+
+    /// [`Attention::forward_self`] into `out`, reusing `s`.
+    pub fn forward_self_into(
+        &self,
+        x: &Matrix,
+        out: &mut Matrix,
+        s: &mut AttentionScratch,
+    ) -> Result<()> {
+        self.k_proj.forward_into(x, &mut s.k)?;
+        self.v_proj.forward_into(x, &mut s.v)?;
+        let mut own = std::mem::take(&mut s.own);
+        own.fill(&s.k, &s.v, self.n_heads)?;
+        let r = self.forward_cross_into(x, &own, out, s);
+        s.own = own;
+        r
     }
 }
 
@@ -312,35 +365,31 @@ mod tests {
         let kv = att.kv(&ctx).unwrap();
         let got = att.forward_cross(&x, &kv).unwrap();
         let q = att.q_proj.forward(&x).unwrap();
-        let want = att.o_proj.forward(&naive(&q, &kv.k, &kv.v, nh)).unwrap();
+        let gather = |f: &dyn Fn(usize) -> Vec<f32>| {
+            Matrix::from_vec(5, dm, (0..5).flat_map(f).collect()).unwrap()
+        };
+        let (k, v) = (gather(&|j| kv.key(j)), gather(&|j| kv.value(j)));
+        assert_eq!(k, att.k_proj.forward(&ctx).unwrap());
+        assert_eq!(v, att.v_proj.forward(&ctx).unwrap());
+        let want = att.o_proj.forward(&naive(&q, &k, &v, nh)).unwrap();
         assert!(got.max_abs_diff(&want).unwrap() < 1e-5);
         assert!(att.forward_self(&x).is_err()); // x has width 8, k/v expect 6
         assert!(att.forward_cross(&Matrix::zeros(2, 5), &kv).is_err());
     }
 
     #[test]
-    fn split_key_blocks_equal_concatenated_keys() {
+    fn attend_matches_naive_and_checks_widths() {
         let (dm, nh) = (6, 3);
         let q = Matrix::from_fn(2, dm, |i, j| ((i + j) as f32 * 0.3).sin());
         let k = Matrix::from_fn(5, dm, |i, j| ((i * 2 + j) as f32 * 0.7).cos());
         let v = Matrix::from_fn(5, dm, |i, j| (i as f32) - (j as f32) * 0.2);
-        let take =
-            |m: &Matrix, a: usize, b: usize| Matrix::from_fn(b - a, dm, |i, j| m.at(a + i, j));
         let mut out = Matrix::default();
         let mut sc = AttnScratch::default();
-        attend_into(
-            &q,
-            &take(&k, 0, 3),
-            &take(&v, 0, 3),
-            &take(&k, 3, 5),
-            &take(&v, 3, 5),
-            nh,
-            &mut out,
-            &mut sc,
-        )
-        .unwrap();
+        let kv = KvCache::new(&k, &v, nh).unwrap();
+        attend_into(&q, &kv, &mut out, &mut sc).unwrap();
         assert!(out.max_abs_diff(&naive(&q, &k, &v, nh)).unwrap() < 1e-5);
-        let e = Matrix::zeros(0, dm);
-        assert!(attend_into(&q, &e, &e, &e, &e, nh, &mut out, &mut sc).is_err());
+        assert!(attend_into(&Matrix::zeros(2, 4), &kv, &mut out, &mut sc).is_err());
+        assert!(KvCache::new(&Matrix::zeros(0, dm), &Matrix::zeros(0, dm), nh).is_err());
+        assert!(KvCache::new(&k, &v, 4).is_err());
     }
 }

@@ -144,7 +144,7 @@ impl TemporalMixer for KvAttention {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::attention::{AttnScratch, attend_into};
+    use crate::attention::{AttnScratch, KvCache, attend_into};
     use crate::test_util::{RandMat, random_weights};
 
     #[test]
@@ -174,18 +174,8 @@ mod tests {
             let take = |a: &Matrix| Matrix::from_fn(upto, 12, |i, j| a.at(i, j));
             let q = m.q_proj.forward(x).unwrap();
             let mut att = Matrix::default();
-            let e = Matrix::zeros(0, 12);
-            attend_into(
-                &q,
-                &take(&k_all),
-                &take(&v_all),
-                &e,
-                &e,
-                3,
-                &mut att,
-                &mut AttnScratch::default(),
-            )
-            .unwrap();
+            let kv = KvCache::new(&take(&k_all), &take(&v_all), 3).unwrap();
+            attend_into(&q, &kv, &mut att, &mut AttnScratch::default()).unwrap();
             let want = m.o_proj.forward(&att).unwrap();
             assert!(out.max_abs_diff(&want).unwrap() < 1e-5, "step {t}");
             assert_eq!(state.kv().unwrap().len(), upto);

@@ -13,6 +13,7 @@ pub mod error;
 pub mod gate;
 pub mod gdn;
 pub mod init;
+pub mod kernels;
 pub mod kv_attention;
 pub mod linear;
 pub mod mixer;
@@ -26,8 +27,10 @@ pub mod ttt_linear;
 pub mod ttt_mlp;
 pub mod weights;
 
-pub use attention::{Attention, KvCache};
+pub use attention::{Attention, AttentionScratch, KvCache};
 pub use error::{Error, LoadIssue, Result};
+/// The linear-algebra crate under [`Matrix`] (its views appear in the public API).
+pub use faer;
 pub use gate::Gate;
 pub use gdn::Gdn;
 pub use kv_attention::KvAttention;

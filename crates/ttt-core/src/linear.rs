@@ -1,16 +1,18 @@
-//! `Linear`: PyTorch `nn.Linear`, `y = x Wᵀ + b` with `W` stored `[out, in]`.
-
-use faer::Accum;
+//! `Linear`: PyTorch `nn.Linear`, `y = x Wᵀ + b` with `W` given `[out, in]` (its state_dict
+//! layout) and kept as `Wᵀ [in, out]` packed in column panels once at load
+//! ([`crate::kernels::PackedMatrix`]): no packing per call, no strided weight reads.
 
 use crate::error::{Error, Result};
-use crate::tensor::{Matrix, gemm};
+use crate::kernels::PackedMatrix;
+use crate::tensor::Matrix;
 use crate::weights::Weights;
 
 /// An affine map with a PyTorch-layout weight `[out, in]` and an optional bias `[out]`.
 #[derive(Debug, Clone)]
 pub struct Linear {
     name: String,
-    weight: Matrix,
+    /// `Wᵀ [in, out]`, packed.
+    weight_t: PackedMatrix,
     bias: Option<Vec<f32>>,
 }
 
@@ -18,16 +20,20 @@ impl Linear {
     /// From a weight `[out, in]` and an optional bias `[out]`; `name` is used in errors.
     pub fn new(name: impl Into<String>, weight: Matrix, bias: Option<Vec<f32>>) -> Result<Self> {
         let name = name.into();
-        if let Some(b) = &bias {
-            if b.len() != weight.rows() {
-                return Err(Error::shape(
-                    format!("Linear({name}).bias"),
-                    format!("[{}]", weight.rows()),
-                    &[b.len()],
-                ));
-            }
+        if let Some(b) = &bias
+            && b.len() != weight.rows()
+        {
+            return Err(Error::shape(
+                format!("Linear({name}).bias"),
+                format!("[{}]", weight.rows()),
+                &[b.len()],
+            ));
         }
-        Ok(Self { name, weight, bias })
+        Ok(Self {
+            name,
+            weight_t: PackedMatrix::pack(weight.cols(), weight.rows(), weight.transpose().data()),
+            bias,
+        })
     }
 
     /// Loads `{prefix}.weight` `[out_dim, in_dim]` and, if `bias`, `{prefix}.bias` `[out_dim]`.
@@ -39,17 +45,17 @@ impl Linear {
 
     /// Input width.
     pub fn in_dim(&self) -> usize {
-        self.weight.cols()
+        self.weight_t.rows()
     }
 
     /// Output width.
     pub fn out_dim(&self) -> usize {
-        self.weight.rows()
+        self.weight_t.cols()
     }
 
-    /// The weight `[out, in]`.
-    pub fn weight(&self) -> &Matrix {
-        &self.weight
+    /// The transposed weight `Wᵀ [in, out]`, packed.
+    pub fn weight_t(&self) -> &PackedMatrix {
+        &self.weight_t
     }
 
     /// The bias `[out]`, if any.
@@ -80,13 +86,8 @@ impl Linear {
         if out.shape() != [x.rows(), self.out_dim()] {
             out.reset_zeros(x.rows(), self.out_dim());
         }
-        gemm(
-            out.as_mut(),
-            Accum::Replace,
-            x.as_ref(),
-            self.weight.as_ref().transpose(),
-            1.0,
-        );
+        self.weight_t
+            .matmul_into(out.as_mut(), x.as_ref(), 1.0, false);
         if let Some(b) = &self.bias {
             for i in 0..x.rows() {
                 for (o, bj) in out.row_mut(i).iter_mut().zip(b) {

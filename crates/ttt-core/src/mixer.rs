@@ -164,7 +164,7 @@ impl MixerConfig {
 
     /// Head width d; errors unless `n_heads ≥ 1` divides `d_model`.
     pub fn head_dim(&self) -> Result<usize> {
-        if self.n_heads == 0 || self.d_model == 0 || self.d_model % self.n_heads != 0 {
+        if self.n_heads == 0 || self.d_model == 0 || !self.d_model.is_multiple_of(self.n_heads) {
             return Err(Error::Config(format!(
                 "d_model {} must be a positive multiple of n_heads {}",
                 self.d_model, self.n_heads

@@ -239,6 +239,19 @@ impl MixerState {
         self.kind
     }
 
+    /// Bytes of the fixed-size tensors (fast weights, GDN `S`): constant in the context.
+    pub fn fixed_bytes(&self) -> usize {
+        self.fixed.iter().map(|t| t.data.len() * 4).sum()
+    }
+
+    /// Bytes of the cached keys and values in use (`2 · nh · L · d · 4`): grows with
+    /// the context (allocated capacity may be up to twice this).
+    pub fn kv_bytes(&self) -> usize {
+        self.kv
+            .as_ref()
+            .map_or(0, |kv| 2 * kv.n_heads * kv.len * kv.head_dim * 4)
+    }
+
     /// Steps committed since the last reset (the context length in steps).
     pub fn steps(&self) -> u64 {
         self.steps

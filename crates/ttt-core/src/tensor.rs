@@ -27,11 +27,35 @@ pub trait Real: faer::traits::RealField + Copy + Debug + Default + Send + Sync +
     fn ln_1p(self) -> Self;
     /// True when neither NaN nor infinite.
     fn finite(self) -> bool;
+    /// `x ← gelu_tanh(x)` over a slice (vectorized for f32, [`crate::kernels`]).
+    fn gelu_tanh_slice(xs: &mut [Self]) {
+        for x in xs {
+            *x = crate::activation::gelu_tanh(*x);
+        }
+    }
+    /// `x ← gelu_tanh'(x)` over a slice.
+    fn gelu_tanh_grad_slice(xs: &mut [Self]) {
+        for x in xs {
+            *x = crate::activation::gelu_tanh_grad(*x);
+        }
+    }
+    /// [`gemm`] through the hand-written kernels when this type, the CPU and the layout
+    /// allow (f32, `rhs` and `dst` rows contiguous); `false` means nothing was done.
+    fn gemm_fast(
+        _dst: &mut MatMut<'_, Self>,
+        _accum: Accum,
+        _lhs: MatRef<'_, Self>,
+        _rhs: MatRef<'_, Self>,
+        _alpha: Self,
+    ) -> bool {
+        false
+    }
 }
 
 macro_rules! impl_real {
-    ($t:ty) => {
+    ($t:ty { $($extra:tt)* }) => {
         impl Real for $t {
+            $($extra)*
             #[inline]
             fn from_f64(x: f64) -> Self {
                 x as $t
@@ -63,8 +87,57 @@ macro_rules! impl_real {
         }
     };
 }
-impl_real!(f32);
-impl_real!(f64);
+impl_real!(f32 {
+    fn gelu_tanh_slice(xs: &mut [f32]) {
+        crate::kernels::gelu_tanh_inplace(xs)
+    }
+    fn gelu_tanh_grad_slice(xs: &mut [f32]) {
+        crate::kernels::gelu_tanh_grad_inplace(xs)
+    }
+    fn gemm_fast(
+        dst: &mut MatMut<'_, f32>,
+        accum: Accum,
+        lhs: MatRef<'_, f32>,
+        rhs: MatRef<'_, f32>,
+        alpha: f32,
+    ) -> bool {
+        let (m, n, k) = (dst.nrows(), dst.ncols(), lhs.ncols());
+        let contiguous_rows = |cs: isize, rs: isize, rows: usize| cs == 1 && (rows <= 1 || rs >= 0);
+        if m == 0
+            || n == 0
+            || k == 0
+            || lhs.nrows() != m
+            || rhs.nrows() != k
+            || rhs.ncols() != n
+            || !contiguous_rows(rhs.col_stride(), rhs.row_stride(), k)
+            || !contiguous_rows(dst.col_stride(), dst.row_stride(), m)
+        {
+            return false;
+        }
+        let a = crate::kernels::Strided {
+            ptr: lhs.as_ptr(),
+            rs: lhs.row_stride(),
+            cs: lhs.col_stride(),
+        };
+        // SAFETY: the views' shapes and strides address only their own elements; `dst`
+        // is a unique borrow, so it overlaps neither input.
+        unsafe {
+            crate::kernels::gemm_nn(
+                m,
+                n,
+                k,
+                a,
+                rhs.as_ptr(),
+                rhs.row_stride(),
+                dst.as_ptr_mut(),
+                dst.row_stride(),
+                alpha,
+                matches!(accum, Accum::Add),
+            )
+        }
+    }
+});
+impl_real!(f64 {});
 
 /// A dense row-major matrix: `rows × cols`, element `(i, j)` at `data[i * cols + j]`.
 #[derive(Clone, Debug, PartialEq, Default)]
@@ -240,13 +313,15 @@ impl<T: Real> Matrix<T> {
 /// Clears the upper SIMD register state afterwards (see [`clear_simd_upper`]).
 #[inline]
 pub fn gemm<T: Real>(
-    dst: MatMut<'_, T>,
+    mut dst: MatMut<'_, T>,
     accum: Accum,
     lhs: MatRef<'_, T>,
     rhs: MatRef<'_, T>,
     alpha: T,
 ) {
-    faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
+    if !T::gemm_fast(&mut dst, accum, lhs, rhs, alpha) {
+        faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
+    }
     clear_simd_upper();
 }
 

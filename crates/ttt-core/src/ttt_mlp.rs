@@ -9,7 +9,6 @@
 use faer::reborrow::ReborrowMut;
 use faer::{Accum, MatMut, MatRef};
 
-use crate::activation::{gelu_tanh, gelu_tanh_grad};
 use crate::error::{Error, Result};
 use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_tensors};
 use crate::state::{MixerState, Pending, StateTensor};
@@ -49,9 +48,7 @@ fn hidden<T: Real>(x: MatRef<'_, T>, w: &MlpWeights<'_, T>) -> (Matrix<T>, Matri
     gemm(z1.as_mut(), Accum::Replace, x, w.w1, T::one_impl());
     add_bias_rows(&mut z1, w.b1);
     let mut a = z1.clone();
-    for v in a.data_mut() {
-        *v = gelu_tanh(*v);
-    }
+    T::gelu_tanh_slice(a.data_mut());
     let mut z2 = Matrix::zeros(x.nrows(), w.w2.ncols());
     gemm(z2.as_mut(), Accum::Replace, a.as_ref(), w.w2, T::one_impl());
     add_bias_rows(&mut z2, w.b2);
@@ -74,9 +71,7 @@ pub fn inner_update<T: Real>(
     // g2 ← diag(η/n) g_Z2
     norm.backward_rows(&mut g2, &target(xk, xv), scale, &mut xhat);
     // g1 ← (g2 W2ᵀ) ⊙ gelu'(Z1), reusing z1's buffer for gelu'
-    for v in z1.data_mut() {
-        *v = gelu_tanh_grad(*v);
-    }
+    T::gelu_tanh_grad_slice(z1.data_mut());
     let mut g1 = Matrix::zeros(z1.rows(), z1.cols());
     gemm(
         g1.as_mut(),

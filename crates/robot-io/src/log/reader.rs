@@ -559,13 +559,13 @@ impl<R: Read + Seek> EpisodeReader<R> {
                             self.corrupt(format!("the file ends with step {} incomplete", p.index))
                         );
                     }
-                    if let Some(n) = self.claimed_steps {
-                        if n != self.steps_read {
-                            return Err(self.corrupt(format!(
-                                "the closing metadata record counts {n} steps, the file holds {}",
-                                self.steps_read
-                            )));
-                        }
+                    if let Some(n) = self.claimed_steps
+                        && n != self.steps_read
+                    {
+                        return Err(self.corrupt(format!(
+                            "the closing metadata record counts {n} steps, the file holds {}",
+                            self.steps_read
+                        )));
                     }
                 }
             }

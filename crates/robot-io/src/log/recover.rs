@@ -24,13 +24,13 @@ pub struct RecoverReport {
 /// 0 stages). Fails if `input` has no readable metadata, or if `output` is `input`.
 pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<RecoverReport> {
     let (input, output) = (input.as_ref(), output.as_ref());
-    if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize()) {
-        if a == b {
-            return Err(Error::InvalidInput(format!(
-                "recover would overwrite its input {}",
-                input.display()
-            )));
-        }
+    if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize())
+        && a == b
+    {
+        return Err(Error::InvalidInput(format!(
+            "recover would overwrite its input {}",
+            input.display()
+        )));
     }
     let mut reader = EpisodeReader::open(input)?;
     let meta = reader.meta().clone();

@@ -175,13 +175,13 @@ impl<W: Write + Seek> EpisodeWriter<W> {
     fn check(&self, s: &StepRecord<'_>) -> Result<()> {
         let m = &self.meta;
         let bad = |msg: String| Err(Error::InvalidInput(format!("step {}: {msg}", self.steps)));
-        if let Some(last) = self.last_stamp {
-            if s.stamp_ns < last {
-                return bad(format!(
-                    "stamp_ns {} is before the previous step's {last}",
-                    s.stamp_ns
-                ));
-            }
+        if let Some(last) = self.last_stamp
+            && s.stamp_ns < last
+        {
+            return bad(format!(
+                "stamp_ns {} is before the previous step's {last}",
+                s.stamp_ns
+            ));
         }
         if s.state.len() != m.state_dim as usize {
             return bad(format!(
@@ -226,14 +226,14 @@ impl<W: Write + Seek> EpisodeWriter<W> {
                 ));
             }
         }
-        if let Some(a) = s.action_applied {
-            if a.len() != m.action_dim as usize {
-                return bad(format!(
-                    "applied action has {} values, action_dim is {}",
-                    a.len(),
-                    m.action_dim
-                ));
-            }
+        if let Some(a) = s.action_applied
+            && a.len() != m.action_dim as usize
+        {
+            return bad(format!(
+                "applied action has {} values, action_dim is {}",
+                a.len(),
+                m.action_dim
+            ));
         }
         if self.steps > u64::from(u32::MAX) {
             return bad("more than 2^32 steps in one episode".into());

@@ -1,0 +1,284 @@
+//! Step latency against context length (issue #8): for each temporal mixer and each
+//! context length, the `small` policy's full step (VL encoder, cross-attention keys and
+//! values, K = 4 evaluations of 4 DiT blocks, commit) after really running that many
+//! steps from `is_first` — every earlier step is a full `Policy::step` on its own frame,
+//! nothing is faked or skipped.
+//!
+//! ```text
+//! cargo bench --bench latency_vs_context             # 1K, 2K, 4K, 8K (kv_attention to 2K)
+//! cargo bench --bench latency_vs_context -- --quick  # 32 .. 256: a smoke run (~1 min)
+//! ```
+//! Environment: `ROBOTTT_BENCH_QUICK=1` (same as `--quick`), `ROBOTTT_BENCH_KV_MAX=8192`
+//! (kv_attention's longest context: its step cost grows linearly, so reaching 8K means
+//! running about 8K × 0.4 s), `ROBOTTT_BENCH_MIXERS=ttt_mlp,gdn` (a subset).
+//!
+//! Criterion's results land at `target/criterion/latency_vs_context/<mixer>/<context>/`.
+//! Every measured step's own latency, the state's memory and the step's FLOPs go to
+//! `target/latency_vs_context/<mixer>_<context>.json`, and this machine's f32 GEMM peak
+//! (measured in the same run) to `target/latency_vs_context/machine.json`, for
+//! `python benches/report.py` (docs/benchmarks.md).
+#![allow(clippy::print_stderr, missing_docs)]
+
+use std::cell::RefCell;
+use std::hint::black_box;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use criterion::{BenchmarkId, Criterion, SamplingMode};
+use robottt::checkpoint::{Metadata, Normalization, random_tensors};
+use robottt::ttt_core::faer::{self, Accum, Par};
+use robottt::ttt_core::kernels::PackedMatrix;
+use robottt::ttt_core::{MapSource, Matrix, kernels};
+use robottt::{MixerKind, Observation, Policy, PolicyConfig, TensorRef};
+use serde_json::json;
+
+const INSTRUCTION: &str = "put the red part in the left socket";
+const MIXERS: [MixerKind; 5] = [
+    MixerKind::TttMlp,
+    MixerKind::TttLinear,
+    MixerKind::Gdn,
+    MixerKind::KvAttention,
+    MixerKind::None,
+];
+
+fn policy(mixer: MixerKind) -> Policy {
+    let cfg = PolicyConfig::preset("small", mixer).expect("small preset");
+    let mut src = MapSource::new();
+    for (name, shape, data) in random_tensors(&cfg, 7).expect("specs") {
+        src.insert(name, &shape, data).expect("insert");
+    }
+    let meta = Metadata {
+        normalization: Normalization::identity(&cfg),
+        camera_names: (0..cfg.n_cams).map(|i| format!("cam{i}")).collect(),
+        instruction: None,
+        config: cfg,
+    };
+    Policy::from_source(meta, src, Path::new("<bench>")).expect("policy builds")
+}
+
+/// A stream of distinct observations (8 frames and proprioceptions, cycled).
+struct Feed {
+    frames: Vec<Vec<u8>>,
+    states: Vec<Vec<f32>>,
+    shape: [usize; 4],
+    out: Vec<f32>,
+    t: usize,
+}
+
+impl Feed {
+    fn new(cfg: &PolicyConfig) -> Self {
+        let frames = (0..8)
+            .map(|f| {
+                (0..cfg.frame_len())
+                    .map(|i| ((i * 31 + f * 977) % 251) as u8)
+                    .collect()
+            })
+            .collect();
+        let states = (0..8)
+            .map(|f| {
+                (0..cfg.state_dim)
+                    .map(|i| ((i + f) as f32 * 0.37).sin())
+                    .collect()
+            })
+            .collect();
+        Self {
+            frames,
+            states,
+            shape: [cfg.n_cams, cfg.image_size, cfg.image_size, 3],
+            out: vec![0.0; cfg.horizon * cfg.action_dim],
+            t: 0,
+        }
+    }
+
+    /// One full step; `is_first` only on the very first.
+    fn step(&mut self, p: &mut Policy) {
+        let i = self.t % self.frames.len();
+        let obs = Observation {
+            images: TensorRef::new(&self.frames[i], &self.shape),
+            state: TensorRef::vector(&self.states[i]),
+            instruction: INSTRUCTION,
+            is_first: self.t == 0,
+            noise: None,
+        };
+        p.step_into(black_box(&obs), &mut self.out).expect("step");
+        black_box(&self.out);
+        self.t += 1;
+    }
+}
+
+fn out_dir() -> PathBuf {
+    let target = std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("target"));
+    target.join("latency_vs_context")
+}
+
+/// Best GFLOP/s of a 512³ f32 product on one thread, by faer and by the engine's packed
+/// kernel: this machine's GEMM peak as the engine can reach it.
+fn gemm_peak() -> (f64, f64) {
+    let n = 512;
+    let a = Matrix::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 13) as f32 * 0.01);
+    let b = Matrix::<f32>::from_fn(n, n, |i, j| ((i * 5 + j) % 11) as f32 * 0.01);
+    let packed = PackedMatrix::pack(n, n, b.data());
+    let mut c = Matrix::<f32>::zeros(n, n);
+    let flops = 2.0 * (n * n * n) as f64;
+    let best = |f: &mut dyn FnMut()| {
+        let mut best = f64::INFINITY;
+        for _ in 0..40 {
+            let t = Instant::now();
+            f();
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        flops / best / 1e9
+    };
+    let faer_gf = best(&mut || {
+        faer::linalg::matmul::matmul(
+            c.as_mut(),
+            Accum::Replace,
+            a.as_ref(),
+            b.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        black_box(&c);
+    });
+    let engine_gf = best(&mut || {
+        packed.matmul_into(c.as_mut(), a.as_ref(), 1.0, false);
+        black_box(&c);
+    });
+    (faer_gf, engine_gf)
+}
+
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|v| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let quick = args.iter().any(|a| a == "--quick")
+        || std::env::var("ROBOTTT_BENCH_QUICK").is_ok_and(|v| v == "1");
+    let contexts: &[u64] = if quick {
+        &[32, 64, 128, 256]
+    } else {
+        &[1024, 2048, 4096, 8192]
+    };
+    let kv_max: u64 = std::env::var("ROBOTTT_BENCH_KV_MAX")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(if quick { 256 } else { 2048 });
+    let only: Option<Vec<MixerKind>> = std::env::var("ROBOTTT_BENCH_MIXERS").ok().map(|v| {
+        v.split(',')
+            .map(|m| m.trim().parse().expect("ROBOTTT_BENCH_MIXERS: mixer names"))
+            .collect()
+    });
+    let dir = out_dir();
+    std::fs::create_dir_all(&dir).expect("create the results directory");
+
+    let (faer_gf, engine_gf) = gemm_peak();
+    let machine = json!({
+        "gemm_peak_gflops": faer_gf.max(engine_gf),
+        "gemm_faer_gflops": faer_gf,
+        "gemm_engine_gflops": engine_gf,
+        "gemm": "512x512x512 f32, 1 thread, best of 40 (faer and the engine's packed kernel)",
+        "cpu": cpu_name(),
+        "isa": format!("{:?}", kernels::isa()),
+        "threads": 1,
+    });
+    std::fs::write(dir.join("machine.json"), machine.to_string()).expect("write machine.json");
+    eprintln!(
+        "GEMM peak (512³, 1 thread): faer {faer_gf:.1} GFLOP/s, engine {engine_gf:.1} GFLOP/s"
+    );
+
+    // `--quick` and `--bench` belong to us and cargo; criterion gets the rest (filters etc.).
+    let mut c = Criterion::default()
+        .warm_up_time(Duration::from_millis(1))
+        .measurement_time(Duration::from_millis(if quick { 400 } else { 2500 }))
+        .sample_size(10)
+        .configure_from_args();
+    let mut group = c.benchmark_group("latency_vs_context");
+    group.sampling_mode(SamplingMode::Flat);
+    for mixer in MIXERS {
+        if only.as_ref().is_some_and(|o| !o.contains(&mixer)) {
+            continue;
+        }
+        let mut p = policy(mixer);
+        let cfg = p.config().clone();
+        let feed = RefCell::new(Feed::new(&cfg));
+        for &ctx in contexts {
+            if mixer == MixerKind::KvAttention && ctx > kv_max {
+                eprintln!("kv_attention: context {ctx} skipped (ROBOTTT_BENCH_KV_MAX = {kv_max})");
+                continue;
+            }
+            let t0 = Instant::now();
+            let from = p.context_len();
+            while p.context_len() < ctx {
+                feed.borrow_mut().step(&mut p);
+                let done = p.context_len();
+                if done.is_multiple_of(512) {
+                    eprintln!(
+                        "  {mixer}: {done}/{ctx} steps of context ({:.0} s)",
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
+            }
+            eprintln!(
+                "{mixer}: ran {} steps to context {ctx} in {:.1} s",
+                ctx - from,
+                t0.elapsed().as_secs_f64()
+            );
+            let start = p.context_len();
+            let step_ns = RefCell::new(Vec::<u64>::new());
+            group.bench_function(BenchmarkId::new(mixer.name(), ctx), |b| {
+                b.iter_custom(|iters| {
+                    let mut total = Duration::ZERO;
+                    for _ in 0..iters {
+                        let t = Instant::now();
+                        feed.borrow_mut().step(&mut p);
+                        let dt = t.elapsed();
+                        step_ns.borrow_mut().push(dt.as_nanos() as u64);
+                        total += dt;
+                    }
+                    total
+                })
+            });
+            // Criterion's sampling takes few steps where a step is slow; top the record up
+            // so that p99 is a percentile, not the slowest of a handful.
+            let want = if quick { 30 } else { 100 };
+            while step_ns.borrow().len() < want {
+                let t = Instant::now();
+                feed.borrow_mut().step(&mut p);
+                step_ns.borrow_mut().push(t.elapsed().as_nanos() as u64);
+            }
+            let bytes = p.state_bytes();
+            let flops = cfg.step_flops(INSTRUCTION.len(), start).total();
+            let point = json!({
+                "mixer": mixer.name(),
+                "preset": cfg.name,
+                "context": ctx,
+                "context_start": start,
+                "context_end": p.context_len(),
+                "threads": 1,
+                "quick": quick,
+                "step_ns": step_ns.into_inner(),
+                "state_bytes": {
+                    "fast_weights": bytes.fast_weights,
+                    "kv_cache": bytes.kv_cache,
+                    "total": bytes.total(),
+                },
+                "flops_per_step": flops,
+            });
+            let path = dir.join(format!("{}_{ctx}.json", mixer.name()));
+            std::fs::write(&path, point.to_string()).expect("write the point's JSON");
+        }
+    }
+    group.finish();
+    c.final_summary();
+}

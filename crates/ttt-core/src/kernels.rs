@@ -1,0 +1,758 @@
+//! Hand-written f32 kernels for the engine's shapes, chosen at run time by the CPU's
+//! features (AVX-512F, else AVX2 + FMA, else none: the callers fall back to faer).
+//!
+//! Why not faer alone: the step's products are thin (21 head tokens, 240 VL tokens) and
+//! faer packs an operand on every call; with the weights constant, that packing was 22% of
+//! a `small` step (perf, docs/architecture.md "Where the step's time goes"). These kernels
+//! read row-major operands in place: `C = α·A·B (+ C)` with `B` and `C` rows contiguous
+//! and `A` at any strides (its elements are broadcast one at a time), register tiles of
+//! 6 rows × 2 vectors. `Linear` stores `Wᵀ` once at load so that `x Wᵀ` is this shape.
+//!
+//! The elementwise kernels (`exp`, `gelu_tanh`, its derivative, softmax) are plain Rust
+//! compiled three times (AVX-512F / AVX2+FMA / baseline) so LLVM vectorizes them; `exp`
+//! is a range-reduced polynomial (relative error < 2e-7 on the range used; tests below).
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+/// The vector instruction set the kernels use on this CPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// AVX-512F (16 f32 lanes).
+    Avx512,
+    /// AVX2 + FMA (8 lanes).
+    Avx2,
+    /// Neither: the GEMM falls back to faer, elementwise kernels run unvectorized.
+    Scalar,
+}
+
+static ISA: AtomicU8 = AtomicU8::new(0);
+
+/// The detected instruction set (cached after the first call). `ROBOTTT_ISA=avx2|scalar`
+/// caps it, for tests and for comparing the paths on one machine.
+pub fn isa() -> Isa {
+    match ISA.load(Ordering::Relaxed) {
+        1 => Isa::Avx512,
+        2 => Isa::Avx2,
+        3 => Isa::Scalar,
+        _ => {
+            let cap = std::env::var("ROBOTTT_ISA").unwrap_or_default();
+            let detected = detect();
+            let chosen = match (cap.as_str(), detected) {
+                ("scalar", _) => Isa::Scalar,
+                ("avx2", Isa::Avx512) => Isa::Avx2,
+                (_, d) => d,
+            };
+            ISA.store(
+                match chosen {
+                    Isa::Avx512 => 1,
+                    Isa::Avx2 => 2,
+                    Isa::Scalar => 3,
+                },
+                Ordering::Relaxed,
+            );
+            chosen
+        }
+    }
+}
+
+fn detect() -> Isa {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return Isa::Avx512;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return Isa::Avx2;
+        }
+    }
+    Isa::Scalar
+}
+
+/// A row-major f32 operand: element `(i, j)` at `ptr + i·rs + j·cs`.
+#[derive(Clone, Copy, Debug)]
+pub struct Strided {
+    /// First element.
+    pub ptr: *const f32,
+    /// Row stride (elements).
+    pub rs: isize,
+    /// Column stride (elements).
+    pub cs: isize,
+}
+
+/// `C = α·A·B` (`add = false`) or `C += α·A·B`, with `B` and `C` rows contiguous.
+/// Returns `false` (nothing done) when this CPU has no kernel; the caller then uses faer.
+///
+/// # Shapes: A [m, k], B [k, n] (row stride `brs`), C [m, n] (row stride `crs`)
+///
+/// # Safety
+/// Every element addressed by the shapes and strides must be valid; `C` must not overlap
+/// `A` or `B`.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn gemm_nn(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided,
+    b: *const f32,
+    brs: isize,
+    c: *mut f32,
+    crs: isize,
+    alpha: f32,
+    add: bool,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let g = Gemm {
+            k,
+            a,
+            b,
+            brs,
+            c,
+            crs,
+            alpha,
+            add,
+        };
+        match isa() {
+            // SAFETY: the feature is present (isa() checked it); the caller's contract
+            // covers the memory.
+            Isa::Avx512 => unsafe { x86::gemm_avx512(m, n, &g) },
+            // SAFETY: as above.
+            Isa::Avx2 => unsafe { x86::gemm_avx2(m, n, &g) },
+            Isa::Scalar => return false,
+        }
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, n, k, a, b, brs, c, crs, alpha, add);
+        false
+    }
+}
+
+/// Column panel width of the packed layout (six AVX-512 vectors).
+pub const PANEL: usize = 96;
+
+/// A constant right-hand side `B [k, n]` stored as column panels (the weights of a
+/// `Linear`, packed once at load): panel `p` holds columns `96p .. 96p + w` as `k` rows of
+/// `w` contiguous floats, `w` the panel's width rounded up to 16 (zero padding). Rows of
+/// a panel are consecutive in memory, so a product streams it without the cache-set
+/// conflicts of a row stride of 2–4 KiB. Without a kernel for the CPU the layout is
+/// plain row-major `B` (one panel of width `n`) and products go through faer.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PackedMatrix {
+    k: usize,
+    n: usize,
+    /// `(first column, stored width, offset into data)` per panel.
+    panels: Vec<(usize, usize, usize)>,
+    data: Vec<f32>,
+}
+
+impl PackedMatrix {
+    /// Packs `b [k, n]` (element `(p, j)` at `b[p * n + j]`).
+    pub fn pack(k: usize, n: usize, b: &[f32]) -> Self {
+        assert_eq!(
+            b.len(),
+            k * n,
+            "PackedMatrix::pack: {} values for [{k}, {n}]",
+            b.len()
+        );
+        if isa() == Isa::Scalar {
+            return Self {
+                k,
+                n,
+                panels: vec![(0, n, 0)],
+                data: b.to_vec(),
+            };
+        }
+        let mut panels = Vec::new();
+        let mut data = Vec::new();
+        let mut j = 0;
+        while j < n {
+            let nc = (n - j).min(PANEL);
+            let w = nc.div_ceil(16) * 16;
+            panels.push((j, w, data.len()));
+            for p in 0..k {
+                data.extend_from_slice(&b[p * n + j..p * n + j + nc]);
+                data.resize(data.len() + (w - nc), 0.0);
+            }
+            j += PANEL;
+        }
+        Self { k, n, panels, data }
+    }
+
+    /// Rows `k`.
+    pub fn rows(&self) -> usize {
+        self.k
+    }
+
+    /// Columns `n`.
+    pub fn cols(&self) -> usize {
+        self.n
+    }
+
+    /// Element `(p, j)` (for tests and inspection).
+    pub fn at(&self, p: usize, j: usize) -> f32 {
+        let &(j0, w, off) = self
+            .panels
+            .iter()
+            .rev()
+            .find(|(j0, _, _)| *j0 <= j)
+            .expect("column inside the matrix");
+        self.data[off + p * w + (j - j0)]
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.data.len() * 4
+    }
+
+    /// `C = α·A·B` or `C += α·A·B` (`add`).
+    ///
+    /// # Shapes: a [m, k] (any strides), c [m, n] rows contiguous
+    pub fn matmul_into(
+        &self,
+        c: faer::MatMut<'_, f32>,
+        a: faer::MatRef<'_, f32>,
+        alpha: f32,
+        add: bool,
+    ) {
+        let m = a.nrows();
+        assert!(
+            a.ncols() == self.k && c.nrows() == m && c.ncols() == self.n,
+            "PackedMatrix::matmul_into: a {:?}, c {:?}, b [{}, {}]",
+            (a.nrows(), a.ncols()),
+            (c.nrows(), c.ncols()),
+            self.k,
+            self.n
+        );
+        if m == 0 || self.n == 0 {
+            return;
+        }
+        let rows_ok = c.col_stride() == 1 && (m <= 1 || c.row_stride() >= 0);
+        if isa() != Isa::Scalar && rows_ok && self.k > 0 {
+            let sa = Strided {
+                ptr: a.as_ptr(),
+                rs: a.row_stride(),
+                cs: a.col_stride(),
+            };
+            let crs = c.row_stride();
+            let cp = c.as_ptr_mut();
+            for &(j0, w, off) in &self.panels {
+                let nc = (self.n - j0).min(PANEL);
+                // SAFETY: the panel holds k rows of w ≥ nc floats; columns j0..j0+nc of C
+                // lie inside `c`, which is a unique borrow (no overlap with a or self).
+                let done = unsafe {
+                    gemm_nn(
+                        m,
+                        nc,
+                        self.k,
+                        sa,
+                        self.data.as_ptr().add(off),
+                        w as isize,
+                        cp.add(j0),
+                        crs,
+                        alpha,
+                        add,
+                    )
+                };
+                debug_assert!(done);
+            }
+            return;
+        }
+        // Plain layout (a CPU without a kernel) or an unusual destination: through faer.
+        let accum = if add {
+            faer::Accum::Add
+        } else {
+            faer::Accum::Replace
+        };
+        let plain;
+        let b = if self.panels.len() == 1 && self.panels[0].1 == self.n {
+            faer::MatRef::from_row_major_slice(&self.data, self.k, self.n)
+        } else {
+            plain = crate::tensor::Matrix::from_fn(self.k, self.n, |p, j| self.at(p, j));
+            plain.as_ref()
+        };
+        faer::linalg::matmul::matmul(c, accum, a, b, alpha, faer::Par::Seq);
+        crate::tensor::clear_simd_upper();
+    }
+}
+
+/// The operands of one [`gemm_nn`] call.
+#[allow(dead_code)]
+#[derive(Clone, Copy)]
+struct Gemm {
+    k: usize,
+    a: Strided,
+    b: *const f32,
+    brs: isize,
+    c: *mut f32,
+    crs: isize,
+    alpha: f32,
+    add: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    use super::Gemm;
+
+    /// Rows per register tile (AVX2).
+    const MR: usize = 6;
+    /// Depth of a k block (AVX-512).
+    const KC: usize = 64;
+
+    /// Column panels of 96 (six zmm), row tiles of up to 4: 24 accumulators, 6 loads and
+    /// 4 broadcasts per 24 FMAs (the shape of faer's own f32 microkernel).
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn gemm_avx512(m: usize, n: usize, g: &Gemm) {
+        let mut j = 0;
+        while j < n {
+            let nc = (n - j).min(96);
+            let mut masks = [0u16; 6];
+            for (v, mk) in masks.iter_mut().enumerate() {
+                *mk = lane_mask16(nc.saturating_sub(16 * v));
+            }
+            let nv = nc.div_ceil(16);
+            // k in blocks of KC: a 96-wide panel of B then stays in L1 (24 KiB) while
+            // every row tile of A passes over it.
+            let mut kb = 0;
+            while kb < g.k {
+                let blk = Gemm {
+                    k: (g.k - kb).min(KC),
+                    add: g.add || kb > 0,
+                    ..*g
+                };
+                let mut i = 0;
+                while i < m {
+                    let mr = (m - i).min(4);
+                    // SAFETY: (i, j) is inside C; the tile reads rows i..i+mr, columns
+                    // kb..kb+KC of A and rows kb..kb+KC, columns j..j+nc of B (masked beyond
+                    // nc), all inside the caller's operands.
+                    unsafe {
+                        let a = g.a.ptr.offset(i as isize * g.a.rs + kb as isize * g.a.cs);
+                        let b = g.b.offset(kb as isize * g.brs).add(j);
+                        let c = g.c.offset(i as isize * g.crs).add(j);
+                        macro_rules! by_rows {
+                            ($v:literal) => {
+                                match mr {
+                                    4 => tile512::<4, $v>(&blk, a, b, c, &masks),
+                                    3 => tile512::<3, $v>(&blk, a, b, c, &masks),
+                                    2 => tile512::<2, $v>(&blk, a, b, c, &masks),
+                                    _ => tile512::<1, $v>(&blk, a, b, c, &masks),
+                                }
+                            };
+                        }
+                        match nv {
+                            6 => by_rows!(6),
+                            5 => by_rows!(5),
+                            4 => by_rows!(4),
+                            3 => by_rows!(3),
+                            2 => by_rows!(2),
+                            _ => by_rows!(1),
+                        }
+                    }
+                    i += mr;
+                }
+                kb += KC;
+            }
+            j += 96;
+        }
+    }
+
+    #[inline]
+    fn lane_mask16(n: usize) -> __mmask16 {
+        if n >= 16 {
+            0xffff
+        } else {
+            ((1u32 << n) - 1) as u16
+        }
+    }
+
+    /// `R` rows × `V` vectors of C from row pointer `a`, panel `b`, tile `c`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile512<const R: usize, const V: usize>(
+        g: &Gemm,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        masks: &[__mmask16; 6],
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        let (ars, acs) = (g.a.rs, g.a.cs);
+        // SAFETY (whole body): addresses stay within the caller's operands; masked lanes
+        // are neither read nor written.
+        unsafe {
+            for p in 0..g.k {
+                let bp = b.offset(p as isize * g.brs);
+                let mut bv = [_mm512_setzero_ps(); V];
+                for v in 0..V {
+                    bv[v] = _mm512_maskz_loadu_ps(masks[v], bp.add(16 * v));
+                }
+                let ap = a.offset(p as isize * acs);
+                for r in 0..R {
+                    let x = _mm512_set1_ps(*ap.offset(r as isize * ars));
+                    for v in 0..V {
+                        acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
+                    }
+                }
+            }
+            let al = _mm512_set1_ps(g.alpha);
+            for r in 0..R {
+                let cr = c.offset(r as isize * g.crs);
+                for v in 0..V {
+                    let p = cr.add(16 * v);
+                    let out = if g.add {
+                        _mm512_fmadd_ps(acc[r][v], al, _mm512_maskz_loadu_ps(masks[v], p))
+                    } else {
+                        _mm512_mul_ps(acc[r][v], al)
+                    };
+                    _mm512_mask_storeu_ps(p, masks[v], out);
+                }
+            }
+        }
+    }
+
+    /// Column panels of 16 (two ymm), row tiles of up to 6: 12 accumulators.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn gemm_avx2(m: usize, n: usize, g: &Gemm) {
+        let mut j = 0;
+        while j < n {
+            let nc = (n - j).min(16);
+            let m0 = lane_mask8(nc.min(8));
+            let m1 = lane_mask8(nc.saturating_sub(8));
+            let mut i = 0;
+            while i < m {
+                let mr = (m - i).min(MR);
+                // SAFETY: as in gemm_avx512.
+                unsafe {
+                    let a = g.a.ptr.offset(i as isize * g.a.rs);
+                    let b = g.b.add(j);
+                    let c = g.c.offset(i as isize * g.crs).add(j);
+                    match mr {
+                        6 => tile256::<6>(g, a, b, c, m0, m1),
+                        5 => tile256::<5>(g, a, b, c, m0, m1),
+                        4 => tile256::<4>(g, a, b, c, m0, m1),
+                        3 => tile256::<3>(g, a, b, c, m0, m1),
+                        2 => tile256::<2>(g, a, b, c, m0, m1),
+                        _ => tile256::<1>(g, a, b, c, m0, m1),
+                    }
+                }
+                i += mr;
+            }
+            j += 16;
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn lane_mask8(n: usize) -> __m256i {
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile256<const R: usize>(
+        g: &Gemm,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        m0: __m256i,
+        m1: __m256i,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        let masks = [m0, m1];
+        let (ars, acs) = (g.a.rs, g.a.cs);
+        // SAFETY (whole body): as in tile512.
+        unsafe {
+            for p in 0..g.k {
+                let bp = b.offset(p as isize * g.brs);
+                let b0 = _mm256_maskload_ps(bp, m0);
+                let b1 = _mm256_maskload_ps(bp.add(8), m1);
+                let ap = a.offset(p as isize * acs);
+                for r in 0..R {
+                    let x = _mm256_broadcast_ss(&*ap.offset(r as isize * ars));
+                    acc[r][0] = _mm256_fmadd_ps(x, b0, acc[r][0]);
+                    acc[r][1] = _mm256_fmadd_ps(x, b1, acc[r][1]);
+                }
+            }
+            let al = _mm256_set1_ps(g.alpha);
+            for r in 0..R {
+                let cr = c.offset(r as isize * g.crs);
+                for v in 0..2 {
+                    let p = cr.add(8 * v);
+                    let out = if g.add {
+                        _mm256_fmadd_ps(acc[r][v], al, _mm256_maskload_ps(p, masks[v]))
+                    } else {
+                        _mm256_mul_ps(acc[r][v], al)
+                    };
+                    _mm256_maskstore_ps(p, masks[v], out);
+                }
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Elementwise kernels.
+
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+// ln 2 split in a part exact in f32 and the rest (Cody–Waite range reduction).
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+// Round-to-nearest by adding and subtracting 1.5·2²³.
+const ROUND: f32 = 12_582_912.0;
+
+/// `e^x` for f32, vectorizable: `x = n·ln2 + r`, `|r| ≤ ln2/2`, degree-6 polynomial for
+/// `e^r`, `2ⁿ` from the exponent bits. Inputs are clamped to [−87, 88] (results below
+/// e^−87 ≈ 1.6e−38 become that value; every caller adds it to ≥ 1 or multiplies it away).
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    let x = if x < -87.0 { -87.0 } else { x };
+    let x = if x > 88.0 { 88.0 } else { x };
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    // Cephes' expf minimax coefficients on |r| ≤ ln2/2.
+    let p = 1.0
+        + r
+        + r * r
+            * (0.5
+                + r * (0.166_666_65
+                    + r * (0.041_665_796
+                        + r * (0.008_333_452 + r * (0.001_398_2 + r * 0.000_198_756_9)))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// `tanh(u) = 1 − 2 / (e^{2u} + 1)` on [`exp_f32`].
+#[inline(always)]
+fn tanh_f32(u: f32) -> f32 {
+    1.0 - 2.0 / (exp_f32(u + u) + 1.0)
+}
+
+const GELU_K: f32 = 0.797_884_6; // √(2/π)
+const GELU_A: f32 = 0.044_715;
+
+#[inline(always)]
+fn gelu_f32(x: f32) -> f32 {
+    0.5 * x * (1.0 + tanh_f32(GELU_K * (x + GELU_A * x * x * x)))
+}
+
+#[inline(always)]
+fn gelu_grad_f32(x: f32) -> f32 {
+    let t = tanh_f32(GELU_K * (x + GELU_A * x * x * x));
+    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_K * (1.0 + 3.0 * GELU_A * x * x)
+}
+
+/// Defines `pub fn $name(xs: &mut [f32])` applying `$f` to every element, dispatched to a
+/// copy compiled for the CPU's vector width.
+macro_rules! elementwise {
+    ($(#[$doc:meta])* $name:ident, $f:ident) => {
+        $(#[$doc])*
+        pub fn $name(xs: &mut [f32]) {
+            #[inline(always)]
+            fn body(xs: &mut [f32]) {
+                for x in xs.iter_mut() {
+                    *x = $f(*x);
+                }
+            }
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn wide(xs: &mut [f32]) {
+                    body(xs)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn mid(xs: &mut [f32]) {
+                    body(xs)
+                }
+                match isa() {
+                    // SAFETY: the feature is present (isa() checked it).
+                    Isa::Avx512 => return unsafe { wide(xs) },
+                    // SAFETY: as above.
+                    Isa::Avx2 => return unsafe { mid(xs) },
+                    Isa::Scalar => {}
+                }
+            }
+            body(xs)
+        }
+    };
+}
+
+elementwise!(
+    /// `x ← e^x` ([`exp_f32`]).
+    exp_inplace,
+    exp_f32
+);
+elementwise!(
+    /// `x ← gelu_tanh(x)` (docs/model.md, Conventions).
+    gelu_tanh_inplace,
+    gelu_f32
+);
+elementwise!(
+    /// `x ← gelu_tanh'(x)` (the TTT-MLP hand gradient).
+    gelu_tanh_grad_inplace,
+    gelu_grad_f32
+);
+
+/// Softmax of one row in place (max-subtracted), on [`exp_inplace`].
+pub fn softmax_inplace(row: &mut [f32]) {
+    let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for v in row.iter_mut() {
+        *v -= m;
+    }
+    exp_inplace(row);
+    let s: f32 = row.iter().sum();
+    let inv = 1.0 / s;
+    for v in row.iter_mut() {
+        *v *= inv;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) -> Vec<f64> {
+        let mut c = vec![0.0f64; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k)
+                    .map(|p| a[i * k + p] as f64 * b[p * n + j] as f64)
+                    .sum();
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn gemm_matches_naive_on_every_tile_edge() {
+        if isa() == Isa::Scalar {
+            return; // faer's path is tested in tensor.rs
+        }
+        // m covers every tile height 1..6 and a remainder; n covers partial vectors/panels.
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (7, 13, 5),
+            (21, 64, 64),
+            (13, 33, 17),
+            (6, 48, 3),
+        ] {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.1)
+                .collect();
+            let b: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 5 % 11) as f32 - 5.0) * 0.2)
+                .collect();
+            let want = naive(m, n, k, &a, &b);
+            for add in [false, true] {
+                let mut c = vec![1.0f32; m * n + 3]; // a sentinel tail must survive
+                let sa = Strided {
+                    ptr: a.as_ptr(),
+                    rs: k as isize,
+                    cs: 1,
+                };
+                // SAFETY: shapes and strides match the buffers.
+                let done = unsafe {
+                    gemm_nn(
+                        m,
+                        n,
+                        k,
+                        sa,
+                        b.as_ptr(),
+                        n as isize,
+                        c.as_mut_ptr(),
+                        n as isize,
+                        0.5,
+                        add,
+                    )
+                };
+                assert!(done);
+                for i in 0..m * n {
+                    let w = 0.5 * want[i] + if add { 1.0 } else { 0.0 };
+                    assert!(
+                        (c[i] as f64 - w).abs() < 1e-4,
+                        "{m}x{n}x{k} add={add} at {i}"
+                    );
+                }
+                assert_eq!(&c[m * n..], &[1.0; 3]);
+            }
+            // A transposed (column stride k... read as Aᵀ of a [k, m] buffer).
+            let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
+            let sa = Strided {
+                ptr: at.as_ptr(),
+                rs: 1,
+                cs: m as isize,
+            };
+            let mut c = vec![0.0f32; m * n];
+            // SAFETY: shapes and strides match the buffers.
+            unsafe {
+                gemm_nn(
+                    m,
+                    n,
+                    k,
+                    sa,
+                    b.as_ptr(),
+                    n as isize,
+                    c.as_mut_ptr(),
+                    n as isize,
+                    1.0,
+                    false,
+                )
+            };
+            for i in 0..m * n {
+                assert!((c[i] as f64 - want[i]).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn exp_is_accurate_and_saturates() {
+        let mut worst = 0.0f64;
+        for i in -8700..=8800 {
+            let x = i as f32 * 0.01;
+            let got = exp_f32(x) as f64;
+            let want = (x as f64).exp();
+            worst = worst.max(((got - want) / want).abs());
+        }
+        assert!(worst < 2e-7, "relative error {worst}");
+        assert!(exp_f32(-1e4) > 0.0 && exp_f32(-1e4) < 2e-38);
+        assert!(exp_f32(1e4).is_finite());
+        let mut xs: Vec<f32> = (-50..50).map(|i| i as f32 * 0.3).collect();
+        let want: Vec<f32> = xs.iter().map(|&x| exp_f32(x)).collect();
+        exp_inplace(&mut xs); // the dispatched copy computes the same function
+        for (a, b) in xs.iter().zip(&want) {
+            assert!((a - b).abs() <= 1e-6 * b.abs());
+        }
+    }
+
+    #[test]
+    fn gelu_and_grad_match_the_reference_formulas() {
+        let xs: Vec<f32> = (-600..600).map(|i| i as f32 * 0.01).collect();
+        let mut g = xs.clone();
+        gelu_tanh_inplace(&mut g);
+        let mut d = xs.clone();
+        gelu_tanh_grad_inplace(&mut d);
+        for ((&x, &gv), &dv) in xs.iter().zip(&g).zip(&d) {
+            let xd = x as f64;
+            let want = crate::activation::gelu_tanh(xd);
+            let want_d = crate::activation::gelu_tanh_grad(xd);
+            assert!((gv as f64 - want).abs() < 1e-6, "gelu({x})");
+            // 1 − t² cancels as t → ±1: f32 rounding of t, amplified by x (as in the
+            // scalar f32 formula).
+            assert!((dv as f64 - want_d).abs() < 5e-6, "gelu'({x})");
+        }
+    }
+
+    #[test]
+    fn softmax_sums_to_one_and_survives_large_logits() {
+        let mut r = vec![1000.0f32, 999.0, -1e30, 0.0];
+        softmax_inplace(&mut r);
+        assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        assert!((r[0] / r[1] - std::f32::consts::E).abs() < 1e-4);
+        assert!(r[2] < 1e-30 && r[3] < 1e-30);
+    }
+}
