@@ -64,9 +64,11 @@ pub fn spin_poll<T, E>(
         if spent {
             return Ok(None);
         }
-        // Yield, not just `spin_loop()`: the core stays awake either way (no halt, so no
-        // wake-up), but on a loaded machine a pure spin held the core the peer needed
-        // and lost its scheduling priority (p50 18 µs → 430 µs at load 12 on 2 vCPUs);
+        // Yield, not `spin_loop()`: the core stays awake either way (no halt, so no
+        // wake-up), but on a loaded machine the scheduler puts the two peers on one
+        // core, and a pure spin keeps the peer that must answer off it for the whole
+        // budget (measured at load 8 on 2 vCPUs, daemon and client spinning 200 µs:
+        // p50 18.6 µs yielding, 58 µs spinning 20 µs before yielding, 425 µs spinning).
         // `sched_yield` hands the core to whoever is waiting and returns at once if
         // nobody is.
         std::thread::yield_now();
