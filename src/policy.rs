@@ -200,7 +200,10 @@ pub struct Policy {
     cross: Vec<KvCache>,
     kv_scratch: AttentionScratch,
     x: Matrix,
-    q_hat: Vec<f32>,
+    /// Normalized proprioception `[1, S]`, the state token `[1, D]` and its hidden buffer.
+    q_hat: Matrix,
+    tok: Matrix,
+    tok_hidden: Matrix,
 }
 
 impl Policy {
@@ -258,7 +261,9 @@ impl Policy {
         };
         Ok(Self {
             x: Matrix::zeros(cfg.horizon, cfg.action_dim),
-            q_hat: vec![0.0; cfg.state_dim],
+            q_hat: Matrix::zeros(1, cfg.state_dim),
+            tok: Matrix::default(),
+            tok_hidden: Matrix::default(),
             meta,
             vl,
             head,
@@ -293,7 +298,7 @@ impl Policy {
     pub fn reset(&mut self) -> Result<()> {
         self.head.reset_states(&mut self.rt.fast.layers)?;
         for p in &mut self.rt.pendings {
-            *p = Pending::new();
+            p.discard();
         }
         self.rt.history_valid = false;
         self.rt.steps = 0;
@@ -360,17 +365,27 @@ impl Policy {
     fn encode(&mut self, images: &[u8], instruction: &str) -> Result<()> {
         let k = self.meta.config.hist_frames;
         let fl = self.meta.config.frame_len();
-        let mut frames: Vec<&[u8]> = Vec::with_capacity(k + 1);
-        frames.push(images);
-        for j in 0..k {
-            frames.push(if self.rt.history_valid {
-                &self.rt.history[j * fl..(j + 1) * fl]
-            } else {
+        // Frame j = j steps back; on the stack for up to 7 history frames.
+        let frame = |j: usize| -> &[u8] {
+            if j == 0 || !self.rt.history_valid {
                 images
-            });
-        }
+            } else {
+                &self.rt.history[(j - 1) * fl..j * fl]
+            }
+        };
+        let mut few: [&[u8]; 8] = [&[]; 8];
+        let many: Vec<&[u8]>;
+        let frames: &[&[u8]] = if k < few.len() {
+            for (j, f) in few.iter_mut().enumerate().take(k + 1) {
+                *f = frame(j);
+            }
+            &few[..k + 1]
+        } else {
+            many = (0..=k).map(frame).collect();
+            &many
+        };
         self.vl.forward_into(
-            &frames,
+            frames,
             instruction.as_bytes(),
             &mut self.vl_tokens,
             &mut self.vl_scratch,
@@ -436,17 +451,18 @@ impl Policy {
         self.begin(obs.is_first)?;
         self.encode(obs.images.data, obs.instruction)?;
         let norm = &self.meta.normalization;
-        for (i, q) in self.q_hat.iter_mut().enumerate() {
+        for (i, q) in self.q_hat.data_mut().iter_mut().enumerate() {
             *q = (obs.state.data[i] - norm.state.mean[i]) / norm.state.std[i];
         }
-        let tok = self.head.state_token(&self.q_hat)?;
+        self.head
+            .state_token_into(&self.q_hat, &mut self.tok_hidden, &mut self.tok)?;
         match &obs.noise {
             Some(n) => self.x.data_mut().copy_from_slice(n.data),
             None => self.rng.fill(self.x.data_mut()),
         }
         sample(
             &self.head,
-            &tok,
+            self.tok.data(),
             &mut self.x,
             &self.conds,
             &self.cross,

@@ -151,9 +151,10 @@ impl DitBlock {
         // Gated temporal branch.
         match (&self.temporal, temporal) {
             (Some(t), Some((state, pending))) => {
-                let x = t.norm.forward(h)?;
-                let out = t.mixer.forward(&x, state, pending)?;
-                t.gate.add_to(h, &out)?;
+                s.a.clone_from(h);
+                t.norm.forward_inplace(&mut s.a)?;
+                t.mixer.forward_into(&s.a, state, pending, &mut s.y)?;
+                t.gate.add_to(h, &s.y)?;
             }
             (None, None) => {}
             (t, _) => {

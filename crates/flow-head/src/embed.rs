@@ -72,9 +72,16 @@ impl StateMlp {
 
     /// # Shapes: q̂ [1, S] (normalized) → [1, D]
     pub fn forward(&self, q: &Matrix) -> Result<Matrix> {
-        let mut h = self.fc1.forward(q)?;
-        silu_inplace(&mut h);
-        Ok(self.fc2.forward(&h)?)
+        let (mut h, mut out) = (Matrix::default(), Matrix::default());
+        self.forward_into(q, &mut h, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`StateMlp::forward`] into `out`, with `h` the hidden buffer.
+    pub fn forward_into(&self, q: &Matrix, h: &mut Matrix, out: &mut Matrix) -> Result<()> {
+        self.fc1.forward_into(q, h)?;
+        silu_inplace(h);
+        Ok(self.fc2.forward_into(h, out)?)
     }
 }
 

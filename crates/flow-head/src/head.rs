@@ -179,9 +179,9 @@ impl FlowHead {
 
     /// Resets every state in place (on `is_first`).
     pub fn reset_states(&self, states: &mut [MixerState]) -> Result<()> {
-        let branches: Vec<_> = self.blocks.iter().filter_map(|b| b.temporal()).collect();
-        check_count("states", branches.len(), states.len())?;
-        for (t, s) in branches.iter().zip(states) {
+        check_count("states", self.n_temporal(), states.len())?;
+        let branches = self.blocks.iter().filter_map(|b| b.temporal());
+        for (t, s) in branches.zip(states) {
             t.mixer().reset(s)?;
         }
         Ok(())
@@ -235,7 +235,14 @@ impl FlowHead {
     /// # Shapes: q̂ [S] (normalized) → [D]
     pub fn state_token(&self, q_hat: &[f32]) -> Result<Vec<f32>> {
         let q = Matrix::from_vec(1, q_hat.len(), q_hat.to_vec())?;
-        Ok(self.state_mlp.forward(&q)?.into_vec())
+        let (mut h, mut out) = (Matrix::default(), Matrix::default());
+        self.state_token_into(&q, &mut h, &mut out)?;
+        Ok(out.into_vec())
+    }
+
+    /// [`FlowHead::state_token`] from `q̂ [1, S]` into `out [1, D]` (`h`: hidden buffer).
+    pub fn state_token_into(&self, q_hat: &Matrix, h: &mut Matrix, out: &mut Matrix) -> Result<()> {
+        self.state_mlp.forward_into(q_hat, h, out)
     }
 
     /// Fills `s.h` with the evaluation's input tokens. `acting = Some((state token, x_τ))`

@@ -7,7 +7,7 @@
 use crate::activation::{sigmoid, silu, softplus};
 use crate::error::{Error, Result};
 use crate::linear::Linear;
-use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_input, check_kind, check_tensors};
+use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_input, check_kind, check_lens};
 use crate::norm::RmsNorm;
 use crate::state::{MixerState, Pending, StateTensor};
 use crate::tensor::Matrix;
@@ -78,7 +78,7 @@ impl TemporalMixer for Gdn {
 
     fn reset(&self, state: &mut MixerState) -> Result<()> {
         check_kind(MixerKind::Gdn, state)?;
-        check_tensors(state, &self.specs())?;
+        check_lens(state, &[self.n_heads * self.head_dim * self.head_dim])?;
         state.tensors_mut()[0].data.fill(0.0);
         state.mark_reset();
         Ok(())
@@ -87,26 +87,36 @@ impl TemporalMixer for Gdn {
     /// The delta rule over the step's tokens in order, from `S_t`.
     ///
     /// # Shapes: x [n, D] → [n, D]
-    fn forward(&self, x: &Matrix, state: &MixerState, pending: &mut Pending) -> Result<Matrix> {
+    fn forward_into(
+        &self,
+        x: &Matrix,
+        state: &MixerState,
+        pending: &mut Pending,
+        out: &mut Matrix,
+    ) -> Result<()> {
         check_input("Gdn", x, self.d_model)?;
         check_kind(MixerKind::Gdn, state)?;
-        check_tensors(state, &self.specs())?;
+        check_lens(state, &[self.n_heads * self.head_dim * self.head_dim])?;
         let (n, d, nh) = (x.rows(), self.head_dim, self.n_heads);
-        let mut q = self.q_proj.forward(x)?;
-        let mut k = self.k_proj.forward(x)?;
-        let v = self.v_proj.forward(x)?;
-        l2norm_heads(&mut q, nh, self.eps);
-        l2norm_heads(&mut k, nh, self.eps);
-        let a_in = self.a_proj.forward(x)?;
-        let b_in = self.b_proj.forward(x)?;
         pending.prepare_fixed(state);
-        let s_new = pending
-            .fixed
+        let Pending { fixed, work, .. } = pending;
+        let (q, k, v) = (&mut work.proj.q, &mut work.proj.k, &mut work.proj.v);
+        self.q_proj.forward_into(x, q)?;
+        self.k_proj.forward_into(x, k)?;
+        self.v_proj.forward_into(x, v)?;
+        l2norm_heads(q, nh, self.eps);
+        l2norm_heads(k, nh, self.eps);
+        let (a_in, b_in) = (&mut work.a, &mut work.b);
+        self.a_proj.forward_into(x, a_in)?;
+        self.b_proj.forward_into(x, b_in)?;
+        let s_new = fixed
             .first_mut()
             .ok_or_else(|| Error::State("Gdn pending holds no S".into()))?;
         s_new.data.copy_from_slice(&state.tensors()[0].data);
-        let mut o = Matrix::zeros(n, self.d_model);
-        let mut u = vec![0.0f32; d];
+        let o = &mut work.z;
+        o.reset_zeros(n, self.d_model);
+        let u = &mut work.u;
+        u.resize(d, 0.0);
         for h in 0..nh {
             let s = s_new.slice_mut(h);
             for i in 0..n {
@@ -127,7 +137,7 @@ impl TemporalMixer for Gdn {
                 // S ← α (S − β k uᵀ) + β k vᵀ
                 for (a, &ka) in ki.iter().enumerate() {
                     let bk = beta * ka;
-                    for ((sj, &uj), &vj) in s[a * d..(a + 1) * d].iter_mut().zip(&u).zip(vi) {
+                    for ((sj, &uj), &vj) in s[a * d..(a + 1) * d].iter_mut().zip(u.iter()).zip(vi) {
                         *sj = alpha * (*sj - bk * uj) + bk * vj;
                     }
                 }
@@ -140,7 +150,8 @@ impl TemporalMixer for Gdn {
                 }
             }
         }
-        let g = self.g_proj.forward(x)?;
+        let g = &mut work.gate;
+        self.g_proj.forward_into(x, g)?;
         for i in 0..n {
             let row = o.row_mut(i);
             for chunk in row.chunks_exact_mut(d) {
@@ -150,7 +161,7 @@ impl TemporalMixer for Gdn {
                 *v *= silu(gv);
             }
         }
-        self.o_proj.forward(&o)
+        self.o_proj.forward_into(o, out)
     }
 }
 

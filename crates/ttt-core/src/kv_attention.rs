@@ -80,23 +80,36 @@ impl TemporalMixer for KvAttention {
     /// Attention to the cache plus the evaluation's own tokens.
     ///
     /// # Shapes: x [n, D] → [n, D]
-    fn forward(&self, x: &Matrix, state: &MixerState, pending: &mut Pending) -> Result<Matrix> {
+    fn forward_into(
+        &self,
+        x: &Matrix,
+        state: &MixerState,
+        pending: &mut Pending,
+        out: &mut Matrix,
+    ) -> Result<()> {
         check_input("KvAttention", x, self.d_model)?;
         self.check_state(state)?;
         let kv = state
             .kv()
             .ok_or_else(|| Error::State("kv_attention state without a cache".into()))?;
         let (n, d, l) = (x.rows(), self.head_dim, kv.len());
-        let q = self.q_proj.forward(x)?;
-        self.k_proj.forward_into(x, &mut pending.k_new)?;
-        self.v_proj.forward_into(x, &mut pending.v_new)?;
-        pending.kind = MixerKind::KvAttention;
-        pending.ready = true;
-        pending.fixed.clear();
-        let (k, v) = (&pending.k_new, &pending.v_new);
+        let Pending {
+            k_new, v_new, work, ..
+        } = pending;
+        let q = &mut work.proj.q;
+        self.q_proj.forward_into(x, q)?;
+        self.k_proj.forward_into(x, k_new)?;
+        self.v_proj.forward_into(x, v_new)?;
+        let (k, v) = (&*k_new, &*v_new);
         let scale = 1.0 / (d as f32).sqrt();
-        let mut att = Matrix::zeros(n, self.d_model);
-        let mut scores = Matrix::<f32>::zeros(n, l + n);
+        let att = &mut work.z;
+        if att.shape() != [n, self.d_model] {
+            att.reset_zeros(n, self.d_model);
+        }
+        let scores = &mut work.a;
+        if scores.shape() != [n, l + n] {
+            scores.reset_zeros(n, l + n);
+        }
         for h in 0..self.n_heads {
             let c = h * d;
             let qh = q.cols_view(c, d);
@@ -137,7 +150,11 @@ impl TemporalMixer for KvAttention {
                 gemm(o, Accum::Add, s.subcols(0, l), vc, 1.0);
             }
         }
-        self.o_proj.forward(&att)
+        self.o_proj.forward_into(att, out)?;
+        pending.kind = MixerKind::KvAttention;
+        pending.ready = true;
+        pending.fixed.clear();
+        Ok(())
     }
 }
 

@@ -249,10 +249,26 @@ pub trait TemporalMixer {
     fn new_state(&self) -> MixerState;
     /// Resets `state` in place (on `is_first`); errors if it belongs to another mixer.
     fn reset(&self, state: &mut MixerState) -> Result<()>;
-    /// One evaluation from `state`; its update goes to `pending`.
+    /// One evaluation from `state` into `out` (reshaped to `[n, D]`); its update goes to
+    /// `pending`, whose buffers it reuses (no allocation once warm).
+    ///
+    /// # Shapes: x [n, D] → out [n, D]
+    fn forward_into(
+        &self,
+        x: &Matrix,
+        state: &MixerState,
+        pending: &mut Pending,
+        out: &mut Matrix,
+    ) -> Result<()>;
+
+    /// [`TemporalMixer::forward_into`] into a new matrix.
     ///
     /// # Shapes: x [n, D] → [n, D]
-    fn forward(&self, x: &Matrix, state: &MixerState, pending: &mut Pending) -> Result<Matrix>;
+    fn forward(&self, x: &Matrix, state: &MixerState, pending: &mut Pending) -> Result<Matrix> {
+        let mut out = Matrix::default();
+        self.forward_into(x, state, pending, &mut out)?;
+        Ok(out)
+    }
 
     /// One evaluation that advances the state at once (training-style step).
     ///
@@ -293,11 +309,18 @@ impl TemporalMixer for NoMixer {
         state.mark_reset();
         Ok(())
     }
-    fn forward(&self, x: &Matrix, state: &MixerState, pending: &mut Pending) -> Result<Matrix> {
+    fn forward_into(
+        &self,
+        x: &Matrix,
+        state: &MixerState,
+        pending: &mut Pending,
+        out: &mut Matrix,
+    ) -> Result<()> {
         check_input("none", x, self.d_model)?;
         check_kind(MixerKind::None, state)?;
         pending.prepare_fixed(state);
-        Ok(Matrix::zeros(x.rows(), self.d_model))
+        out.reset_zeros(x.rows(), self.d_model);
+        Ok(())
     }
 }
 
@@ -324,15 +347,16 @@ pub(crate) fn check_input(op: &str, x: &Matrix, d_model: usize) -> Result<()> {
     Ok(())
 }
 
-/// Errors unless the state's fixed tensors have the expected names and shapes.
-pub(crate) fn check_tensors(state: &MixerState, want: &[(&str, Vec<usize>)]) -> Result<()> {
-    let got: Vec<(&str, &Vec<usize>)> =
-        state.tensors().iter().map(|t| (t.name, &t.shape)).collect();
-    let ok =
-        got.len() == want.len() && got.iter().zip(want).all(|(g, w)| g.0 == w.0 && *g.1 == w.1);
-    if !ok {
+/// The per-evaluation and reset check (no allocation): the state holds `lens.len()`
+/// tensors with these element counts, so every head slice is in bounds. Names and shapes
+/// are fixed when the state is made ([`TemporalMixer::new_state`]) and checked against
+/// it by [`crate::FastWeightState::restore`].
+pub(crate) fn check_lens(state: &MixerState, lens: &[usize]) -> Result<()> {
+    let t = state.tensors();
+    if t.len() != lens.len() || t.iter().zip(lens).any(|(t, &n)| t.data.len() != n) {
+        let got: Vec<usize> = t.iter().map(|t| t.data.len()).collect();
         return Err(Error::State(format!(
-            "`{}` state holds {got:?}, this layer needs {want:?}",
+            "`{}` state holds tensors of {got:?} elements, this layer needs {lens:?}",
             state.kind()
         )));
     }
@@ -390,8 +414,14 @@ impl TemporalMixer for Mixer {
     fn reset(&self, state: &mut MixerState) -> Result<()> {
         self.inner().reset(state)
     }
-    fn forward(&self, x: &Matrix, state: &MixerState, pending: &mut Pending) -> Result<Matrix> {
-        self.inner().forward(x, state, pending)
+    fn forward_into(
+        &self,
+        x: &Matrix,
+        state: &MixerState,
+        pending: &mut Pending,
+        out: &mut Matrix,
+    ) -> Result<()> {
+        self.inner().forward_into(x, state, pending, out)
     }
 }
 

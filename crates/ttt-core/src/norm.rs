@@ -91,11 +91,16 @@ impl LayerNorm {
                 &x.shape(),
             ));
         }
-        let mut row = vec![0.0f32; self.dim];
+        let nf = self.dim as f32;
         for i in 0..x.rows() {
-            row.copy_from_slice(x.row(i));
             let out = x.row_mut(i);
-            normalize_row(&row, out, self.eps);
+            // normalize_row's arithmetic, in place.
+            let mean = out.iter().sum::<f32>() / nf;
+            let var = out.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / nf;
+            let inv = 1.0 / (var + self.eps).sqrt();
+            for v in out.iter_mut() {
+                *v = (*v - mean) * inv;
+            }
             if let Some((g, b)) = &self.affine {
                 for ((o, g), b) in out.iter_mut().zip(g).zip(b) {
                     *o = *o * g + b;

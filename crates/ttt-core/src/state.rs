@@ -382,12 +382,37 @@ pub struct Pending {
     pub(crate) fixed: Vec<StateTensor>,
     pub(crate) k_new: Matrix,
     pub(crate) v_new: Matrix,
+    /// The evaluation's working buffers, kept here so that a warm step allocates nothing.
+    pub(crate) work: Work,
+}
+
+/// Reusable working buffers of one layer's evaluations (contents are scratch: nothing
+/// here is state). Sized on first use, reused while the shapes stay the same.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Work {
+    pub proj: crate::ttt::Projected,
+    /// Mixer output before the output path `[n, D]`.
+    pub z: Matrix,
+    /// Output gate projection `[n, D]`.
+    pub gate: Matrix,
+    /// Per-head buffers of the TTT inner models.
+    pub mlp: crate::ttt_mlp::MlpWork<f32>,
+    pub lin: crate::ttt_linear::LinWork<f32>,
+    /// GDN's α/β projections, kv_attention's scores.
+    pub a: Matrix,
+    pub b: Matrix,
+    pub u: Vec<f32>,
 }
 
 impl Pending {
     /// An empty pending update.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Drops the evaluation it holds, if any (keeps the buffers).
+    pub fn discard(&mut self) {
+        self.ready = false;
     }
 
     /// True when it holds an evaluation that was not committed yet.

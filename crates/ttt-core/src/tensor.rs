@@ -140,11 +140,28 @@ impl_real!(f32 {
 impl_real!(f64 {});
 
 /// A dense row-major matrix: `rows × cols`, element `(i, j)` at `data[i * cols + j]`.
-#[derive(Clone, Debug, PartialEq, Default)]
+#[derive(Debug, PartialEq, Default)]
 pub struct Matrix<T = f32> {
     data: Vec<T>,
     rows: usize,
     cols: usize,
+}
+
+impl<T: Clone> Clone for Matrix<T> {
+    fn clone(&self) -> Self {
+        Self {
+            data: self.data.clone(),
+            rows: self.rows,
+            cols: self.cols,
+        }
+    }
+
+    /// Reuses `self`'s allocation (the derived `clone_from` would not).
+    fn clone_from(&mut self, src: &Self) {
+        self.data.clone_from(&src.data);
+        self.rows = src.rows;
+        self.cols = src.cols;
+    }
 }
 
 impl<T: Real> Matrix<T> {

@@ -97,7 +97,23 @@ impl<T: Real> InnerNorm<'_, T> {
 ///
 /// # Shapes: xk, xv [n, d] → [n, d]
 pub fn target<T: Real>(xk: MatRef<'_, T>, xv: MatRef<'_, T>) -> Matrix<T> {
-    Matrix::from_fn(xk.nrows(), xk.ncols(), |i, j| xv[(i, j)] - xk[(i, j)])
+    let mut t = Matrix::default();
+    target_into(xk, xv, &mut t);
+    t
+}
+
+/// [`target`] into `out`, reusing its buffer.
+pub fn target_into<T: Real>(xk: MatRef<'_, T>, xv: MatRef<'_, T>, out: &mut Matrix<T>) {
+    let (n, d) = (xk.nrows(), xk.ncols());
+    if out.shape() != [n, d] {
+        out.reset_zeros(n, d);
+    }
+    for i in 0..n {
+        let row = out.row_mut(i);
+        for j in 0..d {
+            row[j] = xv[(i, j)] - xk[(i, j)];
+        }
+    }
 }
 
 /// `z ← z + 1·bᵀ` (a bias added to every row).
@@ -126,6 +142,8 @@ pub(crate) struct Projected {
     pub v: Matrix,
     /// `η_i,h / n`, `[nh, n]` (row h = head h).
     pub scale: Matrix,
+    /// `lr_proj(x)` `[n, nh]` (buffer).
+    pub lr: Matrix,
 }
 
 /// The slow weights around a TTT inner model.
@@ -200,13 +218,15 @@ impl TttShell {
         }
         // η_i,h = base_lr · sigmoid(w_h·x_i + b_h) / d; the update takes the mean over
         // the n tokens, so store η/n.
-        let lr = self.lr_proj.forward(x)?;
+        self.lr_proj.forward_into(x, &mut p.lr)?;
         let n = x.rows();
         let c = self.base_lr / (self.head_dim as f32 * n as f32);
-        p.scale.reset_zeros(self.n_heads, n);
+        if p.scale.shape() != [self.n_heads, n] {
+            p.scale.reset_zeros(self.n_heads, n);
+        }
         for i in 0..n {
             for h in 0..self.n_heads {
-                p.scale.row_mut(h)[i] = c * sigmoid(lr.at(i, h));
+                p.scale.row_mut(h)[i] = c * sigmoid(p.lr.at(i, h));
             }
         }
         Ok(())
@@ -215,15 +235,31 @@ impl TttShell {
     /// `o_proj(post_norm(z) ⊙ silu(g_proj(x)))` (or without the gate).
     ///
     /// # Shapes: x [n, D], z [n, D] → [n, D]
-    pub fn output(&self, x: &Matrix, mut z: Matrix) -> Result<Matrix> {
-        self.post_norm.forward_inplace(&mut z)?;
+    pub fn output(
+        &self,
+        x: &Matrix,
+        z: &mut Matrix,
+        gate: &mut Matrix,
+        out: &mut Matrix,
+    ) -> Result<()> {
+        self.post_norm.forward_inplace(z)?;
         if let Some(g) = &self.g_proj {
-            let gate = g.forward(x)?;
+            g.forward_into(x, gate)?;
             for (v, &gv) in z.data_mut().iter_mut().zip(gate.data()) {
                 *v *= silu(gv);
             }
         }
-        self.o_proj.forward(&z)
+        self.o_proj.forward_into(z, out)
+    }
+}
+
+#[cfg(test)]
+impl TttShell {
+    /// [`TttShell::output`] with fresh buffers.
+    pub fn output_owned(&self, x: &Matrix, mut z: Matrix) -> Result<Matrix> {
+        let (mut gate, mut out) = (Matrix::default(), Matrix::default());
+        self.output(x, &mut z, &mut gate, &mut out)?;
+        Ok(out)
     }
 }
 

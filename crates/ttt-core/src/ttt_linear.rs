@@ -9,18 +9,34 @@ use faer::reborrow::ReborrowMut;
 use faer::{Accum, MatMut, MatRef};
 
 use crate::error::Result;
-use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_tensors};
+use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_lens};
 use crate::state::{MixerState, Pending, StateTensor};
 use crate::tensor::{Matrix, Real, copy_mat, gemm};
-use crate::ttt::{InnerNorm, Projected, TttShell, add_bias_rows, sub_row_sum, target};
+use crate::ttt::{InnerNorm, TttShell, add_bias_rows, sub_row_sum, target, target_into};
 use crate::weights::Weights;
+
+/// Reusable buffers of one head's update and read-out.
+#[derive(Debug, Clone, Default)]
+pub struct LinWork<T> {
+    z: Matrix<T>,
+    tgt: Matrix<T>,
+    xhat: Vec<T>,
+}
 
 /// `Z = x W + b`.
 fn pre_ln<T: Real>(x: MatRef<'_, T>, w: MatRef<'_, T>, b: &[T]) -> Matrix<T> {
-    let mut z = Matrix::zeros(x.nrows(), w.ncols());
-    gemm(z.as_mut(), Accum::Replace, x, w, T::one_impl());
-    add_bias_rows(&mut z, b);
+    let mut z = Matrix::default();
+    pre_ln_into(x, w, b, &mut z);
     z
+}
+
+/// [`pre_ln`] into `z`.
+fn pre_ln_into<T: Real>(x: MatRef<'_, T>, w: MatRef<'_, T>, b: &[T], z: &mut Matrix<T>) {
+    if z.shape() != [x.nrows(), w.ncols()] {
+        z.reset_zeros(x.nrows(), w.ncols());
+    }
+    gemm(z.as_mut(), Accum::Replace, x, w, T::one_impl());
+    add_bias_rows(z, b);
 }
 
 /// One head's update: `W' = W − x_Kᵀ G`, `b' = b − Σ_i G_i` with `G_i = scale_i g_Z,i`
@@ -35,22 +51,48 @@ pub fn inner_update<T: Real>(
     w: MatRef<'_, T>,
     b: &[T],
     norm: InnerNorm<'_, T>,
-    mut w_new: MatMut<'_, T>,
+    w_new: MatMut<'_, T>,
     b_new: &mut [T],
 ) {
-    let mut g = pre_ln(xk, w, b);
-    let mut xhat = Vec::new();
-    norm.backward_rows(&mut g, &target(xk, xv), scale, &mut xhat);
+    inner_update_with(
+        xk,
+        xv,
+        scale,
+        w,
+        b,
+        norm,
+        w_new,
+        b_new,
+        &mut LinWork::default(),
+    );
+}
+
+/// [`inner_update`] with reusable buffers.
+#[allow(clippy::too_many_arguments)]
+pub fn inner_update_with<T: Real>(
+    xk: MatRef<'_, T>,
+    xv: MatRef<'_, T>,
+    scale: &[T],
+    w: MatRef<'_, T>,
+    b: &[T],
+    norm: InnerNorm<'_, T>,
+    mut w_new: MatMut<'_, T>,
+    b_new: &mut [T],
+    k: &mut LinWork<T>,
+) {
+    pre_ln_into(xk, w, b, &mut k.z);
+    target_into(xk, xv, &mut k.tgt);
+    norm.backward_rows(&mut k.z, &k.tgt, scale, &mut k.xhat);
     copy_mat(w_new.rb_mut(), w);
     gemm(
         w_new,
         Accum::Add,
         xk.transpose(),
-        g.as_ref(),
+        k.z.as_ref(),
         T::from_f64(-1.0),
     );
     b_new.copy_from_slice(b);
-    sub_row_sum(b_new, &g);
+    sub_row_sum(b_new, &k.z);
 }
 
 /// One head's read-out `z_i = x_i + LN(x_i W + b)`.
@@ -63,9 +105,21 @@ pub fn inner_read<T: Real>(
     norm: InnerNorm<'_, T>,
     out: MatMut<'_, T>,
 ) {
-    let mut z = pre_ln(xq, w, b);
-    norm.residual_rows(&mut z, xq, &mut Vec::new());
-    copy_mat(out, z.as_ref());
+    inner_read_with(xq, w, b, norm, out, &mut LinWork::default());
+}
+
+/// [`inner_read`] with reusable buffers.
+pub fn inner_read_with<T: Real>(
+    xq: MatRef<'_, T>,
+    w: MatRef<'_, T>,
+    b: &[T],
+    norm: InnerNorm<'_, T>,
+    out: MatMut<'_, T>,
+    k: &mut LinWork<T>,
+) {
+    pre_ln_into(xq, w, b, &mut k.z);
+    norm.residual_rows(&mut k.z, xq, &mut k.xhat);
+    copy_mat(out, k.z.as_ref());
 }
 
 /// The weighted inner loss `Σ_i scale_i ℓ_i` whose gradient [`inner_update`] subtracts.
@@ -142,7 +196,8 @@ impl TemporalMixer for TttLinear {
 
     fn reset(&self, state: &mut MixerState) -> Result<()> {
         check_kind(MixerKind::TttLinear, state)?;
-        check_tensors(state, &self.specs())?;
+        let (nh, d) = (self.shell.n_heads, self.shell.head_dim);
+        check_lens(state, &[nh * d * d, nh * d])?;
         let t = state.tensors_mut();
         t[0].data.copy_from_slice(&self.w0);
         t[1].data.copy_from_slice(&self.b0);
@@ -153,16 +208,26 @@ impl TemporalMixer for TttLinear {
     /// Update at `W_t` with all n tokens, read out with `W'`, output path (docs/model.md).
     ///
     /// # Shapes: x [n, D] → [n, D]
-    fn forward(&self, x: &Matrix, state: &MixerState, pending: &mut Pending) -> Result<Matrix> {
+    fn forward_into(
+        &self,
+        x: &Matrix,
+        state: &MixerState,
+        pending: &mut Pending,
+        out: &mut Matrix,
+    ) -> Result<()> {
         check_kind(MixerKind::TttLinear, state)?;
-        check_tensors(state, &self.specs())?;
         let s = &self.shell;
-        let mut p = Projected::default();
-        s.project("TttLinear", x, &mut p)?;
-        let (n, d) = (x.rows(), s.head_dim);
+        let (nh, d) = (s.n_heads, s.head_dim);
+        check_lens(state, &[nh * d * d, nh * d])?;
         pending.prepare_fixed(state);
+        let Pending { fixed, work, .. } = pending;
+        let p = &mut work.proj;
+        s.project("TttLinear", x, p)?;
+        let (n, d) = (x.rows(), s.head_dim);
         let st = state.tensors();
-        let mut z = Matrix::zeros(n, s.d_model);
+        if work.z.shape() != [n, s.d_model] {
+            work.z.reset_zeros(n, s.d_model);
+        }
         for h in 0..s.n_heads {
             let c = h * d;
             let (xq, xk, xv) = (
@@ -171,9 +236,9 @@ impl TemporalMixer for TttLinear {
                 p.v.cols_view(c, d),
             );
             let w = MatRef::from_row_major_slice(st[0].slice(h), d, d);
-            let (pw, pb) = pending.fixed.split_at_mut(1);
+            let (pw, pb) = fixed.split_at_mut(1);
             let w_new = MatMut::from_row_major_slice_mut(pw[0].slice_mut(h), d, d);
-            inner_update(
+            inner_update_with(
                 xk,
                 xv,
                 p.scale.row(h),
@@ -182,17 +247,19 @@ impl TemporalMixer for TttLinear {
                 s.norm(h),
                 w_new,
                 pb[0].slice_mut(h),
+                &mut work.lin,
             );
             let w_new = MatRef::from_row_major_slice(pw[0].slice(h), d, d);
-            inner_read(
+            inner_read_with(
                 xq,
                 w_new,
                 pb[0].slice(h),
                 s.norm(h),
-                z.as_mut().subcols_mut(c, d),
+                work.z.as_mut().subcols_mut(c, d),
+                &mut work.lin,
             );
         }
-        s.output(x, z)
+        s.output(x, &mut work.z, &mut work.gate, out)
     }
 }
 
@@ -312,7 +379,7 @@ mod tests {
             let out = layer.forward(&x, &state, &mut pending).unwrap();
             let s = &layer.shell;
             let d = s.head_dim;
-            let mut p = Projected::default();
+            let mut p = crate::ttt::Projected::default();
             s.project("t", &x, &mut p).unwrap();
             let mut z = Matrix::<f32>::zeros(n, dm);
             let mut z_old = Matrix::<f32>::zeros(n, dm);
@@ -367,8 +434,8 @@ mod tests {
                     }
                 }
             }
-            let want = s.output(&x, z).unwrap();
-            let with_old = s.output(&x, z_old).unwrap();
+            let want = s.output_owned(&x, z).unwrap();
+            let with_old = s.output_owned(&x, z_old).unwrap();
             assert!(out.max_abs_diff(&want).unwrap() < 1e-4);
             // Reading out with W_t instead of W' gives something else.
             assert!(out.max_abs_diff(&with_old).unwrap() > 1e-3);

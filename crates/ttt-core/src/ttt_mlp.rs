@@ -10,10 +10,10 @@ use faer::reborrow::ReborrowMut;
 use faer::{Accum, MatMut, MatRef};
 
 use crate::error::{Error, Result};
-use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_tensors};
+use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_lens};
 use crate::state::{MixerState, Pending, StateTensor};
 use crate::tensor::{Matrix, Real, copy_mat, gemm};
-use crate::ttt::{InnerNorm, Projected, TttShell, add_bias_rows, sub_row_sum, target};
+use crate::ttt::{InnerNorm, TttShell, add_bias_rows, sub_row_sum, target, target_into};
 use crate::weights::Weights;
 
 /// One head's fast weights (views): `W1 [d, 4d], b1 [4d], W2 [4d, d], b2 [d]`.
@@ -42,17 +42,38 @@ pub struct MlpWeightsMut<'a, T> {
     pub b2: &'a mut [T],
 }
 
-/// `(Z1, A = gelu(Z1), Z2 = A W2 + b2)`.
-fn hidden<T: Real>(x: MatRef<'_, T>, w: &MlpWeights<'_, T>) -> (Matrix<T>, Matrix<T>, Matrix<T>) {
-    let mut z1 = Matrix::zeros(x.nrows(), w.w1.ncols());
+/// Reusable buffers of one head's update and read-out.
+#[derive(Debug, Clone, Default)]
+pub struct MlpWork<T> {
+    z1: Matrix<T>,
+    a: Matrix<T>,
+    z2: Matrix<T>,
+    g1: Matrix<T>,
+    tgt: Matrix<T>,
+    xhat: Vec<T>,
+}
+
+/// `Z1 = x W1 + b1`, `A = gelu(Z1)`, `Z2 = A W2 + b2` into the buffers.
+fn hidden_into<T: Real>(
+    x: MatRef<'_, T>,
+    w: &MlpWeights<'_, T>,
+    z1: &mut Matrix<T>,
+    a: &mut Matrix<T>,
+    z2: &mut Matrix<T>,
+) {
+    let n = x.nrows();
+    if z1.shape() != [n, w.w1.ncols()] {
+        z1.reset_zeros(n, w.w1.ncols());
+    }
     gemm(z1.as_mut(), Accum::Replace, x, w.w1, T::one_impl());
-    add_bias_rows(&mut z1, w.b1);
-    let mut a = z1.clone();
+    add_bias_rows(z1, w.b1);
+    a.clone_from(z1);
     T::gelu_tanh_slice(a.data_mut());
-    let mut z2 = Matrix::zeros(x.nrows(), w.w2.ncols());
+    if z2.shape() != [n, w.w2.ncols()] {
+        z2.reset_zeros(n, w.w2.ncols());
+    }
     gemm(z2.as_mut(), Accum::Replace, a.as_ref(), w.w2, T::one_impl());
-    add_bias_rows(&mut z2, w.b2);
-    (z1, a, z2)
+    add_bias_rows(z2, w.b2);
 }
 
 /// One head's update: every fast tensor `P' = P − Σ_i (η_i/n) ∇_P ℓ_i`, gradients at `W_t`.
@@ -66,21 +87,37 @@ pub fn inner_update<T: Real>(
     norm: InnerNorm<'_, T>,
     out: MlpWeightsMut<'_, T>,
 ) {
-    let (mut z1, a, mut g2) = hidden(xk, w);
-    let mut xhat = Vec::new();
+    inner_update_with(xk, xv, scale, w, norm, out, &mut MlpWork::default());
+}
+
+/// [`inner_update`] with reusable buffers.
+pub fn inner_update_with<T: Real>(
+    xk: MatRef<'_, T>,
+    xv: MatRef<'_, T>,
+    scale: &[T],
+    w: &MlpWeights<'_, T>,
+    norm: InnerNorm<'_, T>,
+    out: MlpWeightsMut<'_, T>,
+    k: &mut MlpWork<T>,
+) {
+    hidden_into(xk, w, &mut k.z1, &mut k.a, &mut k.z2);
+    let g2 = &mut k.z2;
     // g2 ← diag(η/n) g_Z2
-    norm.backward_rows(&mut g2, &target(xk, xv), scale, &mut xhat);
+    target_into(xk, xv, &mut k.tgt);
+    norm.backward_rows(g2, &k.tgt, scale, &mut k.xhat);
     // g1 ← (g2 W2ᵀ) ⊙ gelu'(Z1), reusing z1's buffer for gelu'
-    T::gelu_tanh_grad_slice(z1.data_mut());
-    let mut g1 = Matrix::zeros(z1.rows(), z1.cols());
+    T::gelu_tanh_grad_slice(k.z1.data_mut());
+    if k.g1.shape() != k.z1.shape() {
+        k.g1.reset_zeros(k.z1.rows(), k.z1.cols());
+    }
     gemm(
-        g1.as_mut(),
+        k.g1.as_mut(),
         Accum::Replace,
         g2.as_ref(),
         w.w2.transpose(),
         T::one_impl(),
     );
-    for (g, d) in g1.data_mut().iter_mut().zip(z1.data()) {
+    for (g, d) in k.g1.data_mut().iter_mut().zip(k.z1.data()) {
         *g *= *d;
     }
     let minus = T::from_f64(-1.0);
@@ -91,13 +128,13 @@ pub fn inner_update<T: Real>(
         b2,
     } = out;
     copy_mat(w2.rb_mut(), w.w2);
-    gemm(w2, Accum::Add, a.as_ref().transpose(), g2.as_ref(), minus);
+    gemm(w2, Accum::Add, k.a.as_ref().transpose(), g2.as_ref(), minus);
     b2.copy_from_slice(w.b2);
-    sub_row_sum(b2, &g2);
+    sub_row_sum(b2, g2);
     copy_mat(w1.rb_mut(), w.w1);
-    gemm(w1, Accum::Add, xk.transpose(), g1.as_ref(), minus);
+    gemm(w1, Accum::Add, xk.transpose(), k.g1.as_ref(), minus);
     b1.copy_from_slice(w.b1);
-    sub_row_sum(b1, &g1);
+    sub_row_sum(b1, &k.g1);
 }
 
 /// One head's read-out `z_i = x_i + LN(gelu(x_i W1 + b1) W2 + b2)`.
@@ -109,9 +146,20 @@ pub fn inner_read<T: Real>(
     norm: InnerNorm<'_, T>,
     out: MatMut<'_, T>,
 ) {
-    let (_, _, mut z2) = hidden(xq, w);
-    norm.residual_rows(&mut z2, xq, &mut Vec::new());
-    copy_mat(out, z2.as_ref());
+    inner_read_with(xq, w, norm, out, &mut MlpWork::default());
+}
+
+/// [`inner_read`] with reusable buffers.
+pub fn inner_read_with<T: Real>(
+    xq: MatRef<'_, T>,
+    w: &MlpWeights<'_, T>,
+    norm: InnerNorm<'_, T>,
+    out: MatMut<'_, T>,
+    k: &mut MlpWork<T>,
+) {
+    hidden_into(xq, w, &mut k.z1, &mut k.a, &mut k.z2);
+    norm.residual_rows(&mut k.z2, xq, &mut k.xhat);
+    copy_mat(out, k.z2.as_ref());
 }
 
 /// The weighted inner loss `Σ_i scale_i ℓ_i` whose gradient [`inner_update`] subtracts.
@@ -124,8 +172,9 @@ pub fn inner_loss<T: Real>(
     w: &MlpWeights<'_, T>,
     norm: InnerNorm<'_, T>,
 ) -> T {
-    let (_, _, z2) = hidden(xk, w);
-    norm.loss_rows(&z2, &target(xk, xv), scale)
+    let mut k = MlpWork::default();
+    hidden_into(xk, w, &mut k.z1, &mut k.a, &mut k.z2);
+    norm.loss_rows(&k.z2, &target(xk, xv), scale)
 }
 
 /// A TTT-MLP temporal mixer (weights `head.blocks.{i}.temporal.*`, docs/model.md).
@@ -191,7 +240,8 @@ impl TemporalMixer for TttMlp {
 
     fn reset(&self, state: &mut MixerState) -> Result<()> {
         check_kind(MixerKind::TttMlp, state)?;
-        check_tensors(state, &self.specs())?;
+        let (nh, d) = (self.shell.n_heads, self.shell.head_dim);
+        check_lens(state, &[nh * d * 4 * d, nh * 4 * d, nh * 4 * d * d, nh * d])?;
         for (t, w0) in state.tensors_mut().iter_mut().zip(&self.init) {
             t.data.copy_from_slice(w0);
         }
@@ -202,17 +252,27 @@ impl TemporalMixer for TttMlp {
     /// Update at `W_t` with all n tokens, read out with `W'`, output path (docs/model.md).
     ///
     /// # Shapes: x [n, D] → [n, D]
-    fn forward(&self, x: &Matrix, state: &MixerState, pending: &mut Pending) -> Result<Matrix> {
+    fn forward_into(
+        &self,
+        x: &Matrix,
+        state: &MixerState,
+        pending: &mut Pending,
+        out: &mut Matrix,
+    ) -> Result<()> {
         check_kind(MixerKind::TttMlp, state)?;
-        check_tensors(state, &self.specs())?;
         let s = &self.shell;
-        let mut p = Projected::default();
-        s.project("TttMlp", x, &mut p)?;
+        let (nh, d) = (s.n_heads, s.head_dim);
+        check_lens(state, &[nh * d * 4 * d, nh * 4 * d, nh * 4 * d * d, nh * d])?;
+        pending.prepare_fixed(state);
+        let Pending { fixed, work, .. } = pending;
+        let p = &mut work.proj;
+        s.project("TttMlp", x, p)?;
         let (n, d) = (x.rows(), s.head_dim);
         let hd = 4 * d;
-        pending.prepare_fixed(state);
         let st = state.tensors();
-        let mut z = Matrix::zeros(n, s.d_model);
+        if work.z.shape() != [n, s.d_model] {
+            work.z.reset_zeros(n, s.d_model);
+        }
         for h in 0..s.n_heads {
             let c = h * d;
             let (xq, xk, xv) = (
@@ -226,27 +286,33 @@ impl TemporalMixer for TttMlp {
                 w2: MatRef::from_row_major_slice(st[2].slice(h), hd, d),
                 b2: st[3].slice(h),
             };
-            let [pw1, pb1, pw2, pb2] = &mut pending.fixed[..] else {
+            let [pw1, pb1, pw2, pb2] = &mut fixed[..] else {
                 return Err(Error::State(
                     "TttMlp pending does not hold W1, b1, W2, b2".into(),
                 ));
             };
-            let out = MlpWeightsMut {
+            let upd = MlpWeightsMut {
                 w1: MatMut::from_row_major_slice_mut(pw1.slice_mut(h), d, hd),
                 b1: pb1.slice_mut(h),
                 w2: MatMut::from_row_major_slice_mut(pw2.slice_mut(h), hd, d),
                 b2: pb2.slice_mut(h),
             };
-            inner_update(xk, xv, p.scale.row(h), &w, s.norm(h), out);
+            inner_update_with(xk, xv, p.scale.row(h), &w, s.norm(h), upd, &mut work.mlp);
             let w_new = MlpWeights {
                 w1: MatRef::from_row_major_slice(pw1.slice(h), d, hd),
                 b1: pb1.slice(h),
                 w2: MatRef::from_row_major_slice(pw2.slice(h), hd, d),
                 b2: pb2.slice(h),
             };
-            inner_read(xq, &w_new, s.norm(h), z.as_mut().subcols_mut(c, d));
+            inner_read_with(
+                xq,
+                &w_new,
+                s.norm(h),
+                work.z.as_mut().subcols_mut(c, d),
+                &mut work.mlp,
+            );
         }
-        s.output(x, z)
+        s.output(x, &mut work.z, &mut work.gate, out)
     }
 }
 
@@ -341,7 +407,7 @@ mod tests {
         let out = layer.forward(&x, &state, &mut pending).unwrap();
         let s = &layer.shell;
         let d = s.head_dim;
-        let mut p = Projected::default();
+        let mut p = crate::ttt::Projected::default();
         s.project("t", &x, &mut p).unwrap();
         let mut z = Matrix::<f32>::zeros(n, dm);
         for h in 0..nh {
@@ -427,7 +493,7 @@ mod tests {
                 }
             }
         }
-        let want = s.output(&x, z).unwrap();
+        let want = s.output_owned(&x, z).unwrap();
         assert!(out.max_abs_diff(&want).unwrap() < 1e-4);
         let before = state.clone();
         state.commit(&mut pending).unwrap();
