@@ -513,7 +513,10 @@ const ROUND: f32 = 12_582_912.0;
 pub fn exp_f32(x: f32) -> f32 {
     let x = if x < -87.0 { -87.0 } else { x };
     let x = if x > 88.0 { 88.0 } else { x };
-    let n = (x * LOG2E + ROUND) - ROUND;
+    // t = 1.5·2²³ + round(x·log2 e): in that binade one ulp is 1, so t's bit pattern is
+    // ROUND's plus n (no float→int conversion, which would not vectorize).
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     // Cephes' expf minimax coefficients on |r| ≤ ln2/2.
     let p = 1.0
@@ -523,7 +526,7 @@ pub fn exp_f32(x: f32) -> f32 {
                 + r * (0.166_666_65
                     + r * (0.041_665_796
                         + r * (0.008_333_452 + r * (0.001_398_2 + r * 0.000_198_756_9)))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let scale = f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23);
     p * scale
 }
 
