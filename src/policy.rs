@@ -514,7 +514,7 @@ impl Policy {
                 let shape = vec![kv.n_heads(), kv.len(), kv.head_dim()];
                 let (mut k, mut v) = (Vec::new(), Vec::new());
                 for h in 0..kv.n_heads() {
-                    k.extend_from_slice(kv.keys(h));
+                    k.extend_from_slice(&kv.keys(h));
                     v.extend_from_slice(kv.values(h));
                 }
                 out.push(NamedState {

@@ -113,18 +113,12 @@ impl TemporalMixer for KvAttention {
         for h in 0..self.n_heads {
             let c = h * d;
             let qh = q.cols_view(c, d);
-            let kc = MatRef::from_row_major_slice(kv.keys(h), l, d);
+            let kc = kv.keys_t(h);
             let vc = MatRef::from_row_major_slice(kv.values(h), l, d);
             {
                 let mut s = scores.as_mut();
                 if l > 0 {
-                    gemm(
-                        s.as_mut().subcols_mut(0, l),
-                        Accum::Replace,
-                        qh,
-                        kc.transpose(),
-                        scale,
-                    );
+                    gemm(s.as_mut().subcols_mut(0, l), Accum::Replace, qh, kc, scale);
                 }
                 gemm(
                     s.subcols_mut(l, n),

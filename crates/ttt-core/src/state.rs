@@ -63,15 +63,17 @@ impl StateTensor {
     }
 }
 
-/// The growing key/value cache of `kv_attention`: per head `[L, d]`, stored with spare
-/// capacity as `[nh, cap, d]` so appending a step rarely reallocates.
+/// The growing key/value cache of `kv_attention`, with spare capacity so appending a
+/// step rarely reallocates: values per head `[L, d]` (stored `[nh, cap, d]`), keys per
+/// head transposed `[d, L]` (stored `[nh, d, cap]`), so that both products of attention
+/// read row-contiguous operands ([`crate::kernels`]) with no per-call packing of the cache.
 #[derive(Debug, Clone)]
 pub struct KvStore {
     n_heads: usize,
     head_dim: usize,
     len: usize,
     cap: usize,
-    k: Vec<f32>,
+    kt: Vec<f32>,
     v: Vec<f32>,
 }
 
@@ -84,7 +86,7 @@ impl KvStore {
             head_dim,
             len: 0,
             cap,
-            k: vec![0.0; size],
+            kt: vec![0.0; size],
             v: vec![0.0; size],
         }
     }
@@ -109,10 +111,29 @@ impl KvStore {
         self.head_dim
     }
 
-    /// Keys of head `h`, `[L, d]` row-major.
-    pub fn keys(&self, h: usize) -> &[f32] {
-        let s = h * self.cap * self.head_dim;
-        &self.k[s..s + self.len * self.head_dim]
+    /// Keys of head `h`, `[L, d]` row-major (gathered from the transposed store).
+    pub fn keys(&self, h: usize) -> Vec<f32> {
+        let kt = self.keys_t(h);
+        let mut out = Vec::with_capacity(self.len * self.head_dim);
+        for j in 0..self.len {
+            out.extend((0..self.head_dim).map(|a| kt[(a, j)]));
+        }
+        out
+    }
+
+    /// Keys of head `h` transposed, a `[d, L]` view (row stride = capacity).
+    pub fn keys_t(&self, h: usize) -> faer::MatRef<'_, f32> {
+        let (d, cap) = (self.head_dim, self.cap);
+        let block = &self.kt[h * d * cap..(h + 1) * d * cap];
+        if self.len == 0 {
+            return faer::MatRef::from_row_major_slice(&block[..0], d, 0);
+        }
+        faer::MatRef::from_row_major_slice_with_stride(
+            &block[..(d - 1) * cap + self.len],
+            d,
+            self.len,
+            cap,
+        )
     }
 
     /// Values of head `h`, `[L, d]` row-major.
@@ -131,15 +152,19 @@ impl KvStore {
             return;
         }
         let new_cap = need.max(2 * self.cap).max(16);
-        let (nh, d) = (self.n_heads, self.head_dim);
-        for buf in [&mut self.k, &mut self.v] {
-            let mut nb = vec![0.0; nh * new_cap * d];
-            for h in 0..nh {
-                let src = &buf[h * self.cap * d..h * self.cap * d + self.len * d];
-                nb[h * new_cap * d..h * new_cap * d + self.len * d].copy_from_slice(src);
+        let (nh, d, len) = (self.n_heads, self.head_dim, self.len);
+        let mut nv = vec![0.0; nh * new_cap * d];
+        let mut nk = vec![0.0; nh * new_cap * d];
+        for h in 0..nh {
+            let (src, dst) = (h * self.cap * d, h * new_cap * d);
+            nv[dst..dst + len * d].copy_from_slice(&self.v[src..src + len * d]);
+            for a in 0..d {
+                let (s0, d0) = (src + a * self.cap, dst + a * new_cap);
+                nk[d0..d0 + len].copy_from_slice(&self.kt[s0..s0 + len]);
             }
-            *buf = nb;
         }
+        self.kt = nk;
+        self.v = nv;
         self.cap = new_cap;
     }
 
@@ -158,10 +183,13 @@ impl KvStore {
         let d = self.head_dim;
         for h in 0..self.n_heads {
             let base = h * self.cap * d + self.len * d;
+            let kbase = h * self.cap * d + self.len;
             for i in 0..n {
                 let dst = base + i * d;
-                self.k[dst..dst + d].copy_from_slice(&k.row(i)[h * d..(h + 1) * d]);
                 self.v[dst..dst + d].copy_from_slice(&v.row(i)[h * d..(h + 1) * d]);
+                for (a, &x) in k.row(i)[h * d..(h + 1) * d].iter().enumerate() {
+                    self.kt[kbase + a * self.cap + i] = x;
+                }
             }
         }
         self.len += n;
@@ -173,7 +201,7 @@ impl KvStore {
         let mut k = Vec::with_capacity(self.n_heads * self.len * self.head_dim);
         let mut v = Vec::with_capacity(k.capacity());
         for h in 0..self.n_heads {
-            k.extend_from_slice(self.keys(h));
+            k.extend_from_slice(&self.keys(h));
             v.extend_from_slice(self.values(h));
         }
         (k, v)
@@ -186,8 +214,12 @@ impl KvStore {
         let d = self.head_dim;
         for h in 0..self.n_heads {
             let dst = h * self.cap * d;
-            self.k[dst..dst + len * d].copy_from_slice(&k[h * len * d..(h + 1) * len * d]);
             self.v[dst..dst + len * d].copy_from_slice(&v[h * len * d..(h + 1) * len * d]);
+            for j in 0..len {
+                for a in 0..d {
+                    self.kt[dst + a * self.cap + j] = k[(h * len + j) * d + a];
+                }
+            }
         }
         self.len = len;
     }
@@ -605,5 +637,54 @@ impl FastWeightState {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kv_store_grows_keeps_tokens_and_round_trips() {
+        let (nh, d) = (3, 4);
+        let mut kv = KvStore::new(nh, d, 2);
+        let mut all_k: Vec<Matrix> = Vec::new();
+        let mut all_v: Vec<Matrix> = Vec::new();
+        for step in 0..7 {
+            let n = 1 + step % 3;
+            let k = Matrix::from_fn(n, nh * d, |i, j| (step * 100 + i * 10 + j) as f32);
+            let v = Matrix::from_fn(n, nh * d, |i, j| -((step * 100 + i * 10 + j) as f32));
+            kv.append(&k, &v).unwrap();
+            all_k.push(k);
+            all_v.push(v);
+        }
+        let rows = |ms: &[Matrix], h: usize| -> Vec<f32> {
+            ms.iter()
+                .flat_map(|m| {
+                    (0..m.rows()).flat_map(move |i| m.row(i)[h * d..(h + 1) * d].to_vec())
+                })
+                .collect()
+        };
+        assert_eq!(kv.len(), all_k.iter().map(|m| m.rows()).sum::<usize>());
+        for h in 0..nh {
+            assert_eq!(kv.keys(h), rows(&all_k, h), "keys of head {h}");
+            assert_eq!(
+                kv.values(h),
+                rows(&all_v, h).as_slice(),
+                "values of head {h}"
+            );
+            let kt = kv.keys_t(h);
+            assert_eq!((kt.nrows(), kt.ncols()), (d, kv.len()));
+            assert_eq!(kt[(2, 5)], kv.keys(h)[5 * d + 2]);
+        }
+        let (k, v) = kv.compact();
+        let mut back = KvStore::new(nh, d, 1);
+        back.load_compact(kv.len(), &k, &v);
+        assert_eq!(back, kv);
+        assert!(
+            KvStore::new(nh, d, 4)
+                .append(&Matrix::zeros(1, 5), &Matrix::zeros(1, 5))
+                .is_err()
+        );
     }
 }
