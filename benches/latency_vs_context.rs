@@ -1,8 +1,11 @@
 //! Step latency against context length (issue #8): for each temporal mixer and each
 //! context length, the `small` policy's full step (VL encoder, cross-attention keys and
 //! values, K = 4 evaluations of 4 DiT blocks, commit) after really running that many
-//! steps from `is_first` — every earlier step is a full `Policy::step` on its own frame,
-//! nothing is faked or skipped.
+//! steps from `is_first`. Every earlier step runs through the engine on its own frame and
+//! advances the state; nothing is faked or skipped. By default those earlier steps are
+//! context-only steps (`Policy::observe_context`: the VL encoder and one evaluation, as
+//! for a frame of an in-context video), which keeps 4 × 8K steps within the budget;
+//! `ROBOTTT_BENCH_WARMUP=step` makes them full action steps (about 2.5× longer).
 //!
 //! ```text
 //! cargo bench --bench latency_vs_context             # 1K, 2K, 4K, 8K (kv_attention to 2K)
@@ -29,7 +32,7 @@ use robottt::checkpoint::{Metadata, Normalization, random_tensors};
 use robottt::ttt_core::faer::{self, Accum, Par};
 use robottt::ttt_core::kernels::PackedMatrix;
 use robottt::ttt_core::{MapSource, Matrix, kernels};
-use robottt::{MixerKind, Observation, Policy, PolicyConfig, TensorRef};
+use robottt::{Frame, MixerKind, Observation, Policy, PolicyConfig, TensorRef};
 use serde_json::json;
 
 const INSTRUCTION: &str = "put the red part in the left socket";
@@ -88,6 +91,18 @@ impl Feed {
             out: vec![0.0; cfg.horizon * cfg.action_dim],
             t: 0,
         }
+    }
+
+    /// One context-only step (`is_first` on the very first).
+    fn context_step(&mut self, p: &mut Policy) {
+        let i = self.t % self.frames.len();
+        let f = Frame {
+            images: TensorRef::new(&self.frames[i], &self.shape),
+            instruction: INSTRUCTION,
+            is_first: self.t == 0,
+        };
+        p.observe_context(black_box(&f)).expect("context step");
+        self.t += 1;
     }
 
     /// One full step; `is_first` only on the very first.
@@ -179,6 +194,7 @@ fn main() {
             .map(|m| m.trim().parse().expect("ROBOTTT_BENCH_MIXERS: mixer names"))
             .collect()
     });
+    let full_warmup = std::env::var("ROBOTTT_BENCH_WARMUP").is_ok_and(|v| v == "step");
     let dir = out_dir();
     std::fs::create_dir_all(&dir).expect("create the results directory");
 
@@ -220,7 +236,11 @@ fn main() {
             let t0 = Instant::now();
             let from = p.context_len();
             while p.context_len() < ctx {
-                feed.borrow_mut().step(&mut p);
+                if full_warmup {
+                    feed.borrow_mut().step(&mut p);
+                } else {
+                    feed.borrow_mut().context_step(&mut p);
+                }
                 let done = p.context_len();
                 if done.is_multiple_of(512) {
                     eprintln!(
@@ -267,6 +287,7 @@ fn main() {
                 "context_end": p.context_len(),
                 "threads": 1,
                 "quick": quick,
+                "warmup": if full_warmup { "step" } else { "observe_context" },
                 "step_ns": step_ns.into_inner(),
                 "state_bytes": {
                     "fast_weights": bytes.fast_weights,

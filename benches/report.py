@@ -162,7 +162,7 @@ def summarize(points: list, machine: Optional[dict], criterion_dir: Optional[Pat
         rows.append({
             "mixer": p["mixer"], "preset": p.get("preset"), "context": int(p["context"]),
             "context_start": p.get("context_start"), "context_end": p.get("context_end"),
-            "threads": p.get("threads"), "quick": bool(p.get("quick", False)), "n_steps": len(ns),
+            "threads": p.get("threads"), "warmup": p.get("warmup"), "quick": bool(p.get("quick", False)), "n_steps": len(ns),
             "p50_ms": p50, "p99_ms": p99, "p99_over_p50": p99 / p50 if p50 > 0 else None,
             "mean_ms": sum(ns) / len(ns) / 1e6, "max_ms": max(ns) / 1e6,
             "fast_weights_bytes": sb.get("fast_weights"), "kv_cache_bytes": sb.get("kv_cache"),
@@ -455,6 +455,12 @@ def markdown(rows: list, mixers: dict, targets: list, machine: Optional[dict], t
     la = os.getloadavg()
     L.append(f"Load average when the report was written: {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f} "
              f"({os.cpu_count()} CPUs){' — quick run (small contexts)' if quick else ''}.")
+    warm = sorted({r.get("warmup") for r in rows if r.get("warmup")})
+    how = {"observe_context": "context-only steps (observe_context: VL encoder + one evaluation)",
+           "step": "full action steps"}
+    L += ["", "The context was built by really running "
+          + (" / ".join(how.get(w, w) for w in warm) if warm else "the steps") + " from is_first; every "
+          "measured step is a full action step (VL encoder, cross k/v, K = 4 evaluations, commit)."]
     L += ["", "p50, p99: nearest-rank percentiles of the steps measured after really running `context` steps. "
           "GFLOP/step: the bench's count from the config; GFLOP/s = that / p50"
           + ("; torch-counted: torch's FlopCounterMode on the eager step, a check." if
