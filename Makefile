@@ -41,6 +41,9 @@ test: setup lint test-rust test-python
 demo: setup
 	$(PY) -m robottt.demo
 
-bench:
+# Benchmarks (docs/benchmarks.md): the layer and step benches, then latency against context
+# length with its report (table, plot, PyTorch comparison) in benches/out/.
+bench: setup
 	cargo bench --bench ttt_step
 	cargo bench --bench policy_step
+	$(PY) benches/report.py
