@@ -307,16 +307,21 @@ mod x86 {
     /// 4 broadcasts per 24 FMAs (the shape of faer's own f32 microkernel).
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn gemm_avx512(m: usize, n: usize, g: &Gemm) {
+        // Row tiles of 4 × 96 columns, or of 7 × 48 when that wastes fewer rows (m = 21,
+        // the head's tokens, is 3 tiles of 7 but 5¼ of 4).
+        let waste = |r: usize| (m.div_ceil(r) * r - m) as f64 / (m.div_ceil(r) * r) as f64;
+        let tall = waste(7) < waste(4);
+        let (rmax, width) = if tall { (7, 48) } else { (4, 96) };
         let mut j = 0;
         while j < n {
-            let nc = (n - j).min(96);
+            let nc = (n - j).min(width);
             let mut masks = [0u16; 6];
             for (v, mk) in masks.iter_mut().enumerate() {
                 *mk = lane_mask16(nc.saturating_sub(16 * v));
             }
             let nv = nc.div_ceil(16);
-            // k in blocks of KC: a 96-wide panel of B then stays in L1 (24 KiB) while
-            // every row tile of A passes over it.
+            // k in blocks of KC: a panel of B then stays in L1 (≤ 24 KiB) while every row
+            // tile of A passes over it.
             let mut kb = 0;
             while kb < g.k {
                 let blk = Gemm {
@@ -326,7 +331,7 @@ mod x86 {
                 };
                 let mut i = 0;
                 while i < m {
-                    let mr = (m - i).min(4);
+                    let mr = (m - i).min(rmax);
                     // SAFETY: (i, j) is inside C; the tile reads rows i..i+mr, columns
                     // kb..kb+KC of A and rows kb..kb+KC, columns j..j+nc of B (masked beyond
                     // nc), all inside the caller's operands.
@@ -337,6 +342,19 @@ mod x86 {
                         macro_rules! by_rows {
                             ($v:literal) => {
                                 match mr {
+                                    7 => tile512::<7, $v>(&blk, a, b, c, &masks),
+                                    6 => tile512::<6, $v>(&blk, a, b, c, &masks),
+                                    5 => tile512::<5, $v>(&blk, a, b, c, &masks),
+                                    4 => tile512::<4, $v>(&blk, a, b, c, &masks),
+                                    3 => tile512::<3, $v>(&blk, a, b, c, &masks),
+                                    2 => tile512::<2, $v>(&blk, a, b, c, &masks),
+                                    _ => tile512::<1, $v>(&blk, a, b, c, &masks),
+                                }
+                            };
+                        }
+                        macro_rules! by_rows_short {
+                            ($v:literal) => {
+                                match mr {
                                     4 => tile512::<4, $v>(&blk, a, b, c, &masks),
                                     3 => tile512::<3, $v>(&blk, a, b, c, &masks),
                                     2 => tile512::<2, $v>(&blk, a, b, c, &masks),
@@ -345,9 +363,9 @@ mod x86 {
                             };
                         }
                         match nv {
-                            6 => by_rows!(6),
-                            5 => by_rows!(5),
-                            4 => by_rows!(4),
+                            6 => by_rows_short!(6),
+                            5 => by_rows_short!(5),
+                            4 => by_rows_short!(4),
                             3 => by_rows!(3),
                             2 => by_rows!(2),
                             _ => by_rows!(1),
@@ -357,7 +375,7 @@ mod x86 {
                 }
                 kb += KC;
             }
-            j += 96;
+            j += width;
         }
     }
 
