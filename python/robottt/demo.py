@@ -56,12 +56,21 @@ class DemoConfig:
     train_episodes: int = 64
     data_seed: int = 0
     config: str = "tiny"
-    config_overrides: dict = field(default_factory=dict)
+    # The tiny preset narrowed for this CPU budget (docs/demo.md, "Runs"): d_model 64 with
+    # 2 heads, 1 VL layer and 2 registers make a step about 2.5x cheaper than tiny's, so
+    # twice the windows fit; the gate starts at tanh(0.5) instead of tanh(0.1), so the
+    # memory branch speaks from the start (DESIGN §3.3 allows any init; training.md: 0.1
+    # did not learn the cue-memory task in 300 steps, 0.5 did); chunks of H = 8 instead of
+    # 16, so no chunk planned before the delay reaches the act phase: a chunk planned during
+    # the cue is all "hold", and the first cue-dependent row (step 13) is planned at step 6,
+    # from memory only. The same config for both policies.
+    config_overrides: dict = field(default_factory=lambda: {"d_model": 64, "n_heads": 2, "vl_layers": 1,
+                                                            "n_registers": 2, "horizon": 8, "gate_init": 0.5})
     context: int = 32
     segment: int = 32
-    steps: int = 200
-    batch_size: int = 4
-    lr: float = 1.5e-3
+    steps: int = 300
+    batch_size: int = 8
+    lr: float = 2e-3
     warmup: int = 10
     train_seed: int = 0
     eval_episodes: int = 20
