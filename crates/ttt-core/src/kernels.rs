@@ -101,8 +101,32 @@ pub unsafe fn gemm_nn(
     alpha: f32,
     add: bool,
 ) -> bool {
+    let src = add.then_some((c as *const f32, crs));
+    // SAFETY: the caller's contract; src = C itself.
+    unsafe { gemm_nn_from(m, n, k, a, b, brs, c, crs, alpha, src) }
+}
+
+/// `C = S + α·A·B` with `S` another matrix of C's shape (row stride `srs`; `None`: S = 0):
+/// an update `W' = W − Aᵀ G` written once, without copying `W` first.
+///
+/// # Safety
+/// As [`gemm_nn`]; `S` may be `C` itself but must not otherwise overlap it.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn gemm_nn_from(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided,
+    b: *const f32,
+    brs: isize,
+    c: *mut f32,
+    crs: isize,
+    alpha: f32,
+    src: Option<(*const f32, isize)>,
+) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
+        let (sp, srs) = src.unwrap_or((std::ptr::null(), 0));
         let g = Gemm {
             k,
             a,
@@ -111,7 +135,9 @@ pub unsafe fn gemm_nn(
             c,
             crs,
             alpha,
-            add,
+            add: src.is_some(),
+            src: sp,
+            srs,
         };
         match isa() {
             // SAFETY: the feature is present (isa() checked it); the caller's contract
@@ -125,7 +151,7 @@ pub unsafe fn gemm_nn(
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (m, n, k, a, b, brs, c, crs, alpha, add);
+        let _ = (m, n, k, a, b, brs, c, crs, alpha, src);
         false
     }
 }
@@ -289,7 +315,10 @@ struct Gemm {
     c: *mut f32,
     crs: isize,
     alpha: f32,
+    /// Whether to add `src` (`S`, row stride `srs`) to the product.
     add: bool,
+    src: *const f32,
+    srs: isize,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -324,10 +353,20 @@ mod x86 {
             // tile of A passes over it.
             let mut kb = 0;
             while kb < g.k {
-                let blk = Gemm {
-                    k: (g.k - kb).min(KC),
-                    add: g.add || kb > 0,
-                    ..*g
+                // Later k blocks accumulate onto C itself.
+                let blk = if kb == 0 {
+                    Gemm {
+                        k: g.k.min(KC),
+                        ..*g
+                    }
+                } else {
+                    Gemm {
+                        k: (g.k - kb).min(KC),
+                        add: true,
+                        src: g.c,
+                        srs: g.crs,
+                        ..*g
+                    }
                 };
                 let mut i = 0;
                 while i < m {
@@ -339,26 +378,31 @@ mod x86 {
                         let a = g.a.ptr.offset(i as isize * g.a.rs + kb as isize * g.a.cs);
                         let b = g.b.offset(kb as isize * g.brs).add(j);
                         let c = g.c.offset(i as isize * g.crs).add(j);
+                        let sp = if blk.add {
+                            blk.src.offset(i as isize * blk.srs).add(j)
+                        } else {
+                            c
+                        };
                         macro_rules! by_rows {
                             ($v:literal) => {
                                 match mr {
-                                    7 => tile512::<7, $v>(&blk, a, b, c, &masks),
-                                    6 => tile512::<6, $v>(&blk, a, b, c, &masks),
-                                    5 => tile512::<5, $v>(&blk, a, b, c, &masks),
-                                    4 => tile512::<4, $v>(&blk, a, b, c, &masks),
-                                    3 => tile512::<3, $v>(&blk, a, b, c, &masks),
-                                    2 => tile512::<2, $v>(&blk, a, b, c, &masks),
-                                    _ => tile512::<1, $v>(&blk, a, b, c, &masks),
+                                    7 => tile512::<7, $v>(&blk, a, b, c, sp, &masks),
+                                    6 => tile512::<6, $v>(&blk, a, b, c, sp, &masks),
+                                    5 => tile512::<5, $v>(&blk, a, b, c, sp, &masks),
+                                    4 => tile512::<4, $v>(&blk, a, b, c, sp, &masks),
+                                    3 => tile512::<3, $v>(&blk, a, b, c, sp, &masks),
+                                    2 => tile512::<2, $v>(&blk, a, b, c, sp, &masks),
+                                    _ => tile512::<1, $v>(&blk, a, b, c, sp, &masks),
                                 }
                             };
                         }
                         macro_rules! by_rows_short {
                             ($v:literal) => {
                                 match mr {
-                                    4 => tile512::<4, $v>(&blk, a, b, c, &masks),
-                                    3 => tile512::<3, $v>(&blk, a, b, c, &masks),
-                                    2 => tile512::<2, $v>(&blk, a, b, c, &masks),
-                                    _ => tile512::<1, $v>(&blk, a, b, c, &masks),
+                                    4 => tile512::<4, $v>(&blk, a, b, c, sp, &masks),
+                                    3 => tile512::<3, $v>(&blk, a, b, c, sp, &masks),
+                                    2 => tile512::<2, $v>(&blk, a, b, c, sp, &masks),
+                                    _ => tile512::<1, $v>(&blk, a, b, c, sp, &masks),
                                 }
                             };
                         }
@@ -396,6 +440,7 @@ mod x86 {
         a: *const f32,
         b: *const f32,
         c: *mut f32,
+        src: *const f32,
         masks: &[__mmask16; 6],
     ) {
         let mut acc = [[_mm512_setzero_ps(); V]; R];
@@ -420,10 +465,12 @@ mod x86 {
             let al = _mm512_set1_ps(g.alpha);
             for r in 0..R {
                 let cr = c.offset(r as isize * g.crs);
+                let sr = src.offset(r as isize * g.srs);
                 for v in 0..V {
                     let p = cr.add(16 * v);
                     let out = if g.add {
-                        _mm512_fmadd_ps(acc[r][v], al, _mm512_maskz_loadu_ps(masks[v], p))
+                        let s = _mm512_maskz_loadu_ps(masks[v], sr.add(16 * v));
+                        _mm512_fmadd_ps(acc[r][v], al, s)
                     } else {
                         _mm512_mul_ps(acc[r][v], al)
                     };
@@ -449,13 +496,18 @@ mod x86 {
                     let a = g.a.ptr.offset(i as isize * g.a.rs);
                     let b = g.b.add(j);
                     let c = g.c.offset(i as isize * g.crs).add(j);
+                    let sp = if g.add {
+                        g.src.offset(i as isize * g.srs).add(j)
+                    } else {
+                        c
+                    };
                     match mr {
-                        6 => tile256::<6>(g, a, b, c, m0, m1),
-                        5 => tile256::<5>(g, a, b, c, m0, m1),
-                        4 => tile256::<4>(g, a, b, c, m0, m1),
-                        3 => tile256::<3>(g, a, b, c, m0, m1),
-                        2 => tile256::<2>(g, a, b, c, m0, m1),
-                        _ => tile256::<1>(g, a, b, c, m0, m1),
+                        6 => tile256::<6>(g, a, b, c, sp, m0, m1),
+                        5 => tile256::<5>(g, a, b, c, sp, m0, m1),
+                        4 => tile256::<4>(g, a, b, c, sp, m0, m1),
+                        3 => tile256::<3>(g, a, b, c, sp, m0, m1),
+                        2 => tile256::<2>(g, a, b, c, sp, m0, m1),
+                        _ => tile256::<1>(g, a, b, c, sp, m0, m1),
                     }
                 }
                 i += mr;
@@ -478,6 +530,7 @@ mod x86 {
         a: *const f32,
         b: *const f32,
         c: *mut f32,
+        src: *const f32,
         m0: __m256i,
         m1: __m256i,
     ) {
@@ -500,10 +553,12 @@ mod x86 {
             let al = _mm256_set1_ps(g.alpha);
             for r in 0..R {
                 let cr = c.offset(r as isize * g.crs);
+                let sr = src.offset(r as isize * g.srs);
                 for v in 0..2 {
                     let p = cr.add(8 * v);
                     let out = if g.add {
-                        _mm256_fmadd_ps(acc[r][v], al, _mm256_maskload_ps(p, masks[v]))
+                        let s = _mm256_maskload_ps(sr.add(8 * v), masks[v]);
+                        _mm256_fmadd_ps(acc[r][v], al, s)
                     } else {
                         _mm256_mul_ps(acc[r][v], al)
                     };
@@ -726,6 +781,52 @@ mod tests {
             };
             for i in 0..m * n {
                 assert!((c[i] as f64 - want[i]).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn gemm_from_adds_a_separate_source() {
+        if isa() == Isa::Scalar {
+            return;
+        }
+        // k = 150 spans three k blocks; S is neither zero nor C.
+        for &(m, n, k) in &[(21, 70, 150), (5, 16, 3)] {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.05)
+                .collect();
+            let b: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 5 % 11) as f32 - 5.0) * 0.05)
+                .collect();
+            let src: Vec<f32> = (0..m * n).map(|i| (i % 9) as f32 - 4.0).collect();
+            let want = naive(m, n, k, &a, &b);
+            let mut c = vec![f32::NAN; m * n];
+            let sa = Strided {
+                ptr: a.as_ptr(),
+                rs: k as isize,
+                cs: 1,
+            };
+            // SAFETY: shapes and strides match the buffers; src and c are distinct.
+            let done = unsafe {
+                gemm_nn_from(
+                    m,
+                    n,
+                    k,
+                    sa,
+                    b.as_ptr(),
+                    n as isize,
+                    c.as_mut_ptr(),
+                    n as isize,
+                    -1.0,
+                    Some((src.as_ptr(), n as isize)),
+                )
+            };
+            assert!(done);
+            for i in 0..m * n {
+                assert!(
+                    (c[i] as f64 - (src[i] as f64 - want[i])).abs() < 1e-4,
+                    "{m}x{n}x{k} at {i}"
+                );
             }
         }
     }

@@ -50,6 +50,16 @@ pub trait Real: faer::traits::RealField + Copy + Debug + Default + Send + Sync +
     ) -> bool {
         false
     }
+    /// [`gemm_from`] through the kernels (same conditions, `src` rows contiguous too).
+    fn gemm_from_fast(
+        _dst: &mut MatMut<'_, Self>,
+        _src: MatRef<'_, Self>,
+        _lhs: MatRef<'_, Self>,
+        _rhs: MatRef<'_, Self>,
+        _alpha: Self,
+    ) -> bool {
+        false
+    }
 }
 
 macro_rules! impl_real {
@@ -101,43 +111,75 @@ impl_real!(f32 {
         rhs: MatRef<'_, f32>,
         alpha: f32,
     ) -> bool {
-        let (m, n, k) = (dst.nrows(), dst.ncols(), lhs.ncols());
-        let contiguous_rows = |cs: isize, rs: isize, rows: usize| cs == 1 && (rows <= 1 || rs >= 0);
-        if m == 0
-            || n == 0
-            || k == 0
-            || lhs.nrows() != m
-            || rhs.nrows() != k
-            || rhs.ncols() != n
-            || !contiguous_rows(rhs.col_stride(), rhs.row_stride(), k)
-            || !contiguous_rows(dst.col_stride(), dst.row_stride(), m)
+        let c = dst.as_ptr_mut() as *const f32;
+        let src = matches!(accum, Accum::Add).then_some((c, dst.row_stride()));
+        gemm_kernel(dst, src, lhs, rhs, alpha)
+    }
+    fn gemm_from_fast(
+        dst: &mut MatMut<'_, f32>,
+        src: MatRef<'_, f32>,
+        lhs: MatRef<'_, f32>,
+        rhs: MatRef<'_, f32>,
+        alpha: f32,
+    ) -> bool {
+        if src.nrows() != dst.nrows()
+            || src.ncols() != dst.ncols()
+            || !contiguous_rows(src.col_stride(), src.row_stride(), src.nrows())
         {
             return false;
         }
-        let a = crate::kernels::Strided {
-            ptr: lhs.as_ptr(),
-            rs: lhs.row_stride(),
-            cs: lhs.col_stride(),
-        };
-        // SAFETY: the views' shapes and strides address only their own elements; `dst`
-        // is a unique borrow, so it overlaps neither input.
-        unsafe {
-            crate::kernels::gemm_nn(
-                m,
-                n,
-                k,
-                a,
-                rhs.as_ptr(),
-                rhs.row_stride(),
-                dst.as_ptr_mut(),
-                dst.row_stride(),
-                alpha,
-                matches!(accum, Accum::Add),
-            )
-        }
+        gemm_kernel(dst, Some((src.as_ptr(), src.row_stride())), lhs, rhs, alpha)
     }
 });
 impl_real!(f64 {});
+
+fn contiguous_rows(cs: isize, rs: isize, rows: usize) -> bool {
+    cs == 1 && (rows <= 1 || rs >= 0)
+}
+
+/// `dst = (src) + α·lhs·rhs` through [`crate::kernels`], when the layout allows.
+fn gemm_kernel(
+    dst: &mut MatMut<'_, f32>,
+    src: Option<(*const f32, isize)>,
+    lhs: MatRef<'_, f32>,
+    rhs: MatRef<'_, f32>,
+    alpha: f32,
+) -> bool {
+    let (m, n, k) = (dst.nrows(), dst.ncols(), lhs.ncols());
+    if m == 0
+        || n == 0
+        || k == 0
+        || lhs.nrows() != m
+        || rhs.nrows() != k
+        || rhs.ncols() != n
+        || !contiguous_rows(rhs.col_stride(), rhs.row_stride(), k)
+        || !contiguous_rows(dst.col_stride(), dst.row_stride(), m)
+    {
+        return false;
+    }
+    let a = crate::kernels::Strided {
+        ptr: lhs.as_ptr(),
+        rs: lhs.row_stride(),
+        cs: lhs.col_stride(),
+    };
+    // SAFETY: the views' shapes and strides address only their own elements; `dst` is a
+    // unique borrow, so it overlaps neither input (src is dst itself or a shared view,
+    // which cannot alias a unique borrow).
+    unsafe {
+        crate::kernels::gemm_nn_from(
+            m,
+            n,
+            k,
+            a,
+            rhs.as_ptr(),
+            rhs.row_stride(),
+            dst.as_ptr_mut(),
+            dst.row_stride(),
+            alpha,
+            src,
+        )
+    }
+}
 
 /// A dense row-major matrix: `rows × cols`, element `(i, j)` at `data[i * cols + j]`.
 #[derive(Debug, PartialEq, Default)]
@@ -338,6 +380,24 @@ pub fn gemm<T: Real>(
 ) {
     if !T::gemm_fast(&mut dst, accum, lhs, rhs, alpha) {
         faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
+    }
+    clear_simd_upper();
+}
+
+/// `dst = src + alpha · lhs · rhs` (an update written once, without copying `src` first).
+///
+/// # Shapes: dst, src [m, n], lhs [m, k], rhs [k, n]
+#[inline]
+pub fn gemm_from<T: Real>(
+    mut dst: MatMut<'_, T>,
+    src: MatRef<'_, T>,
+    lhs: MatRef<'_, T>,
+    rhs: MatRef<'_, T>,
+    alpha: T,
+) {
+    if !T::gemm_from_fast(&mut dst, src, lhs, rhs, alpha) {
+        dst.copy_from(src);
+        faer::linalg::matmul::matmul(dst, Accum::Add, lhs, rhs, alpha, Par::Seq);
     }
     clear_simd_upper();
 }

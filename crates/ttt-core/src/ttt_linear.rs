@@ -5,13 +5,12 @@
 //! Inner loss `ℓ_i = ½‖LN(x_K,i W + b) − (x_V,i − x_K,i)‖²`; update
 //! `W' = W − (1/n) Σ_i η_i x_K,iᵀ g_Z,i`, `b' = b − (1/n) Σ_i η_i g_Z,i`.
 
-use faer::reborrow::ReborrowMut;
 use faer::{Accum, MatMut, MatRef};
 
 use crate::error::Result;
 use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_lens};
 use crate::state::{MixerState, Pending, StateTensor};
-use crate::tensor::{Matrix, Real, copy_mat, gemm};
+use crate::tensor::{Matrix, Real, copy_mat, gemm, gemm_from};
 use crate::ttt::{InnerNorm, TttShell, add_bias_rows, sub_row_sum, target, target_into};
 use crate::weights::Weights;
 
@@ -76,21 +75,14 @@ pub fn inner_update_with<T: Real>(
     w: MatRef<'_, T>,
     b: &[T],
     norm: InnerNorm<'_, T>,
-    mut w_new: MatMut<'_, T>,
+    w_new: MatMut<'_, T>,
     b_new: &mut [T],
     k: &mut LinWork<T>,
 ) {
     pre_ln_into(xk, w, b, &mut k.z);
     target_into(xk, xv, &mut k.tgt);
     norm.backward_rows(&mut k.z, &k.tgt, scale, &mut k.xhat);
-    copy_mat(w_new.rb_mut(), w);
-    gemm(
-        w_new,
-        Accum::Add,
-        xk.transpose(),
-        k.z.as_ref(),
-        T::from_f64(-1.0),
-    );
+    gemm_from(w_new, w, xk.transpose(), k.z.as_ref(), T::from_f64(-1.0));
     b_new.copy_from_slice(b);
     sub_row_sum(b_new, &k.z);
 }

@@ -6,13 +6,12 @@
 //! `∇W2 = Aᵀ g_Z2`, `∇b2 = g_Z2`, `g_Z1 = (g_Z2 W2ᵀ) ⊙ gelu'(Z1)`, `∇W1 = x_Kᵀ g_Z1`,
 //! `∇b1 = g_Z1`, with `A = gelu_tanh(Z1)`, all at `W_t`; each term weighted by `η_i / n`.
 
-use faer::reborrow::ReborrowMut;
 use faer::{Accum, MatMut, MatRef};
 
 use crate::error::{Error, Result};
 use crate::mixer::{MixerConfig, MixerKind, TemporalMixer, check_kind, check_lens};
 use crate::state::{MixerState, Pending, StateTensor};
-use crate::tensor::{Matrix, Real, copy_mat, gemm};
+use crate::tensor::{Matrix, Real, copy_mat, gemm, gemm_from};
 use crate::ttt::{InnerNorm, TttShell, add_bias_rows, sub_row_sum, target, target_into};
 use crate::weights::Weights;
 
@@ -121,18 +120,11 @@ pub fn inner_update_with<T: Real>(
         *g *= *d;
     }
     let minus = T::from_f64(-1.0);
-    let MlpWeightsMut {
-        mut w1,
-        b1,
-        mut w2,
-        b2,
-    } = out;
-    copy_mat(w2.rb_mut(), w.w2);
-    gemm(w2, Accum::Add, k.a.as_ref().transpose(), g2.as_ref(), minus);
+    let MlpWeightsMut { w1, b1, w2, b2 } = out;
+    gemm_from(w2, w.w2, k.a.as_ref().transpose(), g2.as_ref(), minus);
     b2.copy_from_slice(w.b2);
     sub_row_sum(b2, g2);
-    copy_mat(w1.rb_mut(), w.w1);
-    gemm(w1, Accum::Add, xk.transpose(), k.g1.as_ref(), minus);
+    gemm_from(w1, w.w1, xk.transpose(), k.g1.as_ref(), minus);
     b1.copy_from_slice(w.b1);
     sub_row_sum(b1, &k.g1);
 }
