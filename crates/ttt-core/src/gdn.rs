@@ -117,39 +117,43 @@ impl TemporalMixer for Gdn {
         o.reset_zeros(n, self.d_model);
         let u = &mut work.u;
         u.resize(d, 0.0);
-        for h in 0..nh {
-            let s = s_new.slice_mut(h);
-            for i in 0..n {
-                let alpha = (-self.a[h] * softplus(a_in.at(i, h) + self.dt_bias[h])).exp();
-                let beta = sigmoid(b_in.at(i, h));
-                let (ki, vi, qi) = (
-                    &k.row(i)[h * d..(h + 1) * d],
-                    &v.row(i)[h * d..(h + 1) * d],
-                    &q.row(i)[h * d..(h + 1) * d],
-                );
-                // u = kᵀ S
-                u.fill(0.0);
-                for (a, &ka) in ki.iter().enumerate() {
-                    for (uj, &sj) in u.iter_mut().zip(&s[a * d..(a + 1) * d]) {
-                        *uj += ka * sj;
+        crate::kernels::vectorized(|| {
+            for h in 0..nh {
+                let s = s_new.slice_mut(h);
+                for i in 0..n {
+                    let alpha = (-self.a[h] * softplus(a_in.at(i, h) + self.dt_bias[h])).exp();
+                    let beta = sigmoid(b_in.at(i, h));
+                    let (ki, vi, qi) = (
+                        &k.row(i)[h * d..(h + 1) * d],
+                        &v.row(i)[h * d..(h + 1) * d],
+                        &q.row(i)[h * d..(h + 1) * d],
+                    );
+                    // u = kᵀ S
+                    u.fill(0.0);
+                    for (a, &ka) in ki.iter().enumerate() {
+                        for (uj, &sj) in u.iter_mut().zip(&s[a * d..(a + 1) * d]) {
+                            *uj += ka * sj;
+                        }
                     }
-                }
-                // S ← α (S − β k uᵀ) + β k vᵀ
-                for (a, &ka) in ki.iter().enumerate() {
-                    let bk = beta * ka;
-                    for ((sj, &uj), &vj) in s[a * d..(a + 1) * d].iter_mut().zip(u.iter()).zip(vi) {
-                        *sj = alpha * (*sj - bk * uj) + bk * vj;
+                    // S ← α (S − β k uᵀ) + β k vᵀ
+                    for (a, &ka) in ki.iter().enumerate() {
+                        let bk = beta * ka;
+                        for ((sj, &uj), &vj) in
+                            s[a * d..(a + 1) * d].iter_mut().zip(u.iter()).zip(vi)
+                        {
+                            *sj = alpha * (*sj - bk * uj) + bk * vj;
+                        }
                     }
-                }
-                // o = Sᵀ q
-                let oi = &mut o.row_mut(i)[h * d..(h + 1) * d];
-                for (a, &qa) in qi.iter().enumerate() {
-                    for (oj, &sj) in oi.iter_mut().zip(&s[a * d..(a + 1) * d]) {
-                        *oj += qa * sj;
+                    // o = Sᵀ q
+                    let oi = &mut o.row_mut(i)[h * d..(h + 1) * d];
+                    for (a, &qa) in qi.iter().enumerate() {
+                        for (oj, &sj) in oi.iter_mut().zip(&s[a * d..(a + 1) * d]) {
+                            *oj += qa * sj;
+                        }
                     }
                 }
             }
-        }
+        });
         let g = &mut work.gate;
         self.g_proj.forward_into(x, g)?;
         for i in 0..n {

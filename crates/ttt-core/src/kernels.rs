@@ -674,6 +674,31 @@ elementwise!(
     gelu_grad_f32
 );
 
+/// Runs `f` in a copy compiled for this CPU's vector width, so that LLVM vectorizes the
+/// loops inlined into it (for scalar-looking numeric code such as GDN's delta rule).
+#[inline]
+pub fn vectorized<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn wide<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn mid<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        match isa() {
+            // SAFETY: the feature is present (isa() checked it).
+            Isa::Avx512 => return unsafe { wide(f) },
+            // SAFETY: as above.
+            Isa::Avx2 => return unsafe { mid(f) },
+            Isa::Scalar => {}
+        }
+    }
+    f()
+}
+
 /// Softmax of one row in place (max-subtracted), on [`exp_inplace`].
 pub fn softmax_inplace(row: &mut [f32]) {
     let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
