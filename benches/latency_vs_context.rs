@@ -28,10 +28,10 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use criterion::{BenchmarkId, Criterion, SamplingMode};
-use robottt::checkpoint::{Metadata, Normalization, random_tensors};
+use robottt::checkpoint::random_policy;
 use robottt::ttt_core::faer::{self, Accum, Par};
 use robottt::ttt_core::kernels::PackedMatrix;
-use robottt::ttt_core::{MapSource, Matrix, kernels};
+use robottt::ttt_core::{Matrix, kernels};
 use robottt::{Frame, MixerKind, Observation, Policy, PolicyConfig, TensorRef};
 use serde_json::json;
 
@@ -46,17 +46,7 @@ const MIXERS: [MixerKind; 5] = [
 
 fn policy(mixer: MixerKind) -> Policy {
     let cfg = PolicyConfig::preset("small", mixer).expect("small preset");
-    let mut src = MapSource::new();
-    for (name, shape, data) in random_tensors(&cfg, 7).expect("specs") {
-        src.insert(name, &shape, data).expect("insert");
-    }
-    let meta = Metadata {
-        normalization: Normalization::identity(&cfg),
-        camera_names: (0..cfg.n_cams).map(|i| format!("cam{i}")).collect(),
-        instruction: None,
-        config: cfg,
-    };
-    Policy::from_source(meta, src, Path::new("<bench>")).expect("policy builds")
+    random_policy(&cfg, 7).expect("policy builds")
 }
 
 /// A stream of distinct observations (8 frames and proprioceptions, cycled).

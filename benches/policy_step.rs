@@ -4,26 +4,14 @@
 //! random, built in memory: no Python needed. `cargo bench --bench policy_step`.
 
 use std::hint::black_box;
-use std::path::Path;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use robottt::checkpoint::{Metadata, Normalization, random_tensors};
-use robottt::ttt_core::MapSource;
+use robottt::checkpoint::random_policy;
 use robottt::{MixerKind, Observation, Policy, PolicyConfig, TensorRef};
 
 fn policy(mixer: MixerKind) -> Policy {
     let cfg = PolicyConfig::preset("small", mixer).expect("small preset");
-    let mut src = MapSource::new();
-    for (name, shape, data) in random_tensors(&cfg, 7).expect("specs") {
-        src.insert(name, &shape, data).expect("insert");
-    }
-    let meta = Metadata {
-        normalization: Normalization::identity(&cfg),
-        camera_names: (0..cfg.n_cams).map(|i| format!("cam{i}")).collect(),
-        instruction: None,
-        config: cfg,
-    };
-    Policy::from_source(meta, src, Path::new("<bench>")).expect("policy builds")
+    random_policy(&cfg, 7).expect("policy builds")
 }
 
 fn bench(c: &mut Criterion) {

@@ -324,14 +324,27 @@ pub fn write_checkpoint(path: &Path, tensors: &[NamedTensor], meta: &Metadata) -
     })
 }
 
-/// Writes a randomly initialised checkpoint of `cfg` (identity normalization, cameras
-/// `cam0..`) at `path`.
-pub fn random_checkpoint(path: &Path, cfg: &PolicyConfig, seed: u64) -> Result<()> {
-    let meta = Metadata {
+/// The metadata of a random checkpoint: identity normalization, cameras `cam0..`.
+fn random_metadata(cfg: &PolicyConfig) -> Metadata {
+    Metadata {
         config: cfg.clone(),
         normalization: Normalization::identity(cfg),
         camera_names: (0..cfg.n_cams).map(|i| format!("cam{i}")).collect(),
         instruction: None,
-    };
-    write_checkpoint(path, &random_tensors(cfg, seed)?, &meta)
+    }
+}
+
+/// Writes a randomly initialised checkpoint of `cfg` (identity normalization, cameras
+/// `cam0..`) at `path`.
+pub fn random_checkpoint(path: &Path, cfg: &PolicyConfig, seed: u64) -> Result<()> {
+    write_checkpoint(path, &random_tensors(cfg, seed)?, &random_metadata(cfg))
+}
+
+/// A randomly initialised policy of `cfg`, built in memory (benches, tests, examples).
+pub fn random_policy(cfg: &PolicyConfig, seed: u64) -> Result<crate::Policy> {
+    let mut src = ttt_core::MapSource::new();
+    for (name, shape, data) in random_tensors(cfg, seed)? {
+        src.insert(name, &shape, data)?;
+    }
+    crate::Policy::from_source(random_metadata(cfg), src, Path::new("<random>"))
 }

@@ -5,11 +5,9 @@
 //! (`kv_attention` allocates when its cache outgrows its capacity, by doubling.)
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use robottt::checkpoint::{Metadata, Normalization, random_tensors};
-use robottt::ttt_core::MapSource;
+use robottt::checkpoint::random_policy;
 use robottt::{Frame, MixerKind, Observation, Policy, PolicyConfig, TensorRef};
 
 struct Counting;
@@ -44,17 +42,7 @@ fn policy(mixer: MixerKind, hist_frames: usize) -> Policy {
         hist_frames,
         ..PolicyConfig::preset("tiny", mixer).expect("preset")
     };
-    let mut src = MapSource::new();
-    for (name, shape, data) in random_tensors(&cfg, 3).expect("tensors") {
-        src.insert(name, &shape, data).expect("insert");
-    }
-    let meta = Metadata {
-        normalization: Normalization::identity(&cfg),
-        camera_names: (0..cfg.n_cams).map(|i| format!("cam{i}")).collect(),
-        instruction: None,
-        config: cfg,
-    };
-    Policy::from_source(meta, src, Path::new("<test>")).expect("policy")
+    random_policy(&cfg, 3).expect("policy")
 }
 
 fn allocations(f: impl FnOnce()) -> (u64, u64) {
