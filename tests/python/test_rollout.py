@@ -269,3 +269,49 @@ def test_rust_and_torch_drivers_agree_in_closed_loop(checkpoint, env):
     n = min(len(a), len(b), 10)
     np.testing.assert_allclose(a.action_chunk[:n], b.action_chunk[:n], atol=1e-4)
     assert ra.cue == rb.cue
+
+
+def test_memory_probe_tells_a_policy_that_knows_the_cue_from_one_that_does_not():
+    from robottt.rollout.probe import memory_probe
+    from robottt.sim import make as make_env
+    from robottt.sim import yam
+
+    kw = {"n_targets": 4, "cue_steps": 3, "delay_steps": 4, "layout_seed": 3}
+
+    class Oracle:
+        """Plans the expert's future for the episode's cue (it cheats: reads the layout)."""
+
+        horizon = 6
+
+        def __init__(self, env):
+            self.env, self.twin = env, make_env("reach-cued", seed=0, render=False, **kw)
+            self.t = 0
+
+        def seed(self, s):
+            pass
+
+        def reset(self):
+            self.t = 0
+
+        def step(self, obs):
+            self.twin.reset(seed=1, options={"cue": self.env.layout.cue})
+            acts = []
+            for _ in range(self.t + self.horizon):
+                acts.append(self.twin.expert_action())
+                self.twin.step(acts[-1])
+            self.t += 1
+            return np.array(acts[-self.horizon:], dtype=np.float32)
+
+        def close(self):
+            self.twin.close()
+
+    class Constant(Oracle):
+        def step(self, obs):
+            return np.repeat(yam.home_action()[None].astype(np.float32), self.horizon, 0)
+
+    good = memory_probe(None, kw, t=5, reps=2, driver_factory=Oracle)
+    assert good["hits"] == good["n"] == 8 and good["rows"] == [2, 3, 4, 5] and good["chance"] == 0.25
+    bad = memory_probe(None, kw, t=5, reps=2, driver_factory=Constant)
+    assert bad["hits"] == 2  # the same guess for every cue: right for one cue's 2 draws
+    with pytest.raises(ValueError, match="must be in the delay"):
+        memory_probe(None, kw, t=1, driver_factory=Constant)
