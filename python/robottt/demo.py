@@ -51,8 +51,13 @@ class DemoConfig:
     # A fixed station (layout_seed): only the cue changes between episodes. With a new
     # layout every seed, neither policy learned to reach a pad within this CPU budget
     # (docs/demo.md), which would leave the memory question unasked.
+    # observe_until_go: the policy watches the cue and the delay as context-only frames
+    # (the interlock holds the arms there anyway) and acts from the go lamp on; in
+    # training this keeps the expert's noised future chunk out of the carried state
+    # before the go lamp (the copy shortcut, docs/demo.md), so the first acting step's
+    # chunk must come from the memory of the frames.
     task_kwargs: dict = field(default_factory=lambda: {"n_targets": 4, "cue_steps": 5, "delay_steps": 8,
-                                                       "layout_seed": 3})
+                                                       "layout_seed": 3, "observe_until_go": True})
     train_episodes: int = 64
     data_seed: int = 0
     config: str = "tiny"

@@ -131,6 +131,23 @@ def test_reach_cued_interlock_holds_the_arms_until_the_go_lamp():
         make("reach-cued", seed=0, render=False, hold_until_go=1)
 
 
+def test_reach_cued_observe_until_go_makes_the_wait_context_only():
+    kw = {"n_targets": 4, "cue_steps": 3, "delay_steps": 4, "layout_seed": 3}
+    ep = record_episode("reach-cued", 2, cameras=("top",), image_size=32, observe_until_go=True, **kw)
+    wait = kw["cue_steps"] + kw["delay_steps"]
+    assert ep.success and ep.is_first[0]
+    assert ep.context_only[:wait].all() and not ep.context_only[wait:].any()
+    assert not ep.supervise[:wait].any() and ep.supervise[wait:].all()
+    assert not ep.state[:wait].any() and not ep.action[:wait].any()  # no proprioception, no action
+    assert ep.images[:wait].std() > 5  # the frames (and so the cue) are there
+    plain = record_episode("reach-cued", 2, cameras=("top",), image_size=32, **kw)
+    assert not plain.context_only.any()
+    np.testing.assert_array_equal(plain.images, ep.images)
+    np.testing.assert_array_equal(plain.action[wait:], ep.action[wait:])
+    with pytest.raises(ValueError, match="observe_until_go"):
+        make("reach-cued", seed=0, render=False, observe_until_go="yes")
+
+
 @pytest.mark.parametrize("name,kw,cues", [
     ("reach-cued", {"n_targets": 4}, (0, 3)),
     ("sequence-recall", {"k": 3}, ([0, 5, 2], [7, 1, 4])),

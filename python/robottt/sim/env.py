@@ -511,7 +511,8 @@ class StationEnv:
         return np.stack(frames)
 
     def _obs(self, is_first: bool) -> dict:
-        context_only = self.phase == "preroll"
+        context_only = self.phase == "preroll" or (
+            self.phase in ("cue", "delay") and getattr(self.task, "observe_until_go", False))
         return {
             "images": self.render(),
             "state": np.zeros(yam.STATE_DIM, np.float32) if context_only else self.state(),

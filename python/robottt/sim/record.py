@@ -78,7 +78,7 @@ def record_episode(task: str, seed: int, variant: str = "plain", cameras: Sequen
         rows["action"].append(np.zeros_like(info["applied_action"]) if context_only else info["applied_action"])
         rows["is_first"].append(bool(obs["is_first"]))
         rows["context_only"].append(context_only)
-        rows["supervise"].append(source in ("expert", "correction"))
+        rows["supervise"].append(source in ("expert", "correction") and not context_only)
         rows["source"].append(SOURCES.index(source))
         rows["stage"].append(stage)
         obs = nobs

@@ -120,6 +120,14 @@ class ReachCued(Task):
     applied action is the home pose). Without it a policy that moves during the cue can
     keep the cue in its own pose and read it back after the lit pad goes dark, so a
     memoryless policy could beat chance through its body (docs/demo.md).
+
+    ``observe_until_go`` (default False): the cue and delay frames are context-only
+    observations (no proprioception, no action: the policy watches, as in a video
+    pre-roll), so a recorded episode supervises the act phase only and a rollout calls
+    ``observe_context`` until the go lamp. With the interlock nothing the policy commands
+    there is applied anyway; this also keeps the trainer's carried state from holding the
+    expert's (noised) future chunk before the go lamp, a shortcut that lets the loss fall
+    without any memory of the cue (docs/demo.md).
     """
 
     name = "reach-cued"
@@ -127,7 +135,7 @@ class ReachCued(Task):
     preroll_instruction = "touch the pad the hand touched"
 
     def __init__(self, n_targets: int = 4, cue_steps: int = 10, delay_steps: int = 10, act_steps: int = 45,
-                 layout_seed=None, hold_until_go: bool = True) -> None:
+                 layout_seed=None, hold_until_go: bool = True, observe_until_go: bool = False) -> None:
         n_slots = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y) * 2
         if not 2 <= int(n_targets) <= n_slots:
             raise ValueError(f"n_targets must be in [2, {n_slots}], got {n_targets}")
@@ -142,6 +150,9 @@ class ReachCued(Task):
         if not isinstance(hold_until_go, bool):
             raise ValueError(f"hold_until_go must be a bool, got {hold_until_go!r}")
         self.hold_until_go = hold_until_go
+        if not isinstance(observe_until_go, bool):
+            raise ValueError(f"observe_until_go must be a bool, got {observe_until_go!r}")
+        self.observe_until_go = observe_until_go
 
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
