@@ -34,7 +34,8 @@ def serve_exe():
 def fast_config(out) -> DemoConfig:
     return DemoConfig(
         out=str(out),
-        task_kwargs={"n_targets": 4, "cue_steps": 3, "delay_steps": 3, "act_steps": 6, "layout_seed": 3},
+        task_kwargs={"n_targets": 4, "cue_steps": 3, "delay_steps": 3, "act_steps": 6, "layout_seed": 3,
+                     "observe_until_go": True},
         train_episodes=3,
         config_overrides={"d_model": 32, "n_heads": 2, "vl_layers": 1, "dit_blocks": 1, "n_registers": 1,
                           "horizon": 4},
@@ -83,7 +84,10 @@ def test_demo_pipeline_end_to_end_and_cached(serve_exe, tmp_path, capsys, monkey
     assert saved["daemon"]["exit_codes"] == [0] and saved["daemon"]["binary"] == str(serve_exe)
     lengths = [e["length"] for e in ttt["per_episode"]]
     (stats,) = saved["daemon_stats"].values()
-    assert stats["ok"] == sum(lengths) and stats["holds"] == 0
+    # The wait (cue and delay) is watched as context-only steps, the rest acted on.
+    wait = cfg.task_kwargs["cue_steps"] + cfg.task_kwargs["delay_steps"]
+    assert stats["ctx"] == wait * cfg.eval_episodes and stats["ok"] == sum(lengths) - stats["ctx"]
+    assert stats["holds"] == 0
     logs = sorted((Path(saved["daemon"]["log_dir"]) / "daemon0").glob("*.mcap"))
     assert len(logs) == cfg.eval_episodes, logs
     from robottt.episode_log import read_episode
