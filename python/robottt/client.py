@@ -9,8 +9,8 @@ Waiting for an answer first busy-polls the action subscriber for up to ``spin_us
 (default :data:`DEFAULT_SPIN_US`), then sleeps on the action event: on a VM a vCPU that
 halted in that sleep takes on the order of 100 µs to wake, more than the transport
 itself, so an answer that comes within the spin is taken without a wake-up. The spin
-burns the calling core for up to ``spin_us`` per step when the answer is slower (a real
-policy); ``spin_us=0`` sleeps at once.
+keeps the calling core busy (yielding it) for up to ``spin_us`` per step when the
+answer is slower (a real policy); ``spin_us=0`` sleeps at once.
 
 The headers are ``ctypes`` structures with the same fields, layout and iceoryx2 type
 names as the ``#[repr(C)]`` payloads of ``robot-io`` (docs/wire-format.md).

@@ -87,8 +87,8 @@ pub struct Cli {
     #[arg(long, value_name = "N")]
     pub log_queue: Option<usize>,
     /// Poll for the next observation or control request for up to N µs before sleeping
-    /// on the event (no vCPU wake-up for one that comes within it); burns this core for
-    /// up to N µs after each answer; 0 = sleep at once [default: 200].
+    /// on the event (no vCPU wake-up for one that comes within it); keeps this core busy
+    /// (yielding) for up to N µs after each answer; 0 = sleep at once [default: 200].
     #[arg(long, value_name = "N")]
     pub spin_us: Option<u64>,
     /// Null policy: cameras per observation [default: 3].

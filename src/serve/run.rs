@@ -7,8 +7,9 @@
 //! Before each sleep the loop first polls the observation subscriber and the control
 //! server for up to `--spin-us` (robot-io's `spin_poll`): on a VM a vCPU that halted in
 //! the WaitSet takes on the order of 100 µs to wake, so an observation that comes within
-//! the spin is served without that wake-up. The spin burns this core for up to the
-//! budget after every answer; `--spin-us 0` sleeps at once, as before.
+//! the spin is served without that wake-up. The spin keeps this core busy (yielding it
+//! to other tasks) for up to the budget after every answer; `--spin-us 0` sleeps at
+//! once, as before.
 
 use std::time::Duration;
 

@@ -13,8 +13,8 @@
 //! 100 µs to wake (docs/serve.md "Measured"), more than the whole transport. A reader
 //! that expects an answer soon can first poll for a bounded budget ([`spin_poll`],
 //! [`Receiver::wait_spinning`]) and sleep on the event only when nothing came within it.
-//! The poll burns the calling core for up to the budget per wait; a budget of 0 is the
-//! plain blocking wait.
+//! The poll keeps the calling core busy (yielding it to any other task that wants it)
+//! for up to the budget per wait; a budget of 0 is the plain blocking wait.
 
 use std::fmt::Debug;
 use std::time::Duration;
@@ -281,8 +281,8 @@ where
 
     /// [`wait`](Self::wait), after polling for a sample for up to `spin_ns` on `clock`
     /// ([`spin_poll`]): a sample that comes within the spin is taken without sleeping,
-    /// so without a wake-up. Then sleeps up to `timeout` as `wait` does. Burns the core
-    /// for up to `spin_ns` when nothing comes; `spin_ns` 0 is exactly `wait`.
+    /// so without a wake-up. Then sleeps up to `timeout` as `wait` does. Keeps the core
+    /// busy for up to `spin_ns` when nothing comes; `spin_ns` 0 is exactly `wait`.
     pub fn wait_spinning(
         &self,
         clock: &impl Clock,
