@@ -16,7 +16,9 @@
 //! running about 8K × 0.4 s), `ROBOTTT_BENCH_MIXERS=ttt_mlp,gdn` (a subset).
 //!
 //! Criterion's results land at `target/criterion/latency_vs_context/<mixer>/<context>/`.
-//! Every measured step's own latency, the state's memory and the step's FLOPs go to
+//! The recorded steps of a fixed-size state are then timed in interleaved rounds from
+//! snapshots of each context (see `main`: the machine's speed drifts more than the effect
+//! measured). Every recorded step's own latency, the state's memory and the step's FLOPs go to
 //! `target/latency_vs_context/<mixer>_<context>.json`, and this machine's f32 GEMM peak
 //! (measured in the same run) to `target/latency_vs_context/machine.json`, for
 //! `python benches/report.py` (docs/benchmarks.md).
@@ -109,6 +111,18 @@ impl Feed {
         black_box(&self.out);
         self.t += 1;
     }
+}
+
+/// One measured context length of one mixer.
+struct Point {
+    ctx: u64,
+    start: u64,
+    end: u64,
+    snapshot: Vec<u8>,
+    sequential: Vec<u64>,
+    interleaved: Vec<u64>,
+    bytes: robottt::StateBytes,
+    flops: f64,
 }
 
 fn out_dir() -> PathBuf {
@@ -218,6 +232,7 @@ fn main() {
         let mut p = policy(mixer);
         let cfg = p.config().clone();
         let feed = RefCell::new(Feed::new(&cfg));
+        let mut points: Vec<Point> = Vec::new();
         for &ctx in contexts {
             if mixer == MixerKind::KvAttention && ctx > kv_max {
                 eprintln!("kv_attention: context {ctx} skipped (ROBOTTT_BENCH_KV_MAX = {kv_max})");
@@ -245,6 +260,8 @@ fn main() {
                 t0.elapsed().as_secs_f64()
             );
             let start = p.context_len();
+            // The state at exactly `ctx` steps, for the interleaved rounds below.
+            let snapshot = p.state();
             let step_ns = RefCell::new(Vec::<u64>::new());
             group.bench_function(BenchmarkId::new(mixer.name(), ctx), |b| {
                 b.iter_custom(|iters| {
@@ -259,26 +276,63 @@ fn main() {
                     total
                 })
             });
-            // Criterion's sampling takes few steps where a step is slow; top the record up
-            // so that p99 is a percentile, not the slowest of a handful.
-            let want = if quick { 30 } else { 100 };
-            while step_ns.borrow().len() < want {
-                let t = Instant::now();
-                feed.borrow_mut().step(&mut p);
-                step_ns.borrow_mut().push(t.elapsed().as_nanos() as u64);
-            }
+            let sequential = step_ns.into_inner();
             let bytes = p.state_bytes();
             let flops = cfg.step_flops(INSTRUCTION.len(), start).total();
+            let end = p.context_len();
+            points.push(Point {
+                ctx,
+                start,
+                end,
+                snapshot,
+                sequential,
+                interleaved: Vec::new(),
+                bytes,
+                flops,
+            });
+        }
+        // The machine's speed drifts by ±10% over minutes here, more than the effect being
+        // measured. So the recorded steps of a fixed-size state are taken in rounds: each
+        // round restores the state of every context in turn (outside the timing) and times
+        // one full step from it. Drift then hits every context alike. The KV cache is
+        // restored too slowly for this (hundreds of MB); kv_attention keeps the steps
+        // criterion ran in a row, topped up to the same count.
+        let want = if quick { 30 } else { 100 };
+        if mixer == MixerKind::KvAttention {
+            for pt in &mut points {
+                p.restore(&pt.snapshot).expect("restore");
+                pt.interleaved = pt.sequential.clone();
+                while pt.interleaved.len() < want {
+                    let t = Instant::now();
+                    feed.borrow_mut().step(&mut p);
+                    pt.interleaved.push(t.elapsed().as_nanos() as u64);
+                }
+                pt.end = p.context_len();
+            }
+        } else {
+            for _ in 0..want {
+                for pt in &mut points {
+                    p.restore(&pt.snapshot).expect("restore");
+                    let t = Instant::now();
+                    feed.borrow_mut().step(&mut p);
+                    pt.interleaved.push(t.elapsed().as_nanos() as u64);
+                }
+            }
+        }
+        for pt in points {
+            let (ctx, start, bytes, flops) = (pt.ctx, pt.start, pt.bytes, pt.flops);
             let point = json!({
                 "mixer": mixer.name(),
                 "preset": cfg.name,
                 "context": ctx,
                 "context_start": start,
-                "context_end": p.context_len(),
+                "context_end": pt.end,
+                "method": if mixer == MixerKind::KvAttention { "sequential" } else { "interleaved" },
                 "threads": 1,
                 "quick": quick,
                 "warmup": if full_warmup { "step" } else { "observe_context" },
-                "step_ns": step_ns.into_inner(),
+                "step_ns": pt.interleaved,
+                "step_ns_criterion": pt.sequential,
                 "state_bytes": {
                     "fast_weights": bytes.fast_weights,
                     "kv_cache": bytes.kv_cache,
