@@ -1,7 +1,8 @@
 //! `robottt-serve` as a subprocess, driven through robot-io's iceoryx2 wrappers: the null
 //! policy's hold-position chunks, holds with reason codes for bad input, the guard, the
 //! control service, a checkpoint served bit-exactly like the in-process engine (same
-//! seed), and SIGTERM finishing the log. Each test has its own robot name.
+//! seed), per-episode seeds on reset, and SIGTERM finishing the log. Each test has its
+//! own robot name.
 
 #![allow(clippy::unwrap_used)]
 
@@ -174,9 +175,12 @@ impl Client {
     }
 
     fn control(&self, command: Command, path: &str) -> robot_io::payload::ControlResponse {
-        let req = ControlRequest::new(command, path).unwrap();
+        self.request(&ControlRequest::new(command, path).unwrap())
+    }
+
+    fn request(&self, req: &ControlRequest) -> robot_io::payload::ControlResponse {
         self.ctl
-            .request(&req, Duration::from_secs(20))
+            .request(req, Duration::from_secs(20))
             .unwrap()
             .expect("no control response")
     }
@@ -406,6 +410,113 @@ fn a_checkpoint_is_served_like_the_in_process_engine() {
     assert_eq!(stats.context_len, 40);
     let reset = c.control(Command::Reset, "");
     assert_eq!((reset.status, reset.context_len), (0, 0));
+    assert_eq!(d.terminate(), 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A tiny random checkpoint in a fresh folder (removed by the caller).
+fn tiny_checkpoint(tag: &str) -> (PathBuf, PathBuf, ObservationSpec) {
+    let dir = tmpdir(tag);
+    let ckpt = dir.join("tiny.safetensors");
+    let cfg = PolicyConfig {
+        d_model: 64,
+        n_heads: 2,
+        horizon: 8,
+        image_size: 16,
+        n_cams: 2,
+        ..PolicyConfig::preset("tiny", robottt::MixerKind::TttMlp).unwrap()
+    };
+    robottt::checkpoint::random_checkpoint(&ckpt, &cfg, 11).unwrap();
+    let spec = ObservationSpec {
+        state_dim: 14,
+        n_cams: 2,
+        height: 16,
+        width: 16,
+    };
+    (dir, ckpt, spec)
+}
+
+#[test]
+fn a_reset_seed_is_the_episodes_noise_seed() {
+    let (dir, ckpt, spec) = tiny_checkpoint("seeds");
+    let robot = unique("seeds");
+    // A loose guard, so that clamping cannot hide a difference in the noise.
+    let d = Daemon::start(
+        &robot,
+        &[
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--seed",
+            "3",
+            "--max-velocity",
+            "100",
+            "--max-gripper-step",
+            "100",
+        ],
+    );
+    let mut c = Client::new(&robot, spec.payload_len());
+    // The same observations in every episode, the first one marked is_first (which
+    // reseeds too: with the episode's seed, not with --seed).
+    let episode = |c: &mut Client| -> Vec<Vec<f32>> {
+        (0..6u64)
+            .map(|t| {
+                let state: Vec<f32> = (0..14).map(|i| ((t + i) % 5) as f32 * 0.1).collect();
+                let images: Vec<u8> = (0..spec.payload_len())
+                    .map(|i| ((i as u64 * 31 + t * 7) % 251) as u8)
+                    .collect();
+                let mut h = header(&state, &spec);
+                if t == 0 {
+                    h.flags = FLAG_IS_FIRST;
+                }
+                let a = c.send(h, &images);
+                assert_eq!(a.status, STATUS_OK, "step {t}: reason {}", a.reason);
+                a.chunk
+            })
+            .collect()
+    };
+    let reset = |c: &mut Client, seed: Option<u64>| {
+        let r = c.request(&ControlRequest::reset(seed));
+        assert_eq!((r.status, r.context_len), (0, 0), "{:?}", r.message());
+    };
+    let from_start = episode(&mut c); // no reset yet: --seed
+    reset(&mut c, Some(5));
+    let five = episode(&mut c);
+    reset(&mut c, Some(5));
+    assert_eq!(episode(&mut c), five, "the same seed, the same chunks");
+    reset(&mut c, Some(6));
+    let six = episode(&mut c);
+    assert_ne!(
+        six[0], five[0],
+        "another seed, other noise from the first step"
+    );
+    reset(&mut c, None);
+    let unseeded = episode(&mut c);
+    assert_eq!(
+        unseeded, from_start,
+        "a reset without a seed draws from --seed"
+    );
+    assert_ne!(unseeded[0], five[0]);
+    reset(&mut c, Some(3));
+    assert_eq!(episode(&mut c), from_start, "seed 3 is --seed 3");
+    reset(&mut c, Some(u64::MAX));
+    assert_eq!(episode(&mut c).len(), 6);
+
+    // Bad requests are refused with a message; the daemon keeps serving.
+    let mut bad = ControlRequest::reset(Some(5));
+    bad.flags |= 1 << 5;
+    let r = c.request(&bad);
+    assert_eq!(r.status, 1);
+    assert!(r.message().unwrap().contains("flag"), "{:?}", r.message());
+    let mut bad = ControlRequest::new(Command::Stats, "").unwrap();
+    bad.flags = robot_io::payload::CONTROL_FLAG_SEED;
+    let r = c.request(&bad);
+    assert_eq!(r.status, 1);
+    assert!(
+        r.message().unwrap().contains("reset only"),
+        "{:?}",
+        r.message()
+    );
+    assert_eq!(c.control(Command::Stats, "").status, 0);
     assert_eq!(d.terminate(), 0);
     let _ = std::fs::remove_dir_all(&dir);
 }

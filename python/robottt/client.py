@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import numbers
 import os
 import time
 from dataclasses import dataclass
@@ -68,6 +69,9 @@ MAX_ACTION_DIM = 64
 
 FLAG_IS_FIRST = 1 << 0
 FLAG_CONTEXT_ONLY = 1 << 1
+
+#: ``ControlRequest.flags`` bit: ``seed`` holds the episode's noise seed (reset only).
+CONTROL_FLAG_SEED = 1 << 0
 
 STATUS_OK = 0
 STATUS_HOLD = 1
@@ -138,12 +142,15 @@ class ActionHeader(ctypes.Structure):
 
 
 class ControlRequest(ctypes.Structure):
-    """Request of ``robottt/<robot>/control`` (264 bytes)."""
+    """Request of ``robottt/<robot>/control`` (280 bytes)."""
 
     _fields_ = [
         ("command", ctypes.c_uint32),
         ("path_len", ctypes.c_uint32),
         ("path", ctypes.c_uint8 * TEXT_CAPACITY),
+        ("flags", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("seed", ctypes.c_uint64),
     ]
 
     @staticmethod
@@ -219,6 +226,19 @@ class Reply:
     @property
     def reason_name(self) -> str:
         return REASONS.get(self.reason, "unknown")
+
+
+def _check_seed(seed) -> Optional[int]:
+    """``seed`` as an ``int`` in [0, 2**64) (numpy integers accepted), ``None`` kept;
+    ``ValueError`` otherwise."""
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        raise ValueError(f"seed must be an int in [0, 2**64) or None, got {type(seed).__name__} {seed!r}")
+    seed = int(seed)
+    if not 0 <= seed < 1 << 64:
+        raise ValueError(f"seed must be in [0, 2**64), got {seed}")
+    return seed
 
 
 def _service_name(name: str):
@@ -439,7 +459,7 @@ class RobotClient:
 
     # ---- control ----------------------------------------------------------------------
 
-    def _control(self, command: int, path: str = "") -> dict:
+    def _control(self, command: int, path: str = "", seed: Optional[int] = None) -> dict:
         self._check_open()
         raw = path.encode("utf-8")
         if len(raw) > TEXT_CAPACITY:
@@ -448,6 +468,9 @@ class RobotClient:
         req.command = command
         req.path_len = len(raw)
         ctypes.memmove(req.path, raw, len(raw))
+        if seed is not None:
+            req.flags = CONTROL_FLAG_SEED
+            req.seed = seed
         pending = self._ctl_client.send_copy(req)
         self._ctl_notifier.notify()
         deadline = time.monotonic() + self.timeout
@@ -481,10 +504,17 @@ class RobotClient:
             # Our own notification also wakes this listener: loop until the answer.
             self._ctl_listener.timed_wait(iox2.Duration.from_secs_f64(min(left, 0.2)))
 
-    def reset(self) -> dict:
-        """A new episode: the policy back to its initial state (and its seed), a new log file."""
+    def reset(self, seed: Optional[int] = None) -> dict:
+        """A new episode: the policy back to its initial state, a new log file.
+
+        The episode's flow-matching noise is drawn from ``seed`` (an int in [0, 2**64)),
+        and its ``is_first`` observations reseed with it too; ``None`` uses the daemon's
+        ``--seed``. Raises ``ValueError`` for any other seed, before anything is sent.
+        """
+        seed = _check_seed(seed)
+        self._check_open()
         self.episode_id += 1
-        return self._control(CMD_RESET)
+        return self._control(CMD_RESET, seed=seed)
 
     def load_context(self, path) -> dict:
         """Feeds every complete step of an MCAP episode log through the policy's

@@ -355,10 +355,11 @@ impl<C: Clock> Daemon<C> {
         }
     }
 
-    /// Reset: the policy back to W0 with its seed, a new episode (and log file), the
-    /// sequence order and the guard's previous command forgotten.
-    pub fn reset(&mut self) -> Result<(), String> {
-        self.engine.reset()?;
+    /// Reset: the policy back to W0 with `seed` (`None`: the daemon's `--seed`) as the
+    /// episode's noise seed, a new episode (and log file), the sequence order and the
+    /// guard's previous command forgotten.
+    pub fn reset(&mut self, seed: Option<u64>) -> Result<(), String> {
+        self.engine.reset(seed)?;
         self.new_episode();
         self.last_seq = None;
         Ok(())
@@ -374,10 +375,19 @@ impl<C: Clock> Daemon<C> {
                 .map(Path::new)
                 .ok_or_else(|| "the request has no valid UTF-8 path".to_string())
         };
+        let seed = req
+            .seed()
+            .map_err(|bits| format!("unknown control flag bits {bits:#x}"))?;
+        if seed.is_some() && command != Command::Reset {
+            return Err(format!("a seed is for reset only, not {command:?}"));
+        }
         match command {
             Command::Reset => {
-                self.reset()?;
-                Ok(format!("reset; episode {}", self.episode))
+                self.reset(seed)?;
+                Ok(match seed {
+                    Some(s) => format!("reset; episode {}, seed {s}", self.episode),
+                    None => format!("reset; episode {}", self.episode),
+                })
             }
             Command::LoadContext => {
                 let p = path()?;
@@ -604,6 +614,24 @@ mod tests {
         let r = d.handle_control(&bad);
         assert_eq!(r.status, CONTROL_FAILED);
         assert!(r.message().unwrap().contains("unknown command code 42"));
+    }
+
+    #[test]
+    fn a_seed_is_read_only_on_reset_and_bad_flags_are_refused() {
+        let mut d = daemon(None);
+        let r = d.handle_control(&ControlRequest::reset(Some(9)));
+        assert_eq!(r.status, 0);
+        assert!(r.message().unwrap().contains("seed 9"));
+        let mut bad = ControlRequest::reset(Some(9));
+        bad.flags = u32::MAX;
+        let r = d.handle_control(&bad);
+        assert_eq!(r.status, CONTROL_FAILED);
+        assert!(r.message().unwrap().contains("unknown control flag bits"));
+        let mut bad = ControlRequest::new(Command::Snapshot, "/tmp/x").unwrap();
+        bad.flags = robot_io::payload::CONTROL_FLAG_SEED;
+        let r = d.handle_control(&bad);
+        assert_eq!(r.status, CONTROL_FAILED);
+        assert!(r.message().unwrap().contains("reset only"));
     }
 
     #[test]

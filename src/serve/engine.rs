@@ -29,8 +29,12 @@ pub enum Engine {
         policy: Box<Policy>,
         /// The instruction of every step.
         instruction: String,
-        /// Noise seed, applied at start, at every `is_first` step and at every reset.
+        /// The default noise seed (`--seed`): an episode reset without a seed of its own
+        /// draws from it.
         seed: u64,
+        /// The current episode's noise seed, applied at start, at every `is_first` step
+        /// and at every reset; a reset sets it to its own seed or back to `seed`.
+        episode_seed: u64,
     },
     /// Answers the observed state (when it has the action's dimension) or zeros.
     Null {
@@ -53,6 +57,7 @@ impl Engine {
             policy: Box::new(policy),
             instruction,
             seed,
+            episode_seed: seed,
         })
     }
 
@@ -114,11 +119,12 @@ impl Engine {
             Engine::Policy {
                 policy,
                 instruction,
-                seed,
+                episode_seed,
+                ..
             } => {
                 if is_first {
-                    // Every episode draws the same noise stream.
-                    policy.set_seed(*seed);
+                    // The episode's noise stream from its start, whoever marks the start.
+                    policy.set_seed(*episode_seed);
                 }
                 let c = policy.config();
                 let shape = [c.n_cams, c.image_size, c.image_size, 3];
@@ -155,10 +161,11 @@ impl Engine {
             Engine::Policy {
                 policy,
                 instruction,
-                seed,
+                episode_seed,
+                ..
             } => {
                 if is_first {
-                    policy.set_seed(*seed);
+                    policy.set_seed(*episode_seed);
                 }
                 let c = policy.config();
                 let shape = [c.n_cams, c.image_size, c.image_size, 3];
@@ -180,13 +187,21 @@ impl Engine {
         }
     }
 
-    /// Forgets the episode and reseeds the noise. With the reseeding at every `is_first`
-    /// step, an episode is reproducible from the checkpoint, the seed and its observations.
-    pub fn reset(&mut self) -> Result<(), String> {
+    /// Forgets the episode and reseeds the noise with `episode_seed`, or with the default
+    /// seed when `None`; that seed stays the episode's (its `is_first` steps reseed with
+    /// it) until the next reset. With the reseeding at every `is_first` step, an episode
+    /// is reproducible from the checkpoint, the seed and its observations.
+    pub fn reset(&mut self, seed_for_episode: Option<u64>) -> Result<(), String> {
         match self {
-            Engine::Policy { policy, seed, .. } => {
+            Engine::Policy {
+                policy,
+                seed,
+                episode_seed,
+                ..
+            } => {
                 policy.reset().map_err(|e| e.to_string())?;
-                policy.set_seed(*seed);
+                *episode_seed = seed_for_episode.unwrap_or(*seed);
+                policy.set_seed(*episode_seed);
                 Ok(())
             }
             Engine::Null { context_len, .. } => {

@@ -17,16 +17,18 @@ from robottt import client as rc  # noqa: E402
 
 
 def test_header_layouts_match_the_wire_format():
-    sizes = {rc.ObservationHeader: 176, rc.ActionHeader: 40, rc.ControlRequest: 264, rc.ControlResponse: 312}
+    sizes = {rc.ObservationHeader: 176, rc.ActionHeader: 40, rc.ControlRequest: 280, rc.ControlResponse: 312}
     for t, size in sizes.items():
         assert ctypes.sizeof(t) == size, t
-    assert ctypes.alignment(rc.ObservationHeader) == 8 and ctypes.alignment(rc.ControlRequest) == 4
+    assert ctypes.alignment(rc.ObservationHeader) == 8 and ctypes.alignment(rc.ControlRequest) == 8
     offsets = {"seq": 0, "stamp_ns": 8, "episode_id": 16, "flags": 24, "state_dim": 28, "state": 32, "n_cams": 160,
                "height": 164, "width": 168, "reserved": 172}
     for name, off in offsets.items():
         assert getattr(rc.ObservationHeader, name).offset == off, name
     for name, off in {"latency_ns": 16, "status": 24, "reason": 28, "horizon": 32, "action_dim": 36}.items():
         assert getattr(rc.ActionHeader, name).offset == off, name
+    for name, off in {"path_len": 4, "path": 8, "flags": 264, "reserved": 268, "seed": 272}.items():
+        assert getattr(rc.ControlRequest, name).offset == off, name
     assert rc.ControlResponse.message.offset == 56
     assert rc.ObservationHeader.type_name() == "robottt::ObservationHeader"
     assert rc.ActionHeader.type_name() == "robottt::ActionHeader"
@@ -54,6 +56,17 @@ def test_observation_dicts_are_checked_and_encoded():
             c.header({"images": np.zeros((4, 6, 3), np.uint8), "state": state})
         with pytest.raises(ValueError, match="at most 256"):
             c.snapshot("x" * 300)
+
+
+def test_a_bad_reset_seed_is_refused_before_anything_is_sent():
+    # No daemon: a request that went out would end in DaemonTimeout, not ValueError.
+    with rc.RobotClient(f"pytest-seed-{uuid.uuid4().hex[:8]}", timeout=0.2) as c:
+        for bad in (-1, 2**64, 1.5, "7", True, [3]):
+            with pytest.raises(ValueError, match="seed"):
+                c.reset(seed=bad)
+        assert c.episode_id == 0
+        with pytest.raises(rc.DaemonTimeout):
+            c.reset(seed=np.uint64(2**64 - 1))  # valid: sent, and no one answers
 
 
 def test_no_daemon_is_a_clear_timeout():

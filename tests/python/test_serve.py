@@ -3,8 +3,9 @@
 The daemon serves a randomly initialised tiny checkpoint with ``--seed``; the in-process
 ``robottt._engine.Policy`` loaded from the same file, seeded the same, sees the same
 observations. The daemon draws the flow-matching noise from the policy's seeded
-generator (reseeded at every reset), so both produce the same chunks. Each test uses
-its own robot name (service names), log folder and daemon.
+generator (reseeded at every reset, with the reset's seed or else ``--seed``), so both
+produce the same chunks. Each test uses its own robot name (service names), log folder
+and daemon.
 """
 
 from __future__ import annotations
@@ -396,6 +397,48 @@ def test_control_reset_context_snapshot_restore(serve_bin, ckpt, tmp_path):
         assert d.stop() == 0
     files = sorted(log_dir.glob("*.mcap"))
     assert [len(episode_log.read_episode(f)) for f in files] == [10, 3]
+
+
+def test_a_reset_seed_is_the_episodes_noise_and_the_daemon_driver_sends_it(serve_bin, ckpt, tmp_path):
+    from robottt.rollout.drivers import DaemonDriver
+
+    path, cfg = ckpt
+    d, _ = start(serve_bin, path, tmp_path, "seed")
+    rng = np.random.default_rng(9)
+    frames = [observation(cfg, rng, t) for t in range(4)]  # frames[0] is_first: it reseeds too
+    eng = engine.Policy.load(str(path))
+    try:
+        with rc.RobotClient(d.robot, timeout=20) as client:
+
+            def episode(seed):
+                assert client.reset(seed=seed)["context_len"] == 0
+                return np.stack([client.step(f) for f in frames])
+
+            a, b, other, default = episode(11), episode(11), episode(12), episode(None)
+            np.testing.assert_array_equal(a, b)
+            assert not np.array_equal(a[0], other[0]), "another seed, other noise"
+            assert not np.array_equal(a[0], default[0])
+            # Each episode is the in-process engine's, seeded with the episode's seed.
+            for seed, got in ((11, a), (12, other), (SEED, default)):
+                eng.reset()
+                eng.set_seed(seed)
+                np.testing.assert_array_equal(got, np.stack([eng.step(f) for f in frames]), err_msg=f"seed {seed}")
+            for bad in (-1, 2**64, 1.5, "11"):
+                with pytest.raises(ValueError, match="seed"):
+                    client.reset(seed=bad)
+            assert client.stats()["context_len"] == 4, "a refused seed sends no reset"
+        # The rollout's order: driver.seed(episode seed), then driver.reset().
+        driver = DaemonDriver(path, robot=d.robot)
+        try:
+            driver.seed(11)
+            driver.reset()
+            np.testing.assert_array_equal(np.stack([driver.step(f) for f in frames]), a)
+            driver.reset()  # no seed() since: the daemon's --seed
+            np.testing.assert_array_equal(np.stack([driver.step(f) for f in frames]), default)
+        finally:
+            driver.close()
+    finally:
+        assert d.stop() == 0, "\n".join(d.lines)
 
 
 def test_kill_9_leaves_a_readable_log_and_a_restart_serves_at_once(serve_bin, ckpt, tmp_path):

@@ -32,6 +32,11 @@ pub const FLAG_CONTEXT_ONLY: u32 = 1 << 1;
 /// All defined observation flag bits.
 pub const FLAGS_KNOWN: u32 = FLAG_IS_FIRST | FLAG_CONTEXT_ONLY;
 
+/// `ControlRequest::flags` bit: `seed` holds the episode's noise seed (reset only).
+pub const CONTROL_FLAG_SEED: u32 = 1 << 0;
+/// All defined control request flag bits.
+pub const CONTROL_FLAGS_KNOWN: u32 = CONTROL_FLAG_SEED;
+
 /// Why an action is a hold (or why a message was refused). `u32` on the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u32)]
@@ -404,6 +409,12 @@ pub struct ControlRequest {
     pub path_len: u32,
     /// UTF-8 file path for `LoadContext`, `Snapshot`, `Restore`.
     pub path: [u8; TEXT_CAPACITY],
+    /// [`CONTROL_FLAG_SEED`] or 0; other bits are refused.
+    pub flags: u32,
+    /// Padding; write 0.
+    pub reserved: u32,
+    /// The episode's noise seed for `Reset`, read only with [`CONTROL_FLAG_SEED`].
+    pub seed: u64,
 }
 
 impl Default for ControlRequest {
@@ -412,6 +423,9 @@ impl Default for ControlRequest {
             command: 0,
             path_len: 0,
             path: [0; TEXT_CAPACITY],
+            flags: 0,
+            reserved: 0,
+            seed: 0,
         }
     }
 }
@@ -424,7 +438,18 @@ impl ControlRequest {
             command: command as u32,
             path_len,
             path,
+            ..Self::default()
         })
+    }
+
+    /// A `Reset` whose episode draws its noise from `seed` (`None`: the daemon's `--seed`).
+    pub fn reset(seed: Option<u64>) -> Self {
+        Self {
+            command: Command::Reset as u32,
+            flags: if seed.is_some() { CONTROL_FLAG_SEED } else { 0 },
+            seed: seed.unwrap_or(0),
+            ..Self::default()
+        }
     }
 
     /// The command, or `None` for an unknown code.
@@ -435,6 +460,16 @@ impl ControlRequest {
     /// The path, or `None` if `path_len` is over the capacity or the bytes are not UTF-8.
     pub fn path(&self) -> Option<&str> {
         read_text(&self.path, self.path_len)
+    }
+
+    /// The seed, if [`CONTROL_FLAG_SEED`] is set; `Err` with the unknown bits if `flags`
+    /// has any.
+    pub fn seed(&self) -> Result<Option<u64>, u32> {
+        let unknown = self.flags & !CONTROL_FLAGS_KNOWN;
+        if unknown != 0 {
+            return Err(unknown);
+        }
+        Ok((self.flags & CONTROL_FLAG_SEED != 0).then_some(self.seed))
     }
 }
 
@@ -534,7 +569,19 @@ mod tests {
         );
         assert_eq!(std::mem::align_of::<ObservationHeader>(), 8);
         assert_eq!(std::mem::size_of::<ActionHeader>(), 40);
-        assert_eq!(std::mem::size_of::<ControlRequest>(), 8 + TEXT_CAPACITY);
+        assert_eq!(
+            std::mem::size_of::<ControlRequest>(),
+            8 + TEXT_CAPACITY + 4 + 4 + 8
+        );
+        assert_eq!(std::mem::align_of::<ControlRequest>(), 8);
+        assert_eq!(
+            std::mem::offset_of!(ControlRequest, flags),
+            8 + TEXT_CAPACITY
+        );
+        assert_eq!(
+            std::mem::offset_of!(ControlRequest, seed),
+            16 + TEXT_CAPACITY
+        );
         assert_eq!(
             std::mem::size_of::<ControlResponse>(),
             8 + 5 * 8 + 8 + TEXT_CAPACITY
@@ -682,6 +729,28 @@ mod tests {
         assert_eq!(bad.path(), None);
         bad.command = 99;
         assert_eq!(bad.command(), None);
+        assert_eq!(back.seed(), Ok(None));
+
+        // The seed, every bit of it, survives the bytes; without the flag it is not read.
+        let r = ControlRequest::reset(Some(u64::MAX - 5));
+        let bytes: [u8; std::mem::size_of::<ControlRequest>()] = unsafe { std::mem::transmute(r) };
+        let back: ControlRequest = unsafe { std::mem::transmute(bytes) };
+        assert_eq!(back.command(), Some(Command::Reset));
+        assert_eq!(
+            (back.flags, back.seed()),
+            (CONTROL_FLAG_SEED, Ok(Some(u64::MAX - 5)))
+        );
+        assert_eq!(ControlRequest::reset(Some(0)).seed(), Ok(Some(0)));
+        let mut unseeded = ControlRequest::reset(None);
+        assert_eq!(unseeded.seed(), Ok(None));
+        unseeded.seed = 42;
+        assert_eq!(
+            unseeded.seed(),
+            Ok(None),
+            "the seed is read only with its flag"
+        );
+        unseeded.flags = CONTROL_FLAG_SEED | 1 << 9;
+        assert_eq!(unseeded.seed(), Err(1 << 9));
 
         let mut resp = ControlResponse {
             command: 5,

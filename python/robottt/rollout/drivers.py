@@ -160,10 +160,13 @@ class DaemonDriver(_NoiseMixin):
     """A running ``robottt-serve``: observations out, action chunks back over iceoryx2.
 
     The daemon owns the policy (it was started with the checkpoint); this side only needs
-    the checkpoint's metadata for the chunk shape. The daemon draws its own noise (seeded
-    with its ``--seed`` at every episode start, docs/serve.md), so the noise this driver
-    puts in an observation is ignored there. A hold answer (the daemon refused the
-    observation) is executed as the robot would: its hold chunk, counted in ``holds``.
+    the checkpoint's metadata for the chunk shape. The daemon draws its own noise, from
+    its own generator: :meth:`seed` (the rollout calls it with the episode seed) makes the
+    next :meth:`reset` send that seed, so each episode has its own noise stream, as in
+    process (same seed, other values: the generators differ). A reset with no
+    :meth:`seed` before it falls back to the daemon's ``--seed`` (docs/serve.md). A hold
+    answer (the daemon refused the observation) is executed as the robot would: its hold
+    chunk, counted in ``holds``.
     """
 
     name = "daemon"
@@ -182,9 +185,16 @@ class DaemonDriver(_NoiseMixin):
         cfg = info["config"]
         self._init_noise(cfg["horizon"], cfg["action_dim"], seed)
         self.holds = 0
+        self._episode_seed: Optional[int] = None
+
+    def seed(self, seed: int) -> None:
+        """The noise seed of the next episode: sent to the daemon with the next :meth:`reset`."""
+        super().seed(seed)
+        self._episode_seed = seed
 
     def reset(self) -> None:
-        self.client.reset()
+        seed, self._episode_seed = self._episode_seed, None
+        self.client.reset(seed=seed)
 
     def step(self, obs: dict) -> np.ndarray:
         from robottt.client import HoldError
