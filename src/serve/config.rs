@@ -71,7 +71,8 @@ pub struct Cli {
     /// Print a stats line to stderr every N seconds; 0 = never [default: 10].
     #[arg(long, value_name = "N")]
     pub stats_every_s: Option<f64>,
-    /// Seed of the policy's noise generator, reseeded at every reset [default: 0].
+    /// Seed of the policy's noise generator, reseeded at every reset that carries no seed
+    /// of its own [default: 0].
     #[arg(long, value_name = "N")]
     pub seed: Option<u64>,
     /// Language instruction for every step [default: the checkpoint's, else empty].
