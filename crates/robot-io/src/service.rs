@@ -20,7 +20,7 @@ use std::fmt::Debug;
 use std::time::Duration;
 
 use iceoryx2::config::Config;
-use iceoryx2::node::{Node, NodeBuilder, NodeState};
+use iceoryx2::node::{Node, NodeBuilder, NodeCleanupFailure, NodeState};
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -107,6 +107,11 @@ pub fn cleanup_stale_nodes() -> Result<usize> {
         if let NodeState::Dead(view) = state {
             match view.try_remove_stale_resources() {
                 Ok(()) => cleaned += 1,
+                // Another process (a daemon starting beside this one) has it: not ours to fail on.
+                Err(
+                    NodeCleanupFailure::AnotherInstanceIsCleaningUpTheNode
+                    | NodeCleanupFailure::ResourcesAlreadyCleanedUp,
+                ) => {}
                 Err(e) => failures.push(format!("{e:?}")),
             }
         }
