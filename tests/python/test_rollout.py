@@ -315,3 +315,19 @@ def test_memory_probe_tells_a_policy_that_knows_the_cue_from_one_that_does_not()
     assert bad["hits"] == 2  # the same guess for every cue: right for one cue's 2 draws
     with pytest.raises(ValueError, match="must be in the delay"):
         memory_probe(None, kw, t=1, driver_factory=Constant)
+
+    # Watching until the go lamp: the wait's frames go to observe_context, the probe asks
+    # at the go step by default.
+    class WatchingOracle(Oracle):
+        watched = 0
+
+        def observe_context(self, obs):
+            assert obs["context_only"]
+            WatchingOracle.watched += 1
+            self.t += 1
+
+    kw_watch = dict(kw, observe_until_go=True)
+    kw = kw_watch  # the Oracle's twin gets the same task
+    good = memory_probe(None, kw_watch, reps=1, driver_factory=WatchingOracle)
+    assert good["t"] == 7 and good["hits"] == good["n"] == 4 and good["rows"] == list(range(6))
+    assert WatchingOracle.watched == 4 * 7  # every frame of the cue and the delay, per draw

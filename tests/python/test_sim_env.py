@@ -366,3 +366,33 @@ def test_recorded_episode_round_trips_through_the_mcap_log(tmp_path):
     from robottt.sim import viewer
 
     assert viewer.main([res[0][3], "--gif", str(tmp_path / "ep.gif")]) == 0
+
+
+def test_reach_cued_pad_slots_fix_the_station_and_the_expert_touches_every_corner():
+    from robottt.sim.tasks import CORNER_SLOTS, PAD_SLOTS_X, PAD_SLOTS_Y
+
+    kw = {"n_targets": 4, "cue_steps": 3, "delay_steps": 4, "pad_slots": CORNER_SLOTS}
+    env = make("reach-cued", seed=0, render=False, **kw)
+    want = np.array([[PAD_SLOTS_X[0], PAD_SLOTS_Y[3]], [PAD_SLOTS_X[0], PAD_SLOTS_Y[0]],
+                     [-PAD_SLOTS_X[0], PAD_SLOTS_Y[3]], [-PAD_SLOTS_X[0], PAD_SLOTS_Y[0]]])
+    for seed in (0, 7):  # the layout does not follow the episode seed
+        env.reset(seed=seed)
+        np.testing.assert_allclose(env.layout.pads, want)
+    assert [env.side_of_pad(i) for i in range(4)] == ["left", "left", "right", "right"]
+    env.close()
+    env = make("reach-cued", seed=0, render=False, **kw)
+    for cue in range(4):  # every corner is reachable: the expert touches each cue's pad
+        env.reset(seed=cue, options={"cue": cue})
+        for _ in range(env.max_steps):
+            *_, term, trunc, info = env.step(env.expert_action())
+            if term or trunc:
+                break
+        assert env.success, (cue, env.failed)
+    env.close()
+    for bad, msg in (({"pad_slots": (0, 1, 2)}, "pad_slots must be 4 distinct"),
+                     ({"pad_slots": (0, 1, 2, 2)}, "pad_slots must be 4 distinct"),
+                     ({"pad_slots": (0, 1, 2, 16)}, "pad_slots must be 4 distinct"),
+                     ({"pad_slots": (0, 1, 2, True)}, "pad_slots must be 4 distinct"),
+                     ({"pad_slots": CORNER_SLOTS, "layout_seed": 3}, "not both")):
+        with pytest.raises(ValueError, match=msg):
+            make("reach-cued", seed=0, render=False, n_targets=4, **bad)

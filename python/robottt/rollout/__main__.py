@@ -30,6 +30,9 @@ def parse_args(argv=None):
     p.add_argument("--delay-steps", type=int, help="reach-cued / sequence-recall / assemble: delay length")
     p.add_argument("--k", type=int, help="sequence-recall: sequence length; assemble: parts")
     p.add_argument("--layout-seed", type=int, help="reach-cued: a fixed station (the pad layout of this seed)")
+    p.add_argument("--pad-slots", type=lambda v: [int(x) for x in v.split(",")],
+                   help="reach-cued: a fixed station with the pads at these slots, e.g. 3,0,11,8 (the demo's "
+                        "corners; docs/sim.md)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -40,7 +43,8 @@ def main(argv=None) -> int:
     from robottt.rollout.evaluate import evaluate, format_table, write_results
 
     kw = {k: v for k, v in (("n_targets", a.n_targets), ("cue_steps", a.cue_steps),
-                             ("delay_steps", a.delay_steps), ("k", a.k), ("layout_seed", a.layout_seed))
+                             ("delay_steps", a.delay_steps), ("k", a.k), ("layout_seed", a.layout_seed),
+                             ("pad_slots", a.pad_slots))
           if v is not None}
     try:
         res = evaluate(a.checkpoint, task=a.task, episodes=a.episodes, seed=a.seed, execute=a.execute,

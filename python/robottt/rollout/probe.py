@@ -1,10 +1,11 @@
 """A memory probe for ``reach-cued``: does the policy know the cue when nothing shows it?
 
-``python -m robottt.rollout.probe model.safetensors [--t 12] [--reps 5] [--layout-seed 3]``
+``python -m robottt.rollout.probe model.safetensors [--t 12] [--reps 5] [--pad-slots 3,0,11,8]
+[--observe-until-go]``
 
 The scripted expert's episode (with the hold interlock the arms wait at home until the go
-lamp) is fed to the policy step by step up to step ``t``, in the delay, where neither the
-frames nor the pose depend on the cue. The chunk planned there is compared, over its rows
+lamp) is fed to the policy step by step up to step ``t``, in the delay or at the go step,
+where neither the frames nor the pose depend on the cue. The chunk planned there is compared, over its rows
 that fall in the act phase, with the expert's actions of each of the ``n_targets`` cues
 (mean absolute difference); the nearest cue is the guess. ``reps`` noise draws per cue;
 chance is ``1 / n_targets``. Closed-loop success mixes this with reaching; the probe
@@ -31,7 +32,7 @@ def _expert_run(env, seed: int, cue: int, n: int):
     return out_obs, np.array(acts)
 
 
-def memory_probe(checkpoint, task_kwargs: dict, t: int = 12, reps: int = 5, engine: str = "auto",
+def memory_probe(checkpoint, task_kwargs: dict, t=None, reps: int = 5, engine: str = "auto",
                  seed: int = 200_000, driver_factory=None) -> dict:
     """``{"hits", "n", "accuracy", "chance", "confusion" (true × guess), "rows"}``.
 
@@ -47,8 +48,10 @@ def memory_probe(checkpoint, task_kwargs: dict, t: int = 12, reps: int = 5, engi
     env = make("reach-cued", seed=0, cameras=cameras, image_size=size, **task_kwargs)
     try:
         go = env.task.cue_steps + env.task.delay_steps
-        if not env.task.cue_steps <= t < go:
-            raise ValueError(f"t must be in the delay [{env.task.cue_steps}, {go}), got {t}")
+        if t is None:  # the last step before the go lamp, or the go step when the wait is context-only
+            t = go if getattr(env.task, "observe_until_go", False) else go - 1
+        if not env.task.cue_steps <= t <= go:
+            raise ValueError(f"t must be in the delay or at the go step [{env.task.cue_steps}, {go}], got {t}")
         drv = make_driver(checkpoint, engine=engine) if driver_factory is None else driver_factory(env)
         horizon = int(drv.horizon)
         rows = [k for k in range(horizon) if t + k >= go]
@@ -64,7 +67,10 @@ def memory_probe(checkpoint, task_kwargs: dict, t: int = 12, reps: int = 5, engi
                 drv.seed(s)
                 drv.reset()
                 for step in range(t + 1):
-                    chunk = drv.step(obs_list[step])
+                    if obs_list[step].get("context_only") and step < t:
+                        drv.observe_context(obs_list[step])  # a watched frame (observe_until_go)
+                    else:
+                        chunk = drv.step(obs_list[step])
                 guess = int(np.argmin([np.abs(chunk[rows] - refs[c]).mean() for c in range(n_cues)]))
                 conf[cue, guess] += 1
         drv.close()
@@ -78,17 +84,27 @@ def memory_probe(checkpoint, task_kwargs: dict, t: int = 12, reps: int = 5, engi
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m robottt.rollout.probe", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
-    p.add_argument("--t", type=int, default=12, help="the delay step whose chunk is probed")
+    p.add_argument("--t", type=int, default=None,
+                   help="the step whose chunk is probed: in the delay, or the go step (default: the go step "
+                        "with --observe-until-go, else the last delay step)")
+    p.add_argument("--observe-until-go", action="store_true",
+                   help="the cue and delay frames are context-only (as the demo trains and evaluates)")
     p.add_argument("--reps", type=int, default=5, help="noise draws per cue")
     p.add_argument("--n-targets", type=int, default=4)
     p.add_argument("--cue-steps", type=int, default=5)
     p.add_argument("--delay-steps", type=int, default=8)
-    p.add_argument("--layout-seed", type=int, default=3)
+    p.add_argument("--layout-seed", type=int, default=None, help="a fixed station: the pad layout of this seed")
+    p.add_argument("--pad-slots", type=lambda v: [int(x) for x in v.split(",")], default=None,
+                   help="a fixed station with the pads at these slots (default 3,0,11,8: the demo's corners)")
     p.add_argument("--engine", default="auto", choices=["auto", "rust", "torch"])
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     kw = {"n_targets": a.n_targets, "cue_steps": a.cue_steps, "delay_steps": a.delay_steps,
-          "layout_seed": a.layout_seed}
+          "observe_until_go": a.observe_until_go}
+    if a.layout_seed is not None:
+        kw["layout_seed"] = a.layout_seed
+    else:
+        kw["pad_slots"] = a.pad_slots or [3, 0, 11, 8]
     try:
         r = memory_probe(a.checkpoint, kw, t=a.t, reps=a.reps, engine=a.engine)
     except ValueError as e:

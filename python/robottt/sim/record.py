@@ -113,7 +113,8 @@ def _job(args) -> tuple[int, bool, int, str]:
     task, seed, variant, cameras, image_size, task_kwargs, out, writer = args
     from robottt.sim import make
 
-    key = (task, variant, cameras, image_size, tuple(sorted(task_kwargs.items())))
+    key = (task, variant, cameras, image_size,
+           tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in task_kwargs.items())))
     if key not in _ENVS:
         _ENVS[key] = make(task, seed=seed, cameras=cameras, image_size=image_size, **_variant_flags(variant), **task_kwargs)
     ep = record_episode(task, seed, variant, env=_ENVS[key])

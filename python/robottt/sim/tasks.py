@@ -41,6 +41,10 @@ PAD_SLOTS_Y = (-0.25, -0.14, 0.14, 0.25)
 PART_SLOTS_X = (-0.25, -0.17, -0.09)
 PART_SLOTS_Y = (-0.25, -0.16, 0.16, 0.25)
 
+#: One pad in each corner of the table (slot indices): (x, y) = (-0.23, 0.25), (-0.23, -0.25),
+#: (0.23, 0.25), (0.23, -0.25) m.
+CORNER_SLOTS = (3, 0, 11, 8)
+
 MAX_SEQUENCE = 10
 MAX_PARTS = 4
 #: The handover spot of assemble: on the center line, out of the band the arms hide,
@@ -115,6 +119,12 @@ class ReachCued(Task):
     station) and only the cue follows the episode seed; the task then asks for memory
     alone, not for reaching pads anywhere on the table.
 
+    ``pad_slots``: a fixed station with the pads at these slot indices (pad i at slot
+    ``pad_slots[i]``; slots 0-7 on the left half, x-major over ``PAD_SLOTS_X`` then
+    ``PAD_SLOTS_Y``, 8-15 their mirror images on the right). ``CORNER_SLOTS`` puts one
+    pad in each corner of the table, so every cue asks for a different arm or a
+    different half: the demo's station (docs/sim.md). Exclusive with ``layout_seed``.
+
     ``hold_until_go`` (default True): an interlock, as a real station's would be: during
     the cue and the delay the arms are held at home whatever the policy commands (the
     applied action is the home pose). Without it a policy that moves during the cue can
@@ -135,7 +145,8 @@ class ReachCued(Task):
     preroll_instruction = "touch the pad the hand touched"
 
     def __init__(self, n_targets: int = 4, cue_steps: int = 10, delay_steps: int = 10, act_steps: int = 45,
-                 layout_seed=None, hold_until_go: bool = True, observe_until_go: bool = False) -> None:
+                 layout_seed=None, hold_until_go: bool = True, observe_until_go: bool = False,
+                 pad_slots=None) -> None:
         n_slots = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y) * 2
         if not 2 <= int(n_targets) <= n_slots:
             raise ValueError(f"n_targets must be in [2, {n_slots}], got {n_targets}")
@@ -144,6 +155,17 @@ class ReachCued(Task):
                 raise ValueError(f"{k} must be >= 1, got {v}")
         if layout_seed is not None and (isinstance(layout_seed, bool) or int(layout_seed) < 0):
             raise ValueError(f"layout_seed must be None or an integer >= 0, got {layout_seed!r}")
+        if pad_slots is not None:
+            if layout_seed is not None:
+                raise ValueError("give layout_seed or pad_slots, not both")
+            slots = list(pad_slots)
+            bad = [v for v in slots if isinstance(v, bool) or not isinstance(v, (int, np.integer))
+                   or not 0 <= int(v) < n_slots]
+            if bad or len(set(int(v) for v in slots)) != len(slots) or len(slots) != int(n_targets):
+                raise ValueError(f"pad_slots must be {n_targets} distinct slot indices in [0, {n_slots}), "
+                                 f"got {pad_slots!r}")
+            pad_slots = tuple(int(v) for v in slots)
+        self.pad_slots = pad_slots
         self.n_pads = int(n_targets)
         self.cue_steps, self.delay_steps, self.act_steps = int(cue_steps), int(delay_steps), int(act_steps)
         self.layout_seed = None if layout_seed is None else int(layout_seed)
@@ -156,9 +178,12 @@ class ReachCued(Task):
 
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
-        if self.layout_seed is not None:
-            layout_rng = np.random.default_rng([self.layout_seed, 0])
-        pick = layout_rng.choice(len(slots), size=self.n_pads, replace=False)
+        if self.pad_slots is not None:
+            pick = self.pad_slots
+        else:
+            if self.layout_seed is not None:
+                layout_rng = np.random.default_rng([self.layout_seed, 0])
+            pick = layout_rng.choice(len(slots), size=self.n_pads, replace=False)
         pads = np.array([slots[i] for i in pick], dtype=float)
         target = int(cue_rng.integers(self.n_pads)) if cue is None else int(cue)
         if not 0 <= target < self.n_pads:
