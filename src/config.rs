@@ -31,6 +31,19 @@ default_fn! {
     d_ln_eps: f32 = 1e-6;
 }
 
+/// Which denoising evaluation's update becomes the next step's state (docs/model.md,
+/// "When the state advances").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StateAdvance {
+    /// The K-th evaluation's (DESIGN §3.4).
+    #[default]
+    Last,
+    /// The first evaluation's (τ = 0, the chunk input is the noise alone): the state
+    /// carries the observations and nothing of the chunk being denoised.
+    First,
+}
+
 /// The architecture; defaults are the `tiny` preset. Unknown fields are refused (a
 /// checkpoint from a newer trainer must not load silently with a field ignored).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -105,6 +118,9 @@ pub struct PolicyConfig {
     /// ε of every norm.
     #[serde(default = "d_ln_eps")]
     pub ln_eps: f32,
+    /// Which evaluation of a step advances the state.
+    #[serde(default)]
+    pub state_advance: StateAdvance,
 }
 
 impl Default for PolicyConfig {
@@ -133,6 +149,7 @@ impl Default for PolicyConfig {
             ttt_use_gate: true,
             gdn_a_init: d_gdn_a_init(),
             ln_eps: d_ln_eps(),
+            state_advance: StateAdvance::Last,
         }
     }
 }
@@ -420,9 +437,15 @@ mod tests {
             "n_cams": 3, "image_size": 64, "patch_size": 8, "state_dim": 14, "action_dim": 14,
             "max_lang_tokens": 48, "mlp_ratio": 4, "mixer": "gdn", "hist_frames": 0,
             "gate_init": 0.1, "ttt_base_lr": null, "ttt_qk_l2_norm": false,
-            "ttt_use_gate": true, "gdn_a_init": [0.01, 0.11], "ln_eps": 1e-06}"#;
+            "ttt_use_gate": true, "gdn_a_init": [0.01, 0.11], "ln_eps": 1e-06,
+            "state_advance": "last"}"#;
         let c: PolicyConfig = serde_json::from_str(json).unwrap();
         assert_eq!(c, PolicyConfig::preset("small", MixerKind::Gdn).unwrap());
+        let first = json.replace(r#""state_advance": "last""#, r#""state_advance": "first""#);
+        let c: PolicyConfig = serde_json::from_str(&first).unwrap();
+        assert_eq!(c.state_advance, StateAdvance::First);
+        let e = serde_json::from_str::<PolicyConfig>(&json.replace(r#""last""#, r#""middle""#));
+        assert!(e.unwrap_err().to_string().contains("middle"));
         assert!(c.problems().is_empty());
         assert_eq!(c.n_patches(), 64);
         let e = serde_json::from_str::<PolicyConfig>(r#"{"d_model": 64, "rope": true}"#);

@@ -26,7 +26,7 @@ pub mod policy;
 pub mod vl_encoder;
 
 pub use checkpoint::{Metadata, Normalization, Stats};
-pub use config::{PolicyConfig, StepFlops};
+pub use config::{PolicyConfig, StateAdvance, StepFlops};
 pub use error::{Error, Problems, Result};
 pub use policy::{
     ActionChunk, Frame, NamedState, Observation, Policy, StateBytes, StateData, TensorRef,

@@ -19,7 +19,7 @@ use ttt_core::{
 };
 
 use crate::checkpoint::Metadata;
-use crate::config::PolicyConfig;
+use crate::config::{PolicyConfig, StateAdvance};
 use crate::error::{Error, Problems, Result};
 use crate::vl_encoder::{VlEncoder, VlScratch};
 
@@ -195,6 +195,9 @@ pub struct Policy {
     rng: NoiseRng,
     vl_scratch: VlScratch,
     eval_scratch: EvalScratch,
+    /// The updates of the evaluations that do not advance the state (`state_advance =
+    /// "first"`: evaluations 2…K), never committed.
+    spare_pendings: Vec<Pending>,
     /// This step's VL tokens and, per block, their cross-attention keys/values.
     vl_tokens: Matrix,
     cross: Vec<KvCache>,
@@ -252,6 +255,7 @@ impl Policy {
             .collect::<flow_head::Result<Vec<_>>>()?;
         let ctx_cond = head.time_cond(0.0)?;
         let layers = head.new_states();
+        let n_temporal = layers.len();
         let rt = Runtime {
             pendings: layers.iter().map(|_| Pending::new()).collect(),
             fast: FastWeightState::new(layers),
@@ -273,6 +277,7 @@ impl Policy {
             rng: NoiseRng::new(0),
             vl_scratch: VlScratch::default(),
             eval_scratch: EvalScratch::default(),
+            spare_pendings: (0..n_temporal).map(|_| Pending::new()).collect(),
             vl_tokens: Matrix::default(),
             cross: Vec::new(),
             kv_scratch: AttentionScratch::default(),
@@ -468,6 +473,10 @@ impl Policy {
             &self.cross,
             &self.rt.fast.layers,
             &mut self.rt.pendings,
+            match self.meta.config.state_advance {
+                StateAdvance::First => Some(&mut self.spare_pendings),
+                StateAdvance::Last => None,
+            },
             &mut self.eval_scratch,
         )?;
         self.advance(obs.images.data)?;

@@ -373,6 +373,39 @@ def test_step_evaluations_share_w_t_and_the_last_one_advances(mixer):
         assert after["head.blocks.0.temporal.k_cache"].shape[1] == 2 * p.cfg.n_tokens
 
 
+@pytest.mark.parametrize("mixer", ["ttt_mlp", "ttt_linear", "gdn", "kv_attention"])
+def test_state_advance_first_carries_the_noise_evaluation_and_no_ground_truth(mixer):
+    """state_advance = "first": inference keeps the τ = 0 evaluation's state; training
+    carries the state of an extra τ = 0 evaluation on noise0, the same state inference
+    reaches with x_0 = noise0, whatever the actions (the ground truth never enters it)."""
+    p = make_policy(mixer, state_advance="first", hist_frames=1)
+    batch = make_batch(p.cfg, B=1, T=4)
+    batch["context_only"][0, 2] = True
+    batch["noise0"] = batch["noise"].clone()
+    _, info, state = p(batch)
+    assert info["n_supervised"] == 3
+    other = dict(batch, actions=batch["actions"] * 3.0 + 1.0, tau=batch["tau"].flip(1))
+    _, _, state_other = p(other)
+    assert_states_close(flat(state), flat(state_other), tol=0)  # no trace of a or τ in the state
+    p.reset()
+    for t in range(4):
+        if batch["context_only"][0, t]:
+            p.observe_context(obs_at(batch, t))
+        else:
+            chunk, trace = p.predict_chunk(obs_at(batch, t), trace=True)
+            for blk, rec in zip(p.inference_state.blocks, trace[0][2]):  # the first evaluation's
+                for name, x in blk.tensors().items():
+                    assert torch.equal(x, rec.tensors()[name]), name
+    assert_states_close(flat(p.inference_state), flat(state), tol=1e-4)
+    # With "last" the training state does depend on the noised ground truth.
+    q = make_policy(mixer, hist_frames=1)
+    _, _, a = q(batch)
+    _, _, b = q(other)
+    assert any(not torch.allclose(x, flat(b)[k]) for k, x in flat(a).items() if x.dtype != torch.uint8)
+    with pytest.raises(ValueError, match="state_advance"):
+        PolicyConfig.preset("tiny", state_advance="middle")
+
+
 def test_step_returns_physical_units():
     cfg = PolicyConfig.preset("tiny", **SHRINK)
     mean, std = np.linspace(-1, 1, 14), np.linspace(0.5, 2, 14)

@@ -39,6 +39,8 @@ CASES = {
     "none": dict(mixer="none"),
     "none_hist1": dict(mixer="none", hist_frames=1),
     "ttt_linear_l2_nogate": dict(mixer="ttt_linear", ttt_qk_l2_norm=True, ttt_use_gate=False),
+    "ttt_mlp_advance_first": dict(mixer="ttt_mlp", state_advance="first"),
+    "kv_attention_advance_first": dict(mixer="kv_attention", state_advance="first"),
 }
 
 

@@ -422,7 +422,7 @@ mod tests {
                 ((i * 7 + j * 3 + t) as f32).sin()
             });
             sample(
-                head, &tok, &mut x, &conds, &cross, states, &mut pend, &mut sc,
+                head, &tok, &mut x, &conds, &cross, states, &mut pend, None, &mut sc,
             )
             .unwrap();
             for (s, p) in states.iter_mut().zip(pend.iter_mut()) {
@@ -516,5 +516,53 @@ mod tests {
             head.evaluate(Some((&tok, &bad)), &tc, &cross, &states, &mut pend, &mut sc)
                 .is_err()
         );
+    }
+
+    #[test]
+    fn with_spare_pendings_the_first_evaluation_advances() {
+        // sample(.., Some(spare), ..) leaves the τ = 0 evaluation's update in `pendings`:
+        // the same update as a one-step sampler (K = 1: τ = 0 only) from the same x_0.
+        let cfg = small();
+        let vl = Matrix::from_fn(6, cfg.d_model, |i, j| ((i * 3 + j) as f32 * 0.1).sin());
+        for kind in [MixerKind::TttMlp, MixerKind::Gdn, MixerKind::KvAttention] {
+            let head = random_head(&cfg, kind, 0.5);
+            let cross = head.cross_kv(&vl).unwrap();
+            let conds: Vec<TimeCond> = euler_taus(cfg.num_inference_steps)
+                .into_iter()
+                .map(|t| head.time_cond(t).unwrap())
+                .collect();
+            let tok = head.state_token(&[0.1, -0.2, 0.3, 0.0]).unwrap();
+            let x0 = Matrix::from_fn(cfg.horizon, cfg.action_dim, |i, j| {
+                ((i * 7 + j * 3) as f32).sin()
+            });
+            let mut sc = EvalScratch::default();
+            let advance = |conds: &[TimeCond], spare: bool, sc: &mut EvalScratch| {
+                let mut states = head.new_states();
+                let mut pend: Vec<Pending> = states.iter().map(|_| Pending::new()).collect();
+                let mut extra: Vec<Pending> = states.iter().map(|_| Pending::new()).collect();
+                let mut x = x0.clone();
+                let sp = if spare { Some(&mut extra[..]) } else { None };
+                sample(
+                    &head, &tok, &mut x, conds, &cross, &states, &mut pend, sp, sc,
+                )
+                .unwrap();
+                for (s, p) in states.iter_mut().zip(pend.iter_mut()) {
+                    s.commit(p).unwrap();
+                }
+                (states, x)
+            };
+            let (first, x_first) = advance(&conds, true, &mut sc);
+            let (one, _) = advance(&conds[..1], false, &mut sc);
+            let (last, x_last) = advance(&conds, false, &mut sc);
+            assert_eq!(
+                first, one,
+                "{kind}: the kept update is the τ = 0 evaluation's"
+            );
+            assert_ne!(first, last, "{kind}: the last evaluation's update differs");
+            assert_eq!(
+                x_first, x_last,
+                "{kind}: the chunk does not depend on which is kept"
+            );
+        }
     }
 }

@@ -3,7 +3,10 @@
 //!
 //! Every evaluation of a step runs the temporal branches from the same state `W_t`, each
 //! into the same per-block [`Pending`] (overwritten); after the loop the pendings hold
-//! the *last* evaluation's update, which the caller commits (DESIGN §3.4).
+//! the *last* evaluation's update, which the caller commits (DESIGN §3.4). With a
+//! `spare` set of pendings the first evaluation (τ = 0) writes into `pendings` and the
+//! others into `spare`, so `pendings` hold the first one's update (`state_advance =
+//! "first"`, docs/model.md).
 //!
 //! The noise comes from the caller (parity tests) or from [`NoiseRng`]: splitmix64
 //! (ttt-core's [`SplitMix64`]) with the Box–Muller transform. We use our own few lines
@@ -77,6 +80,7 @@ pub fn sample(
     cross: &[KvCache],
     states: &[MixerState],
     pendings: &mut [Pending],
+    mut spare: Option<&mut [Pending]>,
     scratch: &mut EvalScratch,
 ) -> Result<()> {
     let k = conds.len();
@@ -88,8 +92,12 @@ pub fn sample(
         });
     }
     let inv_k = k as f32;
-    for tc in conds {
-        let v = head.evaluate(Some((state_token, x)), tc, cross, states, pendings, scratch)?;
+    for (i, tc) in conds.iter().enumerate() {
+        let into: &mut [Pending] = match spare.as_deref_mut() {
+            Some(s) if i > 0 => s,
+            _ => &mut *pendings,
+        };
+        let v = head.evaluate(Some((state_token, x)), tc, cross, states, into, scratch)?;
         // x ← x + v / K (division first, as the PyTorch reference computes it).
         for (xi, a) in x.data_mut().iter_mut().zip(v.data()) {
             *xi += a / inv_k;

@@ -53,6 +53,12 @@ class PolicyConfig:
     ttt_use_gate: bool = True
     gdn_a_init: list = field(default_factory=lambda: [0.01, 0.11])
     ln_eps: float = 1e-6
+    # Which denoising evaluation's update becomes the next step's state (docs/model.md,
+    # "When the state advances"): "last" (DESIGN §3.4: the K-th evaluation's) or "first"
+    # (the τ = 0 evaluation's, whose chunk input is the noise alone, so the state carries
+    # what the policy observed and none of the chunk it is denoising; training then runs
+    # one extra τ = 0 evaluation per step to carry the state).
+    state_advance: str = "last"
 
     def __post_init__(self) -> None:
         problems = []
@@ -95,6 +101,8 @@ class PolicyConfig:
             problems.append(f"gdn_a_init must be [lo, hi] with 0 < lo < hi, got {a!r}")
         else:
             self.gdn_a_init = [float(a[0]), float(a[1])]
+        if self.state_advance not in ("last", "first"):
+            problems.append(f"state_advance must be 'last' or 'first', got {self.state_advance!r}")
         if isinstance(self.ln_eps, bool) or not isinstance(self.ln_eps, (int, float)) or not self.ln_eps > 0:
             problems.append(f"ln_eps must be a positive number, got {self.ln_eps!r}")
         if problems:

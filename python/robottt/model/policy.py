@@ -138,6 +138,7 @@ class RoboTTTPolicy(nn.Module):
         want = {"images": ((B, T, cfg.n_cams, s, s, 3), torch.uint8),
                 "actions": ((B, T, cfg.horizon, cfg.action_dim), None),
                 "tau": ((B, T), None), "noise": ((B, T, cfg.horizon, cfg.action_dim), None),
+                "noise0": ((B, T, cfg.horizon, cfg.action_dim), None),
                 **{f: ((B, T), torch.bool) for f in FLAGS}}
         for key, (shape, dtype) in want.items():
             if key not in batch or batch[key] is None:
@@ -166,7 +167,8 @@ class RoboTTTPolicy(nn.Module):
 
         Args:
             batch: see docs (images, state, actions, lang_tokens, is_first, context_only,
-                supervise, valid; optional tau [B, T] and noise [B, T, H, A]).
+                supervise, valid; optional tau [B, T], noise [B, T, H, A] and, with
+                state_advance = "first", noise0 [B, T, H, A] for the τ = 0 evaluation).
             state: the state entering the segment (None: ``initial_state(B)``).
             shared_tau: draw one τ per sequence instead of one per step (only when the
                 batch carries no ``tau``; context-only steps always get τ = 0).
@@ -214,7 +216,20 @@ class RoboTTTPolicy(nn.Module):
         key_mask = key_mask.unflatten(0, (B, T))
 
         c = self.head.embed_time(tau).unbind(1)  # T × [B, D]
-        tokens = self.head.embed_tokens(self.normalize_state(batch["state"].float()), x_tau, tau, ctx).unbind(1)
+        q_norm = self.normalize_state(batch["state"].float())
+        tokens = self.head.embed_tokens(q_norm, x_tau, tau, ctx).unbind(1)
+        # state_advance = "first": the state is carried by an extra evaluation at τ = 0 whose
+        # chunk input is fresh noise (as the first Euler evaluation at inference), so it holds
+        # nothing of the noised ground truth x_τ; the loss evaluation reads from the same W_t
+        # and its update is dropped. On context-only steps the two evaluations are the same.
+        advance_first = cfg.state_advance == "first" and any(b.temporal is not None for b in self.head.blocks)
+        if advance_first:
+            noise0 = batch.get("noise0")
+            if noise0 is None:
+                noise0 = torch.randn(batch["actions"].shape, generator=generator, device=dev)
+            zero = torch.zeros_like(tau)
+            c0 = self.head.embed_time(zero).unbind(1)
+            tokens0 = self.head.embed_tokens(q_norm, noise0, zero, ctx).unbind(1)
 
         init = self.initial_state(B)
         blocks, steps = state.blocks, state.steps
@@ -223,7 +238,10 @@ class RoboTTTPolicy(nn.Module):
             reset = is_first[:, t]
             blocks = [None if s is None else s.reset(reset, i) for s, i in zip(blocks, init.blocks)]
             steps = torch.where(reset, torch.zeros_like(steps), steps)
-            v, new_blocks = self.head.evaluate(tokens[t], c[t], [kv[t] for kv in cross], key_mask[:, t], blocks)
+            kv_t = [kv[t] for kv in cross]
+            v, new_blocks = self.head.evaluate(tokens[t], c[t], kv_t, key_mask[:, t], blocks)
+            if advance_first:
+                _, new_blocks = self.head.evaluate(tokens0[t], c0[t], kv_t, key_mask[:, t], blocks)
             hold = ~valid[:, t]
             blocks = [None if n is None else n.keep(hold, o) for n, o in zip(new_blocks, blocks)]
             steps = steps + valid[:, t].long()
@@ -301,7 +319,8 @@ class RoboTTTPolicy(nn.Module):
         """``step`` with a trace: (chunk [H, A] physical, list of (τ, x_τ, states) per evaluation).
 
         Every evaluation starts from the state entering the step; the last one's state is
-        kept. The trace (for tests) is empty unless ``trace``.
+        kept (the first one's with ``state_advance = "first"``). The trace (for tests) is
+        empty unless ``trace``.
         """
         cfg = self.cfg
         o = self._obs_tensors(obs, context_only=False)
@@ -310,14 +329,17 @@ class RoboTTTPolicy(nn.Module):
         x = o["noise"] if o["noise"] is not None else torch.randn(1, cfg.horizon, cfg.action_dim, device=self.device)
         not_ctx = torch.zeros(1, dtype=torch.bool, device=self.device)
         K = cfg.num_inference_steps
-        records, blocks = [], state.blocks
+        records, blocks, kept = [], state.blocks, None
         for tau_k in fm.euler_taus(K):
             tau = torch.full((1,), tau_k, device=self.device)
             tokens = self.head.embed_tokens(q, x, tau, not_ctx)
             v, blocks = self.head.evaluate(tokens, self.head.embed_time(tau), cross, key_mask, state.blocks)
+            if kept is None and cfg.state_advance == "first":
+                kept = blocks
             if trace:
                 records.append((tau_k, x.clone(), blocks))
             x = x + v / K
+        blocks = kept if kept is not None else blocks
         self._state = PolicyState(blocks, hist, torch.ones_like(state.history_valid), state.steps + 1)
         return self.unnormalize_action(x)[0].float().cpu().numpy(), records
 
