@@ -396,3 +396,26 @@ def test_reach_cued_pad_slots_fix_the_station_and_the_expert_touches_every_corne
                      ({"pad_slots": CORNER_SLOTS, "layout_seed": 3}, "not both")):
         with pytest.raises(ValueError, match=msg):
             make("reach-cued", seed=0, render=False, n_targets=4, **bad)
+
+
+def test_reach_cued_cue_halo_lights_a_disc_during_the_cue_only():
+    from robottt.sim.tasks import CORNER_SLOTS
+
+    kw = {"n_targets": 4, "cue_steps": 2, "delay_steps": 2, "pad_slots": CORNER_SLOTS}
+    frames = {}
+    for halo in (0.0, 0.08):
+        env = make("reach-cued", seed=0, cameras=("top",), image_size=32, cue_halo=halo, **kw)
+        obs, _ = env.reset(seed=4, options={"cue": 2})
+        seq = [obs["images"].copy()]
+        for _ in range(4):
+            obs, *_ = env.step(yam.home_action())
+            seq.append(obs["images"].copy())
+        env.close()
+        frames[halo] = seq
+    lit = lambda im: int((np.abs(im.astype(int) - frames[0.0][-1].astype(int)).sum(-1) > 60).sum())  # noqa: E731
+    assert lit(frames[0.08][0]) > 2 * lit(frames[0.0][0]) > 0  # a larger lit area while cued
+    for t in (2, 3, 4):  # after the cue: the same pixels with and without the halo
+        np.testing.assert_array_equal(frames[0.08][t], frames[0.0][t])
+    for bad in (-0.01, 0.2, True, "big"):
+        with pytest.raises(ValueError, match="cue_halo"):
+            make("reach-cued", seed=0, render=False, cue_halo=bad)

@@ -33,10 +33,12 @@ def _expert_run(env, seed: int, cue: int, n: int):
 
 
 def memory_probe(checkpoint, task_kwargs: dict, t=None, reps: int = 5, engine: str = "auto",
-                 seed: int = 200_000, driver_factory=None) -> dict:
+                 seed: int = 200_000, driver_factory=None, during_cue: bool = False) -> dict:
     """``{"hits", "n", "accuracy", "chance", "confusion" (true × guess), "rows"}``.
 
-    ``driver_factory(env)``: a driver to probe instead of the checkpoint's (tests)."""
+    ``driver_factory(env)``: a driver to probe instead of the checkpoint's (tests).
+    ``during_cue``: allow ``t`` in the cue phase, where the lit pad is in the frame: a
+    control that tells "does not see the cue" from "does not remember it"."""
     from robottt.rollout.drivers import checkpoint_info, make_driver
     from robottt.sim import make
 
@@ -50,8 +52,9 @@ def memory_probe(checkpoint, task_kwargs: dict, t=None, reps: int = 5, engine: s
         go = env.task.cue_steps + env.task.delay_steps
         if t is None:  # the last step before the go lamp, or the go step when the wait is context-only
             t = go if getattr(env.task, "observe_until_go", False) else go - 1
-        if not env.task.cue_steps <= t <= go:
-            raise ValueError(f"t must be in the delay or at the go step [{env.task.cue_steps}, {go}], got {t}")
+        lo = 0 if during_cue else env.task.cue_steps
+        if not lo <= t <= go:
+            raise ValueError(f"t must be in the delay or at the go step [{lo}, {go}], got {t}")
         drv = make_driver(checkpoint, engine=engine) if driver_factory is None else driver_factory(env)
         horizon = int(drv.horizon)
         rows = [k for k in range(horizon) if t + k >= go]
@@ -87,6 +90,8 @@ def main(argv=None) -> int:
     p.add_argument("--t", type=int, default=None,
                    help="the step whose chunk is probed: in the delay, or the go step (default: the go step "
                         "with --observe-until-go, else the last delay step)")
+    p.add_argument("--during-cue", action="store_true",
+                   help="allow --t in the cue phase (the lit pad visible): is the cue read at all?")
     p.add_argument("--observe-until-go", action="store_true",
                    help="the cue and delay frames are context-only (as the demo trains and evaluates)")
     p.add_argument("--reps", type=int, default=5, help="noise draws per cue")
@@ -106,7 +111,7 @@ def main(argv=None) -> int:
     else:
         kw["pad_slots"] = a.pad_slots or [3, 0, 11, 8]
     try:
-        r = memory_probe(a.checkpoint, kw, t=a.t, reps=a.reps, engine=a.engine)
+        r = memory_probe(a.checkpoint, kw, t=a.t, reps=a.reps, engine=a.engine, during_cue=a.during_cue)
     except ValueError as e:
         print(f"robottt.rollout.probe: error: {e}", file=sys.stderr)
         return 2

@@ -55,6 +55,12 @@ def _objects_xml(task: T.Task) -> str:
             f'    <geom name="pad{i}" class="prop" type="cylinder" size="{T.PAD_RADIUS} {T.PAD_HALF_H}" '
             f'pos="0 0 {T.PAD_HALF_H}" rgba="{" ".join(map(str, T.PAD_DARK))}"/>\n'
         )
+    halo = float(getattr(task, "cue_halo", 0.0))
+    for i in range(task.n_pads if halo > 0 else 0):  # below the pad, invisible (alpha 0) unless cued
+        out.append(
+            f'    <geom name="halo{i}" class="prop" type="cylinder" size="{halo} 0.0005" '
+            f'pos="0 0 0.0005" rgba="0 0 0 0"/>\n'
+        )
     for i in range(task.n_sockets):
         out.append(
             f'    <geom name="socket{i}" class="prop" type="box" size="{T.SOCKET_HALF} {T.SOCKET_HALF} 0.001" '
@@ -127,6 +133,7 @@ class StationEnv:
         self._act = {n: m.actuator(n).id for n in names}
         self._site = {s: m.site(f"{s}_ee").id for s in yam.SIDES}
         self._pad_geom = [m.geom(f"pad{i}").id for i in range(task.n_pads)]
+        self._halo_geom = [m.geom(f"halo{i}").id for i in range(task.n_pads)] if getattr(task, "cue_halo", 0) else []
         self._socket_geom = [m.geom(f"socket{i}").id for i in range(task.n_sockets)]
         self._part_geom = [m.geom(f"part{i}").id for i in range(task.n_parts)]
         self._part_qadr = [m.jnt_qposadr[m.joint(f"part{i}").id] for i in range(task.n_parts)]
@@ -188,6 +195,8 @@ class StationEnv:
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
         for i, gid in enumerate(self._pad_geom):
             self.model.geom_pos[gid, :2] = self.layout.pads[i]
+        for i, gid in enumerate(self._halo_geom):
+            self.model.geom_pos[gid, :2] = self.layout.pads[i]
         for i, gid in enumerate(self._socket_geom):
             self.model.geom_pos[gid, :2] = self.layout.sockets[i]
         self._place_parts()
@@ -235,6 +244,8 @@ class StationEnv:
         m = self.model
         for gid in self._pad_geom:
             m.geom_rgba[gid] = T.PAD_DARK
+        for gid in self._halo_geom:
+            m.geom_rgba[gid] = (0.0, 0.0, 0.0, 0.0)
         for gid in self._socket_geom:
             m.geom_rgba[gid] = T.SOCKET_COLOR
         if self.task.handover:
@@ -246,6 +257,8 @@ class StationEnv:
             for (kind, i), rgba in self.layout.cue_frames[self._phase_t].items():
                 gid = {"pad": self._pad_geom, "part": self._part_geom, "socket": self._socket_geom}[kind][i]
                 m.geom_rgba[gid] = rgba
+                if kind == "pad" and self._halo_geom:
+                    m.geom_rgba[self._halo_geom[i]] = T.HALO_LIT
 
     def _apply_ctrl(self, a: np.ndarray) -> None:
         for k, side in enumerate(yam.SIDES):

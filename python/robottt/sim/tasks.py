@@ -25,6 +25,7 @@ SOCKET_HALF = 0.028
 #: Colors (rgba).
 PAD_DARK = (0.30, 0.30, 0.32, 1.0)
 PAD_LIT = (1.00, 0.85, 0.10, 1.0)
+HALO_LIT = PAD_LIT
 PART_COLOR = (0.55, 0.55, 0.58, 1.0)
 SOCKET_COLOR = (0.18, 0.18, 0.20, 1.0)
 HANDOVER_COLOR = (0.70, 0.72, 0.80, 1.0)
@@ -125,6 +126,10 @@ class ReachCued(Task):
     pad in each corner of the table, so every cue asks for a different arm or a
     different half: the demo's station (docs/sim.md). Exclusive with ``layout_seed``.
 
+    ``cue_halo`` (m, default 0: none): while a pad is lit, a light disc of this radius
+    around it is lit too (a cue lamp the size of a few image patches instead of one);
+    outside the cue it is not drawn, so the frames after the cue are unchanged.
+
     ``hold_until_go`` (default True): an interlock, as a real station's would be: during
     the cue and the delay the arms are held at home whatever the policy commands (the
     applied action is the home pose). Without it a policy that moves during the cue can
@@ -146,7 +151,7 @@ class ReachCued(Task):
 
     def __init__(self, n_targets: int = 4, cue_steps: int = 10, delay_steps: int = 10, act_steps: int = 45,
                  layout_seed=None, hold_until_go: bool = True, observe_until_go: bool = False,
-                 pad_slots=None) -> None:
+                 pad_slots=None, cue_halo: float = 0.0) -> None:
         n_slots = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y) * 2
         if not 2 <= int(n_targets) <= n_slots:
             raise ValueError(f"n_targets must be in [2, {n_slots}], got {n_targets}")
@@ -166,6 +171,9 @@ class ReachCued(Task):
                                  f"got {pad_slots!r}")
             pad_slots = tuple(int(v) for v in slots)
         self.pad_slots = pad_slots
+        if isinstance(cue_halo, bool) or not isinstance(cue_halo, (int, float)) or not 0 <= cue_halo <= 0.1:
+            raise ValueError(f"cue_halo must be a radius in [0, 0.1] m, got {cue_halo!r}")
+        self.cue_halo = float(cue_halo)
         self.n_pads = int(n_targets)
         self.cue_steps, self.delay_steps, self.act_steps = int(cue_steps), int(delay_steps), int(act_steps)
         self.layout_seed = None if layout_seed is None else int(layout_seed)
