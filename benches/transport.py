@@ -10,7 +10,12 @@ out, a 16 x 14 float32 chunk back, one request at a time, from a Python client.
 - ``websocket``: ``benches/ws_peer.py`` (websockets + msgpack with numpy arrays, as the
   openpi policy server) on 127.0.0.1, driven by its synchronous websockets client.
 
-    .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--spin-us 0,200] [--json out.json]
+    .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--spin-us 0,200] [--rust-n 20000]
+        [--no-rust-client] [--json out.json]
+
+The same command also runs ``cargo bench --bench transport`` (the Rust client,
+robot-io's ``Sender``/``Receiver``) with the same spin budgets, right after the Python
+client's and the websocket peer's runs, and puts its figures in the same table.
 
 Each ``--spin-us`` value is one iceoryx2 run: the daemon's ``--spin-us`` and the client's
 ``spin_us`` (busy-poll before sleeping on the event; 0 = sleep at once); ``200:0`` gives
@@ -70,6 +75,38 @@ def serve_binary() -> Path:
     subprocess.run([cargo, "build", "-q", "--release", "--bin", "robottt-serve"], cwd=ROOT, check=True)
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
     return target / "release" / "robottt-serve"
+
+
+RUST_LINE = re.compile(
+    r"iceoryx2 round trip, Rust client, spin daemon (\d+) us client (\d+) us, n=(\d+): p50 ([\d.]+) us, "
+    r"p90 ([\d.]+) us, p99 ([\d.]+) us, max ([\d.]+) us \(([\d.]+) s, ([\d.]+) s CPU\)")
+
+
+def parse_rust_lines(text: str) -> dict:
+    """``{"DAEMON:CLIENT": percentiles}`` from benches/transport.rs's result lines."""
+    out = {}
+    for m in RUST_LINE.finditer(text):
+        d, c, n = int(m[1]), int(m[2]), int(m[3])
+        p50, p90, p99, mx, _wall, cpu = (float(m[i]) for i in range(4, 10))
+        out[str(d) if d == c else f"{d}:{c}"] = {"n": n, "p50_us": p50, "p90_us": p90, "p99_us": p99, "max_us": mx,
+                           "cpu_us_per_rtt": cpu / max(n, 1) * 1e6}
+    return out
+
+
+def bench_rust_client(n: int, spins: list) -> dict:
+    """benches/transport.rs (the Rust client) for each spin budget, run from here so that
+    the three clients are measured in one command on the same machine state."""
+    cargo = shutil.which("cargo")
+    if cargo is None:
+        raise SystemExit("cargo not found: run with --no-rust-client, or install Rust")
+    cmd = [cargo, "bench", "-q", "--bench", "transport", "--", str(n), "--spin-us", ",".join(spins)]
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
+    runs = parse_rust_lines(r.stdout)
+    if len(runs) != len(spins):
+        raise SystemExit(f"expected {len(spins)} result lines from benches/transport.rs, got:\n{r.stdout}")
+    return runs
 
 
 def cpu_s(pid: int) -> float:
@@ -167,6 +204,9 @@ def main(argv=None) -> int:
     p.add_argument("--spin-us", default="0,200",
                    help="comma-separated spin budgets (us), DAEMON[:CLIENT] (the client's defaults to the "
                         "daemon's), one iceoryx2 run each")
+    p.add_argument("--rust-n", type=int, default=20000, help="timed round trips of the Rust client per spin")
+    p.add_argument("--no-rust-client", action="store_true",
+                   help="skip the Rust client (benches/transport.rs, built with cargo bench)")
     p.add_argument("--json", type=Path, help="also write the figures here")
     a = p.parse_args(argv)
     spins = [v.strip() for v in a.spin_us.split(",")]
@@ -176,7 +216,10 @@ def main(argv=None) -> int:
         d, _, c = s.partition(":")
         runs[s] = bench_iceoryx2(a.n, a.warmup, int(d), int(c or d))
     ws = bench_websocket(a.n, a.warmup)
+    rust = {} if a.no_rust_client else bench_rust_client(a.rust_n, spins)
     rows = []
+    for s, r in rust.items():
+        rows.append((f"iceoryx2 (Rust client), spin {s} us", r))
     for s, (ice, daemon) in runs.items():
         rows += [(f"iceoryx2 (Python client), spin {s} us", ice), ("  daemon receive->publish", daemon)]
     rows.append(("websocket+msgpack (openpi-style, loopback)", ws))
@@ -189,10 +232,18 @@ def main(argv=None) -> int:
     ratio = {}
     for s, (ice, _) in runs.items():
         ratio[s] = {"p50": ws["p50_us"] / ice["p50_us"], "p99": ws["p99_us"] / ice["p99_us"]}
-        print(f"websocket / iceoryx2 (spin {s} us): p50 {ratio[s]['p50']:.1f}x, p99 {ratio[s]['p99']:.1f}x")
+        print(f"websocket / iceoryx2 Python client (spin {s} us): p50 {ratio[s]['p50']:.1f}x, "
+              f"p99 {ratio[s]['p99']:.1f}x")
+    rust_ratio = {}
+    for s, r in rust.items():
+        rust_ratio[s] = {"p50": ws["p50_us"] / r["p50_us"], "p99": ws["p99_us"] / r["p99_us"]}
+        print(f"websocket / iceoryx2 Rust client (spin {s} us): p50 {rust_ratio[s]['p50']:.1f}x, "
+              f"p99 {rust_ratio[s]['p99']:.1f}x; p99 {r['p99_us']:.1f} us "
+              f"({'meets' if r['p99_us'] <= 100 else 'misses'} the 100 us target)")
     if a.json:
         out = {"load_average": load, "websocket": ws,
-               "iceoryx2": {s: {"round_trip": ice, "daemon": d, "ratio": ratio[s]} for s, (ice, d) in runs.items()}}
+               "iceoryx2": {s: {"round_trip": ice, "daemon": d, "ratio": ratio[s]} for s, (ice, d) in runs.items()},
+               "iceoryx2_rust_client": {s: {"round_trip": r, "ratio": rust_ratio[s]} for s, r in rust.items()}}
         a.json.write_text(json.dumps(out, indent=2))
     return 0
 
