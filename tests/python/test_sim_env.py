@@ -416,6 +416,6 @@ def test_reach_cued_cue_halo_lights_a_disc_during_the_cue_only():
     assert lit(frames[0.08][0]) > 2 * lit(frames[0.0][0]) > 0  # a larger lit area while cued
     for t in (2, 3, 4):  # after the cue: the same pixels with and without the halo
         np.testing.assert_array_equal(frames[0.08][t], frames[0.0][t])
-    for bad in (-0.01, 0.2, True, "big"):
+    for bad in (-0.01, 0.25, True, "big"):
         with pytest.raises(ValueError, match="cue_halo"):
             make("reach-cued", seed=0, render=False, cue_halo=bad)

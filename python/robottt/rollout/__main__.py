@@ -33,6 +33,7 @@ def parse_args(argv=None):
     p.add_argument("--pad-slots", type=lambda v: [int(x) for x in v.split(",")],
                    help="reach-cued: a fixed station with the pads at these slots, e.g. 3,0,11,8 (the demo's "
                         "corners; docs/sim.md)")
+    p.add_argument("--cue-halo", type=float, help="reach-cued: radius (m) of the lit disc around the cued pad")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -44,7 +45,7 @@ def main(argv=None) -> int:
 
     kw = {k: v for k, v in (("n_targets", a.n_targets), ("cue_steps", a.cue_steps),
                              ("delay_steps", a.delay_steps), ("k", a.k), ("layout_seed", a.layout_seed),
-                             ("pad_slots", a.pad_slots))
+                             ("pad_slots", a.pad_slots), ("cue_halo", a.cue_halo))
           if v is not None}
     try:
         res = evaluate(a.checkpoint, task=a.task, episodes=a.episodes, seed=a.seed, execute=a.execute,

@@ -90,6 +90,7 @@ def main(argv=None) -> int:
     p.add_argument("--t", type=int, default=None,
                    help="the step whose chunk is probed: in the delay, or the go step (default: the go step "
                         "with --observe-until-go, else the last delay step)")
+    p.add_argument("--cue-halo", type=float, default=0.0, help="radius (m) of the lit disc around the cued pad")
     p.add_argument("--during-cue", action="store_true",
                    help="allow --t in the cue phase (the lit pad visible): is the cue read at all?")
     p.add_argument("--observe-until-go", action="store_true",
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     kw = {"n_targets": a.n_targets, "cue_steps": a.cue_steps, "delay_steps": a.delay_steps,
-          "observe_until_go": a.observe_until_go}
+          "observe_until_go": a.observe_until_go, "cue_halo": a.cue_halo}
     if a.layout_seed is not None:
         kw["layout_seed"] = a.layout_seed
     else:

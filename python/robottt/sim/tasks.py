@@ -171,8 +171,8 @@ class ReachCued(Task):
                                  f"got {pad_slots!r}")
             pad_slots = tuple(int(v) for v in slots)
         self.pad_slots = pad_slots
-        if isinstance(cue_halo, bool) or not isinstance(cue_halo, (int, float)) or not 0 <= cue_halo <= 0.1:
-            raise ValueError(f"cue_halo must be a radius in [0, 0.1] m, got {cue_halo!r}")
+        if isinstance(cue_halo, bool) or not isinstance(cue_halo, (int, float)) or not 0 <= cue_halo <= 0.2:
+            raise ValueError(f"cue_halo must be a radius in [0, 0.2] m, got {cue_halo!r}")
         self.cue_halo = float(cue_halo)
         self.n_pads = int(n_targets)
         self.cue_steps, self.delay_steps, self.act_steps = int(cue_steps), int(delay_steps), int(act_steps)
