@@ -48,32 +48,36 @@ class DemoConfig:
     task: str = "reach-cued"
     # Shorter cue and delay than the task's defaults (10 / 10): the episode (and so the
     # training window that must hold cue and act together) is 29 steps instead of 36.
-    # A fixed station (layout_seed): only the cue changes between episodes. With a new
-    # layout every seed, neither policy learned to reach a pad within this CPU budget
-    # (docs/demo.md), which would leave the memory question unasked.
-    # observe_until_go: the policy watches the cue and the delay as context-only frames
-    # (the interlock holds the arms there anyway) and acts from the go lamp on; in
-    # training this keeps the expert's noised future chunk out of the carried state
-    # before the go lamp (the copy shortcut, docs/demo.md), so the first acting step's
-    # chunk must come from the memory of the frames.
+    # A fixed station with one pad in each corner (pad_slots, docs/sim.md): only the cue
+    # changes between episodes, and every cue asks for a clearly different reach (another
+    # arm, or the other end of the table), so the cue-dependent part of the loss is large.
+    # (With a new layout every seed neither policy learned to reach a pad in this budget;
+    # with layout_seed 3 three pads were within 11 cm: docs/demo.md.) The cue lamp lights a
+    # disc of 15 cm radius around the pad (cue_halo), several image patches instead of one.
+    # The interlock holds the arms at home through the cue and the delay; the policy acts
+    # through the wait (its chunks planned there reach into the act phase), so the memory
+    # is asked for at every delay step.
     task_kwargs: dict = field(default_factory=lambda: {"n_targets": 4, "cue_steps": 5, "delay_steps": 8,
-                                                       "layout_seed": 3, "observe_until_go": True})
+                                                       "pad_slots": [3, 0, 11, 8], "cue_halo": 0.15})
     train_episodes: int = 64
     data_seed: int = 0
     config: str = "tiny"
     # The tiny preset narrowed for this CPU budget (docs/demo.md, "Runs"): d_model 64 with
-    # 2 heads, 1 VL layer and 2 registers make a step about 2.5x cheaper than tiny's, so
-    # twice the windows fit; the gate starts at tanh(0.5) instead of tanh(0.1), so the
-    # memory branch speaks from the start (DESIGN §3.3 allows any init; training.md: 0.1
-    # did not learn the cue-memory task in 300 steps, 0.5 did); chunks of H = 8 instead of
-    # 16, so no chunk planned before the delay reaches the act phase: a chunk planned during
-    # the cue is all "hold", and the first cue-dependent row (step 13) is planned at step 6,
-    # from memory only. The same config for both policies.
+    # 2 heads, 1 VL layer and 2 registers make a step about 2.5x cheaper than tiny's; the
+    # gate starts at tanh(0.5) instead of tanh(0.1), so the memory branch speaks from the
+    # start (DESIGN §3.3 allows any init; training.md: 0.1 did not learn the cue-memory task
+    # in 300 steps, 0.5 did). state_advance "first": the state is carried by the τ = 0
+    # evaluation, so it never holds the noised ground-truth chunk (docs/model.md: with
+    # "last" the loss falls by copying the previous step's x_τ, without any memory of the
+    # cue). The same config for both policies (for `none` state_advance changes nothing).
+    # 800 steps: the run that first read and kept the cue did so between steps 600 and
+    # 800 (docs/demo.md); at 600 it was still at chance.
     config_overrides: dict = field(default_factory=lambda: {"d_model": 64, "n_heads": 2, "vl_layers": 1,
-                                                            "n_registers": 2, "horizon": 8, "gate_init": 0.5})
+                                                            "n_registers": 2, "horizon": 16, "gate_init": 0.5,
+                                                            "state_advance": "first"})
     context: int = 32
     segment: int = 32
-    steps: int = 300
+    steps: int = 800
     batch_size: int = 8
     lr: float = 2e-3
     warmup: int = 10

@@ -34,11 +34,11 @@ def serve_exe():
 def fast_config(out) -> DemoConfig:
     return DemoConfig(
         out=str(out),
-        task_kwargs={"n_targets": 4, "cue_steps": 3, "delay_steps": 3, "act_steps": 6, "layout_seed": 3,
-                     "observe_until_go": True},
+        task_kwargs={"n_targets": 4, "cue_steps": 3, "delay_steps": 3, "act_steps": 6, "pad_slots": [3, 0, 11, 8],
+                     "cue_halo": 0.15},
         train_episodes=3,
         config_overrides={"d_model": 32, "n_heads": 2, "vl_layers": 1, "dit_blocks": 1, "n_registers": 1,
-                          "horizon": 4},
+                          "horizon": 4, "state_advance": "first"},
         context=12, segment=6, steps=3, batch_size=2, warmup=1,
         eval_episodes=2, execute=2, workers=1, progress=False,
     )
