@@ -84,8 +84,11 @@ def test_demo_pipeline_end_to_end_and_cached(serve_exe, tmp_path, capsys, monkey
     assert saved["daemon"]["exit_codes"] == [0] and saved["daemon"]["binary"] == str(serve_exe)
     lengths = [e["length"] for e in ttt["per_episode"]]
     (stats,) = saved["daemon_stats"].values()
-    # The wait (cue and delay) is watched as context-only steps, the rest acted on.
-    wait = cfg.task_kwargs["cue_steps"] + cfg.task_kwargs["delay_steps"]
+    # With observe_until_go the wait (cue and delay) is watched as context-only steps;
+    # the demo's default acts through it (the interlock holds the arms), so every step is
+    # a policy chunk.
+    watched = cfg.task_kwargs.get("observe_until_go", False)
+    wait = cfg.task_kwargs["cue_steps"] + cfg.task_kwargs["delay_steps"] if watched else 0
     assert stats["ctx"] == wait * cfg.eval_episodes and stats["ok"] == sum(lengths) - stats["ctx"]
     assert stats["holds"] == 0
     logs = sorted((Path(saved["daemon"]["log_dir"]) / "daemon0").glob("*.mcap"))
