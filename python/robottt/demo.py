@@ -70,18 +70,23 @@ class DemoConfig:
     # evaluation, so it never holds the noised ground-truth chunk (docs/model.md: with
     # "last" the loss falls by copying the previous step's x_τ, without any memory of the
     # cue). The same config for both policies (for `none` state_advance changes nothing).
-    # 800 steps: the run that first read and kept the cue did so between steps 600 and
-    # 800 (docs/demo.md); at 600 it was still at chance.
+    # 1000 steps (cosine to the end): with this recipe the cue is read and kept between
+    # steps 600 and 800 (docs/demo.md); a 1000-step plan's checkpoint at 800 already went
+    # to the right pad in 49 of 50 episodes, its end in 50 of 50.
     config_overrides: dict = field(default_factory=lambda: {"d_model": 64, "n_heads": 2, "vl_layers": 1,
                                                             "n_registers": 2, "horizon": 16, "gate_init": 0.5,
                                                             "state_advance": "first"})
     context: int = 32
     segment: int = 32
-    steps: int = 800
+    steps: int = 1000
     batch_size: int = 8
     lr: float = 2e-3
     warmup: int = 10
     train_seed: int = 0
+    # torch.compile the head's per-step evaluation in both trainers: the same math, about
+    # half the time of a TTT step on this CPU (docs/training.md, "Speed"); ~1 min to compile
+    # on a cold cache, seconds once torch's cache holds it.
+    compile: bool = True
     eval_episodes: int = 20
     eval_seed: int = 100_000
     execute: int = 8
@@ -133,7 +138,7 @@ def _preset_image_size(cfg: DemoConfig) -> int:
 def train_args(cfg: DemoConfig, mixer: str) -> dict:
     return {"config": cfg.config, "mixer": mixer, "config_overrides": cfg.config_overrides, "context": cfg.context,
             "segment": cfg.segment, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
-            "warmup": cfg.warmup, "seed": cfg.train_seed}
+            "warmup": cfg.warmup, "seed": cfg.train_seed, "compile": cfg.compile}
 
 
 # ---- stages --------------------------------------------------------------------------------

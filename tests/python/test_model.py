@@ -406,6 +406,75 @@ def test_state_advance_first_carries_the_noise_evaluation_and_no_ground_truth(mi
         PolicyConfig.preset("tiny", state_advance="middle")
 
 
+@pytest.mark.parametrize("mixer", ["ttt_mlp", "ttt_linear", "gdn", "kv_attention"])
+def test_state_advance_first_one_pass_equals_two_evaluations(mixer):
+    """The loss and τ = 0 evaluations of a step run as one pass over a doubled batch: the
+    loss, every gradient and the carried state equal those of two evaluations one after
+    the other, with a reset, a padding step and a context-only step in the window."""
+    B_, T_ = 3, 5
+    results = []
+    for one_pass in (True, False):
+        p = make_policy(mixer, state_advance="first", hist_frames=1)
+        p.pair_in_one_pass = one_pass
+        batch = make_batch(p.cfg, B=B_, T=T_)
+        batch["noise0"] = torch.randn(batch["noise"].shape, generator=torch.Generator().manual_seed(7))
+        batch["is_first"][1, 3] = True
+        batch["valid"][2, 4] = False
+        batch["context_only"][0, 2] = True
+        loss, info, state = p(batch)
+        loss.backward()
+        grads = {k: v.grad.clone() for k, v in p.named_parameters() if v.grad is not None}
+        results.append((float(loss.detach()), info["per_step_mse"], state, grads))
+    (l1, m1, s1, g1), (l2, m2, s2, g2) = results
+    assert l1 == pytest.approx(l2, rel=1e-6)
+    torch.testing.assert_close(m1, m2, rtol=1e-5, atol=1e-7)
+    for i in range(B_):
+        assert_states_close(flat(s1, i), flat(s2, i), tol=1e-5)
+    assert g1.keys() == g2.keys() and len(g1) > 0
+    for k in g1:
+        torch.testing.assert_close(g1[k], g2[k], rtol=1e-4, atol=1e-6, msg=k)
+
+
+def test_compiled_head_trains_like_the_eager_one():
+    """``compile_head`` (torch.compile of the per-step evaluation, hand inner gradient) gives
+    the loss and gradients of the eager policy; it refuses the autograd inner gradient."""
+    batch = None
+    out = {}
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        cfg = PolicyConfig.preset("tiny", mixer="ttt_mlp", state_advance="first", **SHRINK)
+        p = RoboTTTPolicy(cfg, inner_grad="hand")
+        if compiled:
+            p.compile_head()
+        batch = batch or make_batch(cfg, B=2, T=3)
+        loss, _, state = p(batch)
+        loss.backward()
+        out[compiled] = (float(loss.detach()), {k: v.grad.clone() for k, v in p.named_parameters() if v.grad is not None},
+                         flat(state))
+    assert out[True][0] == pytest.approx(out[False][0], rel=1e-5)
+    for k, g in out[False][1].items():
+        torch.testing.assert_close(out[True][1][k], g, rtol=1e-3, atol=1e-5, msg=k)
+    assert_states_close(out[True][2], out[False][2], tol=1e-4)
+    with pytest.raises(ValueError, match="inner_grad"):
+        make_policy("ttt_mlp").compile_head()
+
+
+def test_a_failing_compiled_head_falls_back_to_eager_with_a_warning():
+    torch.manual_seed(0)
+    cfg = PolicyConfig.preset("tiny", mixer="ttt_linear", **SHRINK)
+    p = RoboTTTPolicy(cfg, inner_grad="hand")
+    batch = make_batch(cfg, B=1, T=2)
+    ref, _, _ = p(batch)
+
+    def broken(*args):
+        raise RuntimeError("no C++ compiler found")
+
+    p._compiled_evaluate = broken
+    with pytest.warns(UserWarning, match="no C\\+\\+ compiler found.*running eagerly"):
+        loss, _, _ = p(batch)
+    assert float(loss.detach()) == float(ref.detach()) and p._compiled_evaluate is None
+
+
 def test_step_returns_physical_units():
     cfg = PolicyConfig.preset("tiny", **SHRINK)
     mean, std = np.linspace(-1, 1, 14), np.linspace(0.5, 2, 14)

@@ -70,6 +70,35 @@ class RoboTTTPolicy(nn.Module):
         for name, t in _normalization_tensors(normalization, cfg).items():
             self.register_buffer(name, t, persistent=False)
         self._state: Optional[PolicyState] = None
+        self._compiled_evaluate = None
+        # state_advance = "first" in training: the loss and τ = 0 evaluations of a step in one
+        # pass over a doubled batch (True), or one after the other (False: the reference the
+        # tests compare the one-pass result with).
+        self.pair_in_one_pass = True
+
+    def compile_head(self) -> None:
+        """Run the training forward's per-step head evaluation through ``torch.compile``.
+
+        The same computation, fused: about 2x fewer seconds per TTT training step on the CPU
+        (docs/training.md, "Speed"). Needs ``inner_grad = "hand"`` (a compiled graph cannot
+        hold autograd's create_graph inner gradient). If compiling fails (no C++ compiler,
+        an unsupported platform), a warning is printed once and the step runs eagerly.
+        """
+        if self.head.blocks and any(getattr(b.temporal, "inner_grad", "hand") != "hand" for b in self.head.blocks):
+            raise ValueError('compile_head needs the policy built with inner_grad="hand"')
+        self._compiled_evaluate = torch.compile(self.head.evaluate, dynamic=False)
+
+    def _evaluate(self, *args):
+        if self._compiled_evaluate is not None and torch.is_grad_enabled():
+            try:
+                return self._compiled_evaluate(*args)
+            except Exception as e:  # a compiler failure: fall back for good (real errors re-raise below)
+                import warnings
+
+                warnings.warn(f"torch.compile of the head failed ({type(e).__name__}: {str(e)[:300]}); "
+                              "running eagerly")
+                self._compiled_evaluate = None
+        return self.head.evaluate(*args)
 
     # ---- normalization ------------------------------------------------------------------
 
@@ -223,6 +252,9 @@ class RoboTTTPolicy(nn.Module):
         # nothing of the noised ground truth x_τ; the loss evaluation reads from the same W_t
         # and its update is dropped. On context-only steps the two evaluations are the same.
         advance_first = cfg.state_advance == "first" and any(b.temporal is not None for b in self.head.blocks)
+        # The two evaluations of a step run as one pass over a doubled batch [2B]: rows B..2B
+        # are the τ = 0 evaluation. Every op is per sequence (the inner losses are summed over
+        # the batch, DESIGN §3.4), so this is the same computation with half the op count.
         if advance_first:
             noise0 = batch.get("noise0")
             if noise0 is None:
@@ -230,20 +262,40 @@ class RoboTTTPolicy(nn.Module):
             zero = torch.zeros_like(tau)
             c0 = self.head.embed_time(zero).unbind(1)
             tokens0 = self.head.embed_tokens(q_norm, noise0, zero, ctx).unbind(1)
+            c = [torch.cat(pair) for pair in zip(c, c0)]
+            tokens = [torch.cat(pair) for pair in zip(tokens, tokens0)]
+            cross = [[tuple(torch.cat([x, x]) for x in kv) for kv in per_block] for per_block in cross]
+            key_mask = torch.cat([key_mask, key_mask])
 
         init = self.initial_state(B)
         blocks, steps = state.blocks, state.steps
         velocities = []
+        # Which steps reset or hold any sequence (one host sync per segment): the selects are
+        # skipped where no sequence needs them, which leaves every value as it was.
+        any_reset = is_first.any(0).tolist()
+        any_hold = (~valid).any(0).tolist()
         for t in range(T):
             reset = is_first[:, t]
-            blocks = [None if s is None else s.reset(reset, i) for s, i in zip(blocks, init.blocks)]
-            steps = torch.where(reset, torch.zeros_like(steps), steps)
+            if any_reset[t]:
+                blocks = [None if s is None else s.reset(reset, i) for s, i in zip(blocks, init.blocks)]
+                steps = torch.where(reset, torch.zeros_like(steps), steps)
             kv_t = [kv[t] for kv in cross]
-            v, new_blocks = self.head.evaluate(tokens[t], c[t], kv_t, key_mask[:, t], blocks)
-            if advance_first:
-                _, new_blocks = self.head.evaluate(tokens0[t], c0[t], kv_t, key_mask[:, t], blocks)
-            hold = ~valid[:, t]
-            blocks = [None if n is None else n.keep(hold, o) for n, o in zip(new_blocks, blocks)]
+            if advance_first and not self.pair_in_one_pass:
+                v, _ = self._evaluate(tokens[t][:B], c[t][:B], [tuple(x[:B] for x in kv) for kv in kv_t],
+                                      key_mask[:B, t], blocks)
+                _, new_blocks = self._evaluate(tokens[t][B:], c[t][B:], [tuple(x[B:] for x in kv) for kv in kv_t],
+                                               key_mask[B:, t], blocks)
+            elif advance_first:
+                both = [None if s is None else s.doubled() for s in blocks]
+                v, new_blocks = self._evaluate(tokens[t], c[t], kv_t, key_mask[:, t], both)
+                v = v[:B]
+                new_blocks = [None if n is None else n.rows(B, 2 * B) for n in new_blocks]
+            else:
+                v, new_blocks = self._evaluate(tokens[t], c[t], kv_t, key_mask[:, t], blocks)
+            if any_hold[t]:
+                hold = ~valid[:, t]
+                new_blocks = [None if n is None else n.keep(hold, o) for n, o in zip(new_blocks, blocks)]
+            blocks = new_blocks
             steps = steps + valid[:, t].long()
             velocities.append(v)
         v = torch.stack(velocities, 1).float()  # [B, T, H, A]

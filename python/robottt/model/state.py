@@ -44,6 +44,14 @@ class FastWeights:
         """Undo the step where ``mask`` [B] (a padding step): take ``old`` there."""
         return self.where(mask, old)
 
+    def doubled(self):
+        """The batch twice over, [2B, ...]: two evaluations from the same W_t in one pass."""
+        return replace(self, **{k: torch.cat([v, v]) for k, v in self.tensors().items()})
+
+    def rows(self, start: int, stop: int):
+        """Sequences start..stop of the batch."""
+        return replace(self, **{k: v[start:stop] for k, v in self.tensors().items()})
+
     def flat(self, prefix: str, index: int) -> dict:
         return {f"{prefix}.{k}": v[index].detach().clone() for k, v in self.tensors().items()}
 
@@ -103,6 +111,13 @@ class KVState:
         L = old.mask.shape[1]
         head = torch.where(mask[:, None], old.mask, self.mask[:, :L])
         return KVState(self.k, self.v, torch.cat([head, self.mask[:, L:] & ~mask[:, None]], 1))
+
+    def doubled(self) -> "KVState":
+        """The batch twice over, [2B, ...] (see FastWeights.doubled)."""
+        return KVState(torch.cat([self.k, self.k]), torch.cat([self.v, self.v]), torch.cat([self.mask, self.mask]))
+
+    def rows(self, start: int, stop: int) -> "KVState":
+        return KVState(self.k[start:stop], self.v[start:stop], self.mask[start:stop])
 
     def append(self, k: torch.Tensor, v: torch.Tensor, valid: Optional[torch.Tensor] = None) -> "KVState":
         """Append one step's keys/values k, v [B, nh, n, d]; ``valid`` [B] masks the new slots."""

@@ -43,6 +43,8 @@ def parse_args(argv: Optional[List[str]] = None):
     p.add_argument("--device", default=d.device, help="auto, cpu, cuda")
     p.add_argument("--no-amp", action="store_true", help="no bf16 autocast on GPU")
     p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads per process")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the head's per-step evaluation (hand inner gradient; ~2x faster TTT steps on CPU)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
     p.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help="checkpoint every N steps (0: end only)")
     p.add_argument("--stop-after", type=int, default=None, help="stop after N steps of this invocation (resume later)")
@@ -64,7 +66,7 @@ def parse_args(argv: Optional[List[str]] = None):
             config=a.config, mixer=a.mixer, config_overrides=overrides, context=a.context, segment=a.segment,
             steps=a.steps, batch_size=a.batch_size, lr=a.lr, min_lr_ratio=a.min_lr_ratio, warmup=a.warmup,
             weight_decay=a.weight_decay, grad_clip=a.grad_clip, shared_tau=a.shared_tau, std_floor=a.std_floor,
-            seed=a.seed, device=a.device, amp=not a.no_amp, threads=a.threads, resume=a.resume,
+            seed=a.seed, device=a.device, amp=not a.no_amp, threads=a.threads, compile=a.compile, resume=a.resume,
             ckpt_every=a.ckpt_every, stop_after=a.stop_after, progress=not a.no_progress, export=not a.no_export,
         )
     except ValueError as e:

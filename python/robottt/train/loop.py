@@ -61,6 +61,9 @@ class TrainConfig:
     device: str = "auto"
     amp: bool = True
     threads: int = 2
+    # torch.compile the head's per-step evaluation, with the hand inner gradient (the same
+    # math as autograd's, tested equal): docs/training.md, "Speed".
+    compile: bool = False
     resume: bool = False
     ckpt_every: int = 200
     stop_after: Optional[int] = None
@@ -198,7 +201,10 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
 
     # ---- model, optimizer, RNGs
     torch.manual_seed(cfg.seed)
-    policy = RoboTTTPolicy(policy_cfg, normalization=normalization).to(info.device)
+    policy = RoboTTTPolicy(policy_cfg, normalization=normalization,
+                           inner_grad="hand" if cfg.compile else "autograd").to(info.device)
+    if cfg.compile:
+        policy.compile_head()
     optimizer = make_optimizer(policy, cfg)
     data_rng = np.random.default_rng(cfg.seed)
     forcing_gen = torch.Generator().manual_seed(cfg.seed + 1)
