@@ -338,7 +338,7 @@ def _cached_eval(d: Path) -> Optional[dict]:
     return None
 
 
-def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict) -> dict:
+def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict, prebuild=None) -> dict:
     """Closed-loop evaluation of both checkpoints, cached by checkpoint content and evaluation
     arguments. The TTT policy goes through ``robottt-serve``: the daemon is built if needed
     (cargo, idempotent), started with the TTT checkpoint (one daemon per worker), the
@@ -362,7 +362,7 @@ def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict) -> dict
                 out[m] = cached
                 continue
             try:
-                out[m] = _evaluate_via_daemon(cfg, ckpt, d, m)
+                out[m] = _evaluate_via_daemon(cfg, ckpt, d, m, prebuild)
                 out[m]["eval_dir"] = str(d)
                 continue
             except (DriverUnavailable, _daemon_errors()) as e:
@@ -391,10 +391,15 @@ def _daemon_errors() -> type:
         return DriverUnavailable
 
 
-def _evaluate_via_daemon(cfg: DemoConfig, ckpt: Path, d: Path, m: str) -> dict:
+def _evaluate_via_daemon(cfg: DemoConfig, ckpt: Path, d: Path, m: str, prebuild=None) -> dict:
     from robottt.rollout.evaluate import write_results
     from robottt.rollout.serve import serve_binary, serve_many
 
+    if prebuild is not None and prebuild.poll() is None:
+        t = time.perf_counter()
+        print("waiting for the background build of robottt-serve", flush=True)
+        prebuild.wait()
+        print(f"  done in {time.perf_counter() - t:.0f} s (exit status {prebuild.returncode})", flush=True)
     exe = serve_binary(quiet=not cfg.progress)
     n = min(cfg.workers, cfg.eval_episodes)
     t = time.perf_counter()
@@ -521,18 +526,24 @@ def run(cfg: DemoConfig) -> dict:
 
     _banner(f"3/6 train {' and '.join(MIXERS)} on the same data, same recipe")
     t = time.perf_counter()
-    runs = stage_train(cfg, cache, data)
-    timings["train_s"] = time.perf_counter() - t
-    t_train = max(r["seconds"] for r in runs.values())
+    prebuild = _start_serve_build(cache, caps)
+    try:
+        runs = stage_train(cfg, cache, data)
+        timings["train_s"] = time.perf_counter() - t
+        t_train = max(r["seconds"] for r in runs.values())
 
-    _banner("4/6 export (model.safetensors, validated)")
-    stage_export_check(runs)
+        _banner("4/6 export (model.safetensors, validated)")
+        stage_export_check(runs)
 
-    _banner(f"5/6 evaluate closed loop: {cfg.eval_episodes} held-out episodes each, execute {cfg.execute} of "
-            f"each chunk")
-    t = time.perf_counter()
-    evals = stage_evaluate(cfg, cache, runs, caps)
-    timings["eval_s"] = time.perf_counter() - t
+        _banner(f"5/6 evaluate closed loop: {cfg.eval_episodes} held-out episodes each, execute {cfg.execute} of "
+                f"each chunk")
+        t = time.perf_counter()
+        evals = stage_evaluate(cfg, cache, runs, caps, prebuild)
+        timings["eval_s"] = time.perf_counter() - t
+    finally:
+        if prebuild is not None and prebuild.poll() is None:
+            prebuild.terminate()
+            prebuild.wait()
 
     _banner("6/6 report")
     results = stage_report(cfg, out, cache, runs, evals, t_train)
@@ -543,6 +554,20 @@ def run(cfg: DemoConfig) -> dict:
     print(f"\ntotal {timings['total_s'] / 60:.1f} min (record {timings['record_s']:.0f} s, train "
           f"{timings['train_s'] / 60:.1f} min, eval {timings['eval_s']:.0f} s); results, plots and a GIF in {out}/")
     return results
+
+
+def _start_serve_build(cache: Path, caps: dict):
+    """Build robottt-serve at nice 19 while the trainers run (a core is idle once the
+    baseline's trainer ends), so stage 5 finds it built. None if nothing is to be built."""
+    if caps["daemon client"] is not None:
+        return None
+    from robottt.rollout.serve import build_in_background
+
+    log = cache / "serve-build.log"
+    proc = build_in_background(log)
+    if proc is not None:
+        print(f"building robottt-serve in the background at nice 19 (log: {log})", flush=True)
+    return proc
 
 
 def main(argv=None) -> int:

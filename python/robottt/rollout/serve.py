@@ -91,6 +91,29 @@ def serve_binary(build: bool = True, quiet: bool = False) -> Path:
                             "robottt-serve on PATH)")
 
 
+def build_in_background(log_path) -> Optional[subprocess.Popen]:
+    """Start the build :func:`serve_binary` would run, at nice 19, output to ``log_path``.
+
+    For a caller with a core to spare before it needs the daemon (the demo starts it with
+    the trainers: once the baseline's trainer ends, one core is idle). Returns the process
+    (``wait()`` on it, then call :func:`serve_binary`, which is then a no-op), or None where
+    :func:`serve_binary` would not build ($ROBOTTT_SERVE set, no checkout, no cargo).
+    """
+    root, cargo = repo_root(), shutil.which("cargo")
+    if os.environ.get("ROBOTTT_SERVE") or root is None or cargo is None:
+        return None
+    target = Path(os.environ.get("CARGO_TARGET_DIR", root / "target"))
+    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "w") as log:
+        try:
+            return subprocess.Popen([cargo, "build", "--release", "--bin", "robottt-serve"], cwd=root,
+                                    env={**os.environ, "CARGO_TARGET_DIR": str(target)},
+                                    stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                    preexec_fn=lambda: os.nice(19))
+        except OSError:
+            return None  # serve_binary will say why when it is called
+
+
 class ServeProcess:
     """One ``robottt-serve --checkpoint CKPT --robot ROBOT`` subprocess; stderr collected."""
 
