@@ -16,7 +16,7 @@ torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
 from robottt.demo import MIXERS, DemoConfig, _key, data_spec, run, train_args  # noqa: E402
-from robottt.rollout.serve import DaemonUnavailable, ServeProcess, serve_binary  # noqa: E402
+from robottt.rollout.serve import DaemonUnavailable, ServeProcess, build_in_background, repo_root, serve_binary  # noqa: E402,E501
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +42,21 @@ def fast_config(out) -> DemoConfig:
         context=12, segment=6, steps=3, batch_size=2, warmup=1,
         eval_episodes=2, execute=2, workers=1, progress=False,
     )
+
+
+def test_background_build_is_the_build_serve_binary_runs(serve_exe, tmp_path, monkeypatch):
+    """The demo's nice-19 build while the trainers run: the same cargo build as serve_binary
+    (a no-op here, where the fixture built it), and nothing to do where $ROBOTTT_SERVE is set."""
+    monkeypatch.setenv("ROBOTTT_SERVE", str(serve_exe))
+    assert build_in_background(tmp_path / "build.log") is None
+    monkeypatch.delenv("ROBOTTT_SERVE")
+    if repo_root() is None or shutil.which("cargo") is None:
+        assert build_in_background(tmp_path / "build.log") is None
+        return
+    proc = build_in_background(tmp_path / "build.log")
+    assert proc is not None and proc.wait(timeout=900) == 0, (tmp_path / "build.log").read_text()[-2000:]
+    assert os.getpriority(os.PRIO_PROCESS, os.getpid()) == 0  # only the child was niced
+    assert serve_binary(quiet=True).is_file()
 
 
 def test_serve_process_reports_a_failed_start(serve_exe, tmp_path):
