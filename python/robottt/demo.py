@@ -237,7 +237,7 @@ def _train_worker(run_dir: str, targs: dict, data: dict) -> None:
     print(json.dumps(summary))
 
 
-def stage_train(cfg: DemoConfig, cache: Path, data: dict) -> dict:
+def stage_train(cfg: DemoConfig, cache: Path, data: dict, on_core_free=None) -> dict:
     """Both policies, in parallel, one process each; cached by content. Returns per mixer
     ``{"dir", "checkpoint", "seconds", "cached"}``."""
     from tqdm import tqdm
@@ -285,6 +285,9 @@ def stage_train(cfg: DemoConfig, cache: Path, data: dict) -> dict:
                         other.terminate()
                     tail = (Path(runs[m]["dir"]) / "train.log").read_text()[-3000:]
                     raise RuntimeError(f"training {m} failed (exit {code}); end of its log:\n{tail}")
+                if procs and on_core_free is not None:
+                    on_core_free()  # one trainer left: a core is idle until it ends
+                    on_core_free = None
     for m in MIXERS:
         summary = json.loads((Path(runs[m]["dir"]) / "summary.json").read_text())
         if not Path(runs[m]["checkpoint"]).exists():
@@ -526,9 +529,10 @@ def run(cfg: DemoConfig) -> dict:
 
     _banner(f"3/6 train {' and '.join(MIXERS)} on the same data, same recipe")
     t = time.perf_counter()
-    prebuild = _start_serve_build(cache, caps)
+    prebuilds = []
     try:
-        runs = stage_train(cfg, cache, data)
+        runs = stage_train(cfg, cache, data, on_core_free=lambda: prebuilds.append(_start_serve_build(cache, caps)))
+        prebuild = prebuilds[0] if prebuilds else None
         timings["train_s"] = time.perf_counter() - t
         t_train = max(r["seconds"] for r in runs.values())
 
@@ -541,9 +545,10 @@ def run(cfg: DemoConfig) -> dict:
         evals = stage_evaluate(cfg, cache, runs, caps, prebuild)
         timings["eval_s"] = time.perf_counter() - t
     finally:
-        if prebuild is not None and prebuild.poll() is None:
-            prebuild.terminate()
-            prebuild.wait()
+        for proc in prebuilds:
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                proc.wait()
 
     _banner("6/6 report")
     results = stage_report(cfg, out, cache, runs, evals, t_train)
@@ -557,8 +562,9 @@ def run(cfg: DemoConfig) -> dict:
 
 
 def _start_serve_build(cache: Path, caps: dict):
-    """Build robottt-serve at nice 19 while the trainers run (a core is idle once the
-    baseline's trainer ends), so stage 5 finds it built. None if nothing is to be built."""
+    """Build robottt-serve at nice 19 on the core the baseline's trainer leaves idle, while
+    the TTT trainer runs on, so stage 5 finds it built. None if nothing is to be built.
+    (Started with both trainers, even at nice 19, it slowed them by 20–30%.)"""
     if caps["daemon client"] is not None:
         return None
     from robottt.rollout.serve import build_in_background
