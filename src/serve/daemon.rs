@@ -294,6 +294,7 @@ impl<C: Clock> Daemon<C> {
                     images: self.image_buffer(payload),
                     is_first: h.is_first(),
                     context_only: true,
+                    seed: self.engine.episode_seed(),
                     ..StepLog::default()
                 };
                 self.log(step);
@@ -348,6 +349,7 @@ impl<C: Clock> Daemon<C> {
                 is_first: h.is_first(),
                 context_only: false,
                 latency_ns: Some(latency),
+                seed: self.engine.episode_seed(),
             };
             self.log(step);
         } else {

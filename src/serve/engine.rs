@@ -187,6 +187,14 @@ impl Engine {
         }
     }
 
+    /// The current episode's noise seed (None for the null policy, which draws none).
+    pub fn episode_seed(&self) -> Option<u64> {
+        match self {
+            Engine::Policy { episode_seed, .. } => Some(*episode_seed),
+            Engine::Null { .. } => None,
+        }
+    }
+
     /// Forgets the episode and reseeds the noise with `episode_seed`, or with the default
     /// seed when `None`; that seed stays the episode's (its `is_first` steps reseed with
     /// it) until the next reset. With the reseeding at every `is_first` step, an episode

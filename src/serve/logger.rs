@@ -36,6 +36,9 @@ pub struct StepLog {
     pub context_only: bool,
     /// Observation received → action published, ns.
     pub latency_ns: Option<u64>,
+    /// The episode's noise seed (its reset's, else `--seed`), written to the metadata of
+    /// the file this step opens; `None`: the run's (`LogTarget::meta.seed`).
+    pub seed: Option<u64>,
 }
 
 enum Msg {
@@ -219,9 +222,13 @@ fn write(w: &mut EpisodeWriter, s: &StepLog, meta: &EpisodeMeta) -> Result<(), S
     .map_err(|e| e.to_string())
 }
 
-fn open_file(target: &LogTarget, episode: u64, counters: &LogCounters) -> Open {
+fn open_file(target: &LogTarget, episode: u64, seed: Option<u64>, counters: &LogCounters) -> Open {
     let path = target.path(episode);
-    let writer = match EpisodeWriter::create(&path, &target.meta) {
+    let meta = EpisodeMeta {
+        seed: seed.unwrap_or(target.meta.seed),
+        ..target.meta.clone()
+    };
+    let writer = match EpisodeWriter::create(&path, &meta) {
         Ok(w) => Some(w),
         Err(e) => {
             counters.error(format!("cannot start episode log {}: {e}", path.display()));
@@ -247,7 +254,7 @@ fn run(
             Msg::Step(step) => {
                 if open.as_ref().map(|o| o.episode) != Some(step.episode) {
                     finish(&mut open, &counters);
-                    open = Some(open_file(&target, step.episode, &counters));
+                    open = Some(open_file(&target, step.episode, step.seed, &counters));
                 }
                 let ok = match open
                     .as_mut()
@@ -340,6 +347,7 @@ mod tests {
             is_first: t == 0,
             context_only: false,
             latency_ns: Some(77),
+            seed: if episode == 1 { Some(9) } else { None },
         }
     }
 
@@ -379,7 +387,10 @@ mod tests {
         assert_eq!(s.state, vec![3.0; 3]);
         assert_eq!(s.images, vec![3u8; 120]);
         assert_eq!(s.latency_ns, Some(77));
-        assert_eq!(read_episode(&files[1]).unwrap().len, 4);
+        let ep1 = read_episode(&files[1]).unwrap();
+        assert_eq!(ep1.len, 4);
+        // Each file's metadata has its episode's seed, else the run's.
+        assert_eq!((ep0.meta.seed, ep1.meta.seed), (0, 9));
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -403,7 +403,7 @@ def test_a_reset_seed_is_the_episodes_noise_and_the_daemon_driver_sends_it(serve
     from robottt.rollout.drivers import DaemonDriver
 
     path, cfg = ckpt
-    d, _ = start(serve_bin, path, tmp_path, "seed")
+    d, log_dir = start(serve_bin, path, tmp_path, "seed")
     rng = np.random.default_rng(9)
     frames = [observation(cfg, rng, t) for t in range(4)]  # frames[0] is_first: it reseeds too
     eng = engine.Policy.load(str(path))
@@ -439,6 +439,9 @@ def test_a_reset_seed_is_the_episodes_noise_and_the_daemon_driver_sends_it(serve
             driver.close()
     finally:
         assert d.stop() == 0, "\n".join(d.lines)
+    # Each episode's log records the seed its noise came from.
+    seeds = [episode_log.read_episode(f).seed for f in sorted(log_dir.glob("*.mcap"))]
+    assert seeds == [11, 11, 12, SEED, 11, SEED], seeds
 
 
 def test_kill_9_leaves_a_readable_log_and_a_restart_serves_at_once(serve_bin, ckpt, tmp_path):
