@@ -257,17 +257,23 @@ def test_is_first_inside_a_segment_resets(mixer):
         assert not torch.allclose(info["per_step_mse"][1, 2:], info_tail["per_step_mse"][1], rtol=1e-4)
 
 
-@pytest.mark.parametrize("mixer", ["ttt_mlp", "kv_attention"])
+@pytest.mark.parametrize("mixer", ["ttt_mlp", "gdn", "kv_attention"])
 def test_padding_steps_do_not_advance_the_state(mixer):
     p = make_policy(mixer, hist_frames=1)
     batch = make_batch(p.cfg, B=1, T=4)
     batch["valid"][0, 3] = False
-    _, info, state = p(batch)
+    loss, info, state = p(batch)
+    loss.backward()
+    grads = {k: v.grad.clone() for k, v in p.named_parameters() if v.grad is not None}
+    p.zero_grad()
     short = {k: (v[:, :3] if k != "lang_tokens" else v) for k, v in batch.items()}
-    _, info_s, state_s = p(short)
+    loss_s, info_s, state_s = p(short)
+    loss_s.backward()
     assert info["n_supervised"] == 3
     assert info["loss"] == pytest.approx(info_s["loss"], rel=1e-5)
     assert_states_close(flat(state), flat(state_s))
+    for k, g in grads.items():  # a padding step adds nothing to any gradient
+        torch.testing.assert_close(g, dict(p.named_parameters())[k].grad, rtol=1e-5, atol=1e-7, msg=k)
 
 
 def test_shared_tau_draws_one_tau_per_sequence():

@@ -274,11 +274,17 @@ class RoboTTTPolicy(nn.Module):
         # skipped where no sequence needs them, which leaves every value as it was.
         any_reset = is_first.any(0).tolist()
         any_hold = (~valid).any(0).tolist()
+        all_hold = (~valid).all(0).tolist()
         for t in range(T):
             reset = is_first[:, t]
             if any_reset[t]:
                 blocks = [None if s is None else s.reset(reset, i) for s, i in zip(blocks, init.blocks)]
                 steps = torch.where(reset, torch.zeros_like(steps), steps)
+            if all_hold[t]:
+                # Padding for every sequence (a window past its episodes' ends): the state is
+                # kept and the loss masks the step, so the evaluation is skipped; v = 0 there.
+                velocities.append(None)
+                continue
             kv_t = [kv[t] for kv in cross]
             if advance_first and not self.pair_in_one_pass:
                 v, _ = self._evaluate(tokens[t][:B], c[t][:B], [tuple(x[:B] for x in kv) for kv in kv_t],
@@ -298,7 +304,10 @@ class RoboTTTPolicy(nn.Module):
             blocks = new_blocks
             steps = steps + valid[:, t].long()
             velocities.append(v)
-        v = torch.stack(velocities, 1).float()  # [B, T, H, A]
+        done = next((x for x in velocities if x is not None), None)
+        pad = torch.zeros(B, cfg.horizon, cfg.action_dim, device=dev,
+                          dtype=done.dtype if done is not None else torch.float32)
+        v = torch.stack([pad if x is None else x for x in velocities], 1).float()  # [B, T, H, A]
 
         per_step = (v - u).pow(2).mean((-1, -2))
         n_sup = int(loss_mask.sum())
