@@ -94,8 +94,8 @@ def serve_binary(build: bool = True, quiet: bool = False) -> Path:
 def build_in_background(log_path) -> Optional[subprocess.Popen]:
     """Start the build :func:`serve_binary` would run, at nice 19, output to ``log_path``.
 
-    For a caller with a core to spare before it needs the daemon (the demo starts it with
-    the trainers: once the baseline's trainer ends, one core is idle). Returns the process
+    For a caller with a core to spare before it needs the daemon (the demo starts it when
+    the baseline's trainer ends and leaves a core idle). Returns the process
     (``wait()`` on it, then call :func:`serve_binary`, which is then a no-op), or None where
     :func:`serve_binary` would not build ($ROBOTTT_SERVE set, no checkout, no cargo).
     """
