@@ -55,6 +55,7 @@ TARGET = dict(flat_ratio=1.03, tail=1.5, eager=5.0, compiled=2.0, peak_pct=40.0)
 
 # ---- statistics and units -------------------------------------------------------------------
 
+
 def percentile(xs, p: float) -> float:
     """Nearest-rank percentile: the value at rank ceil(p·n) (1-based) of the sorted values."""
     if not xs:
@@ -86,6 +87,7 @@ def fmt(x: Optional[float], spec: str = ".2f", none: str = "n/a") -> str:
 
 # ---- the bench ------------------------------------------------------------------------------
 
+
 def default_results_dir() -> Path:
     target = Path(os.environ.get("CARGO_TARGET_DIR", "target"))
     if not target.is_absolute():
@@ -112,7 +114,9 @@ def load_points(results_dir: Path, quick: bool, since: Optional[float] = None) -
     """
     notes = []
     if not results_dir.is_dir():
-        raise SystemExit(f"report.py: no results in {results_dir} (run the bench, or pass --results-dir)")
+        raise SystemExit(
+            f"report.py: no results in {results_dir} (run the bench, or pass --results-dir)"
+        )
     points = []
     for f in sorted(results_dir.glob("*.json")):
         if f.name == "machine.json" or (since is not None and f.stat().st_mtime < since):
@@ -126,7 +130,9 @@ def load_points(results_dir: Path, quick: bool, since: Optional[float] = None) -
     wanted = [p for p in points if bool(p.get("quick", False)) == quick]
     if not wanted and points:
         kinds = sorted({"quick" if p.get("quick") else "full" for p in points})
-        notes.append(f"no {'quick' if quick else 'full'} points in {results_dir}; using the {'/'.join(kinds)} ones found")
+        notes.append(
+            f"no {'quick' if quick else 'full'} points in {results_dir}; using the {'/'.join(kinds)} ones found"
+        )
         wanted = points
     if not wanted:
         raise SystemExit(f"report.py: no bench points in {results_dir}")
@@ -159,18 +165,35 @@ def summarize(points: list, machine: Optional[dict], criterion_dir: Optional[Pat
         flops = p.get("flops_per_step")
         gflops = flops / (p50 * 1e-3) / 1e9 if flops and p50 > 0 else None
         sb = p.get("state_bytes") or {}
-        rows.append({
-            "mixer": p["mixer"], "preset": p.get("preset"), "context": int(p["context"]),
-            "context_start": p.get("context_start"), "context_end": p.get("context_end"),
-            "threads": p.get("threads"), "warmup": p.get("warmup"), "quick": bool(p.get("quick", False)), "n_steps": len(ns),
-            "p50_ms": p50, "p99_ms": p99, "p99_over_p50": p99 / p50 if p50 > 0 else None,
-            "mean_ms": sum(ns) / len(ns) / 1e6, "max_ms": max(ns) / 1e6,
-            "fast_weights_bytes": sb.get("fast_weights"), "kv_cache_bytes": sb.get("kv_cache"),
-            "state_total_bytes": sb.get("total"), "flops_per_step": flops, "gflops": gflops,
-            "pct_of_peak": 100.0 * gflops / peak if gflops is not None and peak else None,
-            "criterion_median_ms": criterion_median_ms(criterion_dir, p["mixer"], int(p["context"]))
-            if criterion_dir is not None else None,
-        })
+        rows.append(
+            {
+                "mixer": p["mixer"],
+                "preset": p.get("preset"),
+                "context": int(p["context"]),
+                "context_start": p.get("context_start"),
+                "context_end": p.get("context_end"),
+                "threads": p.get("threads"),
+                "warmup": p.get("warmup"),
+                "quick": bool(p.get("quick", False)),
+                "n_steps": len(ns),
+                "p50_ms": p50,
+                "p99_ms": p99,
+                "p99_over_p50": p99 / p50 if p50 > 0 else None,
+                "mean_ms": sum(ns) / len(ns) / 1e6,
+                "max_ms": max(ns) / 1e6,
+                "fast_weights_bytes": sb.get("fast_weights"),
+                "kv_cache_bytes": sb.get("kv_cache"),
+                "state_total_bytes": sb.get("total"),
+                "flops_per_step": flops,
+                "gflops": gflops,
+                "pct_of_peak": 100.0 * gflops / peak if gflops is not None and peak else None,
+                "criterion_median_ms": criterion_median_ms(
+                    criterion_dir, p["mixer"], int(p["context"])
+                )
+                if criterion_dir is not None
+                else None,
+            }
+        )
     mixers = {}
     for m in dict.fromkeys(r["mixer"] for r in rows):
         rs = sorted((r for r in rows if r["mixer"] == m), key=lambda r: r["context"])
@@ -182,15 +205,18 @@ def summarize(points: list, machine: Optional[dict], criterion_dir: Optional[Pat
         ratio = hi["p50_ms"] / lo["p50_ms"] if len(rs) > 1 and lo["p50_ms"] > 0 else None
         p50s = [r["p50_ms"] for r in rs]
         mixers[m] = {
-            "contexts": [r["context"] for r in rs], "ratio": ratio,
+            "contexts": [r["context"] for r in rs],
+            "ratio": ratio,
             "ratio_label": f"{context_label(hi['context'])}/{context_label(lo['context'])}",
-            "ratio_is_8k_1k": exact, "monotonic": all(a <= b for a, b in zip(p50s, p50s[1:])),
+            "ratio_is_8k_1k": exact,
+            "monotonic": all(a <= b for a, b in zip(p50s, p50s[1:])),
             "max_p99_over_p50": max(r["p99_over_p50"] for r in rs if r["p99_over_p50"] is not None),
         }
     return rows, mixers
 
 
 # ---- targets --------------------------------------------------------------------------------
+
 
 def met_word(ok: Optional[bool]) -> str:
     return "not measured" if ok is None else ("met" if ok else "**missed**")
@@ -202,27 +228,50 @@ def evaluate_targets(rows: list, mixers: dict, torch_res: Optional[dict]) -> lis
     for m in FLAT_MIXERS:
         s = mixers.get(m)
         if s is None or s["ratio"] is None:
-            t.append(dict(target=f"{m}: 8K/1K p50 ≤ {TARGET['flat_ratio']}", measured="not measured", met=None))
+            t.append(
+                dict(
+                    target=f"{m}: 8K/1K p50 ≤ {TARGET['flat_ratio']}",
+                    measured="not measured",
+                    met=None,
+                )
+            )
             continue
         label = s["ratio_label"] + ("" if s["ratio_is_8k_1k"] else " (8K/1K not measured)")
-        t.append(dict(target=f"{m}: 8K/1K p50 ≤ {TARGET['flat_ratio']}", measured=f"{label} = {s['ratio']:.3f}",
-                      met=s["ratio"] <= TARGET["flat_ratio"]))
+        t.append(
+            dict(
+                target=f"{m}: 8K/1K p50 ≤ {TARGET['flat_ratio']}",
+                measured=f"{label} = {s['ratio']:.3f}",
+                met=s["ratio"] <= TARGET["flat_ratio"],
+            )
+        )
     s = mixers.get("kv_attention")
     if s is None or s["ratio"] is None:
-        t.append(dict(target="kv_attention: p50 grows with context", measured="not measured", met=None))
+        t.append(
+            dict(target="kv_attention: p50 grows with context", measured="not measured", met=None)
+        )
     else:
-        t.append(dict(target=f"kv_attention: p50 grows with context (ratio > {TARGET['flat_ratio']})",
-                      measured=f"{s['ratio_label']} = {s['ratio']:.3f}"
-                               + ("" if s["monotonic"] else ", not monotonic"),
-                      met=s["ratio"] > TARGET["flat_ratio"]))
+        t.append(
+            dict(
+                target=f"kv_attention: p50 grows with context (ratio > {TARGET['flat_ratio']})",
+                measured=f"{s['ratio_label']} = {s['ratio']:.3f}"
+                + ("" if s["monotonic"] else ", not monotonic"),
+                met=s["ratio"] > TARGET["flat_ratio"],
+            )
+        )
     worst = max(rows, key=lambda r: r["p99_over_p50"] or 0.0)
     n_bad = sum(1 for r in rows if (r["p99_over_p50"] or 0.0) > TARGET["tail"])
-    t.append(dict(target=f"p99/p50 ≤ {TARGET['tail']} at every point",
-                  measured=f"worst {worst['p99_over_p50']:.2f} ({worst['mixer']} {context_label(worst['context'])}); "
-                           f"{n_bad} of {len(rows)} points above",
-                  met=n_bad == 0))
-    for key, name, goal in (("eager", "eager PyTorch", TARGET["eager"]),
-                            ("compiled", "torch.compile", TARGET["compiled"])):
+    t.append(
+        dict(
+            target=f"p99/p50 ≤ {TARGET['tail']} at every point",
+            measured=f"worst {worst['p99_over_p50']:.2f} ({worst['mixer']} {context_label(worst['context'])}); "
+            f"{n_bad} of {len(rows)} points above",
+            met=n_bad == 0,
+        )
+    )
+    for key, name, goal in (
+        ("eager", "eager PyTorch", TARGET["eager"]),
+        ("compiled", "torch.compile", TARGET["compiled"]),
+    ):
         ratios = []
         for m, per_ctx in (torch_res or {}).get("results", {}).items():
             for c, r in per_ctx.items():
@@ -231,30 +280,62 @@ def evaluate_targets(rows: list, mixers: dict, torch_res: Optional[dict]) -> lis
         if not ratios:
             why = "PyTorch part not run" if torch_res is None else None
             if torch_res is not None and key == "compiled":
-                why = torch_res.get("compile_error") or (None if torch_res.get("compile") else "--no-torch-compile")
-            t.append(dict(target=f"engine ≥ {goal:g}× {name}", measured=f"n/a ({why})" if why else "not measured",
-                          met=None))
+                why = torch_res.get("compile_error") or (
+                    None if torch_res.get("compile") else "--no-torch-compile"
+                )
+            t.append(
+                dict(
+                    target=f"engine ≥ {goal:g}× {name}",
+                    measured=f"n/a ({why})" if why else "not measured",
+                    met=None,
+                )
+            )
             continue
         r, m, c = min(ratios)
-        each = ", ".join(f"{mm} {context_label(cc)} {rr:.2f}×" for rr, mm, cc in sorted(ratios, key=lambda x: x[1:]))
-        t.append(dict(target=f"engine ≥ {goal:g}× {name}", measured=f"worst {r:.2f}× ({m} {context_label(c)}); {each}",
-                      met=r >= goal))
+        each = ", ".join(
+            f"{mm} {context_label(cc)} {rr:.2f}×"
+            for rr, mm, cc in sorted(ratios, key=lambda x: x[1:])
+        )
+        t.append(
+            dict(
+                target=f"engine ≥ {goal:g}× {name}",
+                measured=f"worst {r:.2f}× ({m} {context_label(c)}); {each}",
+                met=r >= goal,
+            )
+        )
     pct = [r for r in rows if r["pct_of_peak"] is not None]
     if not pct:
-        t.append(dict(target=f"≥ {TARGET['peak_pct']:g}% of GEMM peak", measured="not measured", met=None))
+        t.append(
+            dict(
+                target=f"≥ {TARGET['peak_pct']:g}% of GEMM peak", measured="not measured", met=None
+            )
+        )
     else:
         lo, hi = min(pct, key=lambda r: r["pct_of_peak"]), max(pct, key=lambda r: r["pct_of_peak"])
-        t.append(dict(target=f"≥ {TARGET['peak_pct']:g}% of GEMM peak at every point",
-                      measured=f"{lo['pct_of_peak']:.1f}% ({lo['mixer']} {context_label(lo['context'])}) "
-                               f"to {hi['pct_of_peak']:.1f}% ({hi['mixer']} {context_label(hi['context'])})",
-                      met=lo["pct_of_peak"] >= TARGET["peak_pct"]))
+        t.append(
+            dict(
+                target=f"≥ {TARGET['peak_pct']:g}% of GEMM peak at every point",
+                measured=f"{lo['pct_of_peak']:.1f}% ({lo['mixer']} {context_label(lo['context'])}) "
+                f"to {hi['pct_of_peak']:.1f}% ({hi['mixer']} {context_label(hi['context'])})",
+                met=lo["pct_of_peak"] >= TARGET["peak_pct"],
+            )
+        )
     return t
 
 
 # ---- the PyTorch comparison -----------------------------------------------------------------
 
-def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str, tol: float,
-              use_compile: bool, progress: bool = True) -> dict:
+
+def run_torch(
+    mixers: list,
+    contexts: list,
+    threads: int,
+    steps: int,
+    build: str,
+    tol: float,
+    use_compile: bool,
+    progress: bool = True,
+) -> dict:
     """Eager and compiled PyTorch against the engine at each context (see the module doc)."""
     import numpy as np
     import torch
@@ -270,13 +351,28 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
     except RuntimeError:  # already set in this process
         pass
     contexts = sorted(set(int(c) for c in contexts))
-    how = "full steps" if build == "step" else "context-only steps: observe_context, one evaluation at τ = 0"
-    method = (f"the engine really runs the context ({how}), its state_tensors() are loaded into PyTorch "
-              f"and checked by one step with the same noise, then {steps} steps are timed interleaved")
-    out = {"method": method, "build": build, "threads": threads, "torch_version": torch.__version__,
-           "steps": steps, "contexts": contexts, "compile": use_compile, "compile_error": None,
-           "load_before": os.getloadavg(), "results": {},
-           "engine_module": f"{_engine.__file__}, built {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(os.path.getmtime(_engine.__file__)))}"}
+    how = (
+        "full steps"
+        if build == "step"
+        else "context-only steps: observe_context, one evaluation at τ = 0"
+    )
+    method = (
+        f"the engine really runs the context ({how}), its state_tensors() are loaded into PyTorch "
+        f"and checked by one step with the same noise, then {steps} steps are timed interleaved"
+    )
+    out = {
+        "method": method,
+        "build": build,
+        "threads": threads,
+        "torch_version": torch.__version__,
+        "steps": steps,
+        "contexts": contexts,
+        "compile": use_compile,
+        "compile_error": None,
+        "load_before": os.getloadavg(),
+        "results": {},
+        "engine_module": f"{_engine.__file__}, built {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(os.path.getmtime(_engine.__file__)))}",
+    }
     warmup = 3
     t_start = time.perf_counter()
     for mixer in mixers:
@@ -294,10 +390,15 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
 
         rng = np.random.default_rng(0)
         s = cfg.image_size
-        pool = [{"images": rng.integers(0, 256, (cfg.n_cams, s, s, 3), dtype=np.uint8),
-                 "state": rng.normal(size=cfg.state_dim).astype(np.float32),
-                 "noise": rng.normal(size=(cfg.horizon, cfg.action_dim)).astype(np.float32),
-                 "instruction": "put the red part in the left socket"} for _ in range(64)]
+        pool = [
+            {
+                "images": rng.integers(0, 256, (cfg.n_cams, s, s, 3), dtype=np.uint8),
+                "state": rng.normal(size=cfg.state_dim).astype(np.float32),
+                "noise": rng.normal(size=(cfg.horizon, cfg.action_dim)).astype(np.float32),
+                "instruction": "put the red part in the left socket",
+            }
+            for _ in range(64)
+        ]
 
         def obs(t: int, context_only: bool = False) -> dict:
             o = dict(pool[t % len(pool)], is_first=t == 0)
@@ -311,8 +412,9 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
                 compiled = copy.deepcopy(eager)
                 compiled.vl = torch.compile(compiled.vl, dynamic=mixer == "kv_attention")
                 compiled.head.cross_kv = torch.compile(compiled.head.cross_kv)
-                compiled.head.evaluate = torch.compile(compiled.head.evaluate,
-                                                       dynamic=mixer == "kv_attention")
+                compiled.head.evaluate = torch.compile(
+                    compiled.head.evaluate, dynamic=mixer == "kv_attention"
+                )
                 t0 = time.perf_counter()
                 with torch.inference_mode():
                     for t in range(3):  # compile outside the timed steps
@@ -332,9 +434,15 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
                 out["compile_error"] = compile_failure(e)
                 impls.pop("compiled", None)
                 return None
+
         res = out["results"][mixer] = {}
-        bar = tqdm(total=contexts[-1], desc=f"torch vs engine: {mixer} context", unit="step",
-                   disable=not progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=contexts[-1],
+            desc=f"torch vs engine: {mixer} context",
+            unit="step",
+            disable=not progress,
+            dynamic_ncols=True,
+        )
         t = 0
         with torch.inference_mode():
             for c in contexts:
@@ -349,7 +457,9 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
                 flat = {k: torch.from_numpy(np.array(v)) for k, v in eng.state_tensors().items()}
                 steps_t = torch.full((1,), c, dtype=torch.long)
                 for p in impls.values():
-                    p.inference_state = dataclasses.replace(p.initial_state(1).load_flat_dict(flat), steps=steps_t)
+                    p.inference_state = dataclasses.replace(
+                        p.initial_state(1).load_flat_dict(flat), steps=steps_t
+                    )
                 check = dict(pool[(t + 7) % len(pool)], is_first=False)
                 a_eng = eng.step(check)
                 scale = max(float(np.abs(a_eng).max()), 1e-12)
@@ -376,7 +486,9 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
                 bar.set_postfix_str(f"measured {context_label(c)}")
                 eng.restore(snap)  # the context grows on from exactly c steps
                 if eng.context_len != c:
-                    raise RuntimeError(f"engine context_len {eng.context_len} after restore, expected {c}")
+                    raise RuntimeError(
+                        f"engine context_len {eng.context_len} after restore, expected {c}"
+                    )
                 times = {k: v for k, v in times.items() if k in impls or k == "engine"}
                 r = {f"{k}_p50_ms": percentile(v, 0.5) * 1e3 for k, v in times.items()}
                 r.update({f"{k}_p90_ms": percentile(v, 0.9) * 1e3 for k, v in times.items()})
@@ -384,7 +496,9 @@ def run_torch(mixers: list, contexts: list, threads: int, steps: int, build: str
                 r["check_ok"] = all(e <= tol for e in err.values())
                 r["check_rel_err_from_w0"] = err_w0
                 for k in impls:
-                    r[f"{k}_over_engine"] = r[f"{k}_p50_ms"] / r["engine_p50_ms"] if r["check_ok"] else None
+                    r[f"{k}_over_engine"] = (
+                        r[f"{k}_p50_ms"] / r["engine_p50_ms"] if r["check_ok"] else None
+                    )
                 r.setdefault("compiled_p50_ms", None)
                 r.setdefault("compiled_over_engine", None)
                 res[str(c)] = r
@@ -418,8 +532,14 @@ def torch_flop_counts(pairs: list, instruction: str) -> dict:
         cfg = PolicyConfig.preset("small", mixer=mixer)
         policy = RoboTTTPolicy(cfg).eval()
         s = cfg.image_size
-        o = {"images": np.random.default_rng(0).integers(0, 256, (cfg.n_cams, s, s, 3), dtype=np.uint8),
-             "state": np.zeros(cfg.state_dim, np.float32), "instruction": instruction, "is_first": True}
+        o = {
+            "images": np.random.default_rng(0).integers(
+                0, 256, (cfg.n_cams, s, s, 3), dtype=np.uint8
+            ),
+            "state": np.zeros(cfg.state_dim, np.float32),
+            "instruction": instruction,
+            "is_first": True,
+        }
         counts = {}
         with torch.inference_mode():
             for k in (1, 2):
@@ -438,84 +558,154 @@ def torch_flop_counts(pairs: list, instruction: str) -> dict:
 
 # ---- outputs --------------------------------------------------------------------------------
 
+
 def ratio_cell(x: Optional[float]) -> str:
     return "n/a" if x is None else f"{x:.2f}×"
 
 
-def markdown(rows: list, mixers: dict, targets: list, machine: Optional[dict], torch_res: Optional[dict],
-             notes: list, quick: bool) -> str:
+def markdown(
+    rows: list,
+    mixers: dict,
+    targets: list,
+    machine: Optional[dict],
+    torch_res: Optional[dict],
+    notes: list,
+    quick: bool,
+) -> str:
     L = ["# Step latency against context length (`small` preset)", ""]
     if machine:
-        L.append(f"Machine: {machine.get('cpu', '?')}; engine threads {machine.get('threads', '?')}; "
-                 f"measured f32 GEMM peak {machine.get('gemm_peak_gflops', float('nan')):.1f} GFLOP/s "
-                 f"({machine.get('gemm', '?')}, same run"
-                 + (f"; faer {machine['gemm_faer_gflops']:.1f}, engine kernel {machine['gemm_engine_gflops']:.1f}"
-                    if "gemm_faer_gflops" in machine and "gemm_engine_gflops" in machine else "")
-                 + (f"; ISA {machine['isa']}" if machine.get("isa") else "") + ").")
+        L.append(
+            f"Machine: {machine.get('cpu', '?')}; engine threads {machine.get('threads', '?')}; "
+            f"measured f32 GEMM peak {machine.get('gemm_peak_gflops', float('nan')):.1f} GFLOP/s "
+            f"({machine.get('gemm', '?')}, same run"
+            + (
+                f"; faer {machine['gemm_faer_gflops']:.1f}, engine kernel {machine['gemm_engine_gflops']:.1f}"
+                if "gemm_faer_gflops" in machine and "gemm_engine_gflops" in machine
+                else ""
+            )
+            + (f"; ISA {machine['isa']}" if machine.get("isa") else "")
+            + ")."
+        )
     la = os.getloadavg()
-    L.append(f"Load average when the report was written: {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f} "
-             f"({os.cpu_count()} CPUs){' — quick run (small contexts)' if quick else ''}.")
+    L.append(
+        f"Load average when the report was written: {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f} "
+        f"({os.cpu_count()} CPUs){' — quick run (small contexts)' if quick else ''}."
+    )
     warm = sorted({r.get("warmup") for r in rows if r.get("warmup")})
-    how = {"observe_context": "context-only steps (observe_context: VL encoder + one evaluation)",
-           "step": "full action steps"}
-    L += ["", "The context was built by really running "
-          + (" / ".join(how.get(w, w) for w in warm) if warm else "the steps") + " from is_first; every "
-          "measured step is a full action step (VL encoder, cross k/v, K = 4 evaluations, commit)."]
-    L += ["", "p50, p99: nearest-rank percentiles of the steps measured after really running `context` steps. "
-          "GFLOP/step: the bench's count from the config; GFLOP/s = that / p50"
-          + ("; torch-counted: torch's FlopCounterMode on the eager step, a check." if
-             any(r.get("torch_counted_flops") for r in rows) else "."), ""]
+    how = {
+        "observe_context": "context-only steps (observe_context: VL encoder + one evaluation)",
+        "step": "full action steps",
+    }
+    L += [
+        "",
+        "The context was built by really running "
+        + (" / ".join(how.get(w, w) for w in warm) if warm else "the steps")
+        + " from is_first; every "
+        "measured step is a full action step (VL encoder, cross k/v, K = 4 evaluations, commit).",
+    ]
+    L += [
+        "",
+        "p50, p99: nearest-rank percentiles of the steps measured after really running `context` steps. "
+        "GFLOP/step: the bench's count from the config; GFLOP/s = that / p50"
+        + (
+            "; torch-counted: torch's FlopCounterMode on the eager step, a check."
+            if any(r.get("torch_counted_flops") for r in rows)
+            else "."
+        ),
+        "",
+    ]
     has_crit = any(r["criterion_median_ms"] is not None for r in rows)
     has_count = any(r.get("torch_counted_flops") for r in rows)
-    head = ["mixer", "context", "steps", "p50 ms", "p99 ms", "p99/p50", "fast weights", "KV cache",
-            "GFLOP/step", "GFLOP/s", "% peak"] + (["torch-counted GFLOP/step"] if has_count else []) \
+    head = (
+        [
+            "mixer",
+            "context",
+            "steps",
+            "p50 ms",
+            "p99 ms",
+            "p99/p50",
+            "fast weights",
+            "KV cache",
+            "GFLOP/step",
+            "GFLOP/s",
+            "% peak",
+        ]
+        + (["torch-counted GFLOP/step"] if has_count else [])
         + (["criterion median ms"] if has_crit else [])
+    )
     L += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r["mixer"], context_label(r["context"]), str(r["n_steps"]), fmt(r["p50_ms"], ".3f"),
-                 fmt(r["p99_ms"], ".3f"), fmt(r["p99_over_p50"]), human_bytes(r["fast_weights_bytes"]),
-                 human_bytes(r["kv_cache_bytes"]),
-                 fmt(r["flops_per_step"] / 1e9 if r["flops_per_step"] else None, ".3f"),
-                 fmt(r["gflops"], ".1f"), fmt(r["pct_of_peak"], ".1f")]
+        cells = [
+            r["mixer"],
+            context_label(r["context"]),
+            str(r["n_steps"]),
+            fmt(r["p50_ms"], ".3f"),
+            fmt(r["p99_ms"], ".3f"),
+            fmt(r["p99_over_p50"]),
+            human_bytes(r["fast_weights_bytes"]),
+            human_bytes(r["kv_cache_bytes"]),
+            fmt(r["flops_per_step"] / 1e9 if r["flops_per_step"] else None, ".3f"),
+            fmt(r["gflops"], ".1f"),
+            fmt(r["pct_of_peak"], ".1f"),
+        ]
         if has_count:
             c = r.get("torch_counted_flops")
             cells.append(fmt(c / 1e9 if c else None, ".3f"))
         if has_crit:
             cells.append(fmt(r["criterion_median_ms"], ".3f"))
         L.append("| " + " | ".join(cells) + " |")
-    L += ["", "| mixer | context ratio (p50) | value | p50 monotonic in context |", "|---|---|---|---|"]
+    L += [
+        "",
+        "| mixer | context ratio (p50) | value | p50 monotonic in context |",
+        "|---|---|---|---|",
+    ]
     for m, s in mixers.items():
-        label = s["ratio_label"] + ("" if s["ratio_is_8k_1k"] else " (largest/smallest measured; 8K/1K absent)")
-        L.append(f"| {m} | {label} | {fmt(s['ratio'], '.3f')} | {'yes' if s['monotonic'] else 'no'} |")
+        label = s["ratio_label"] + (
+            "" if s["ratio_is_8k_1k"] else " (largest/smallest measured; 8K/1K absent)"
+        )
+        L.append(
+            f"| {m} | {label} | {fmt(s['ratio'], '.3f')} | {'yes' if s['monotonic'] else 'no'} |"
+        )
     L += ["", "## PyTorch and the engine, same checkpoint, same threads", ""]
     if torch_res is None:
         L.append("Not run (`--no-torch`).")
     else:
-        L.append(f"Method: {torch_res['method']}. torch {torch_res['torch_version']}, "
-                 f"{torch_res['threads']} thread(s); load average {torch_res['load_before'][0]:.2f} before, "
-                 f"{torch_res['load_after'][0]:.2f} after ({torch_res['wall_s']:.0f} s). "
-                 "The engine is timed through its Python binding (`robottt._engine.Policy.step`, "
-                 f"{torch_res.get('engine_module', '?')}: rebuild it with `maturin develop --release` to time "
-                 "the same code as the cargo bench).")
+        L.append(
+            f"Method: {torch_res['method']}. torch {torch_res['torch_version']}, "
+            f"{torch_res['threads']} thread(s); load average {torch_res['load_before'][0]:.2f} before, "
+            f"{torch_res['load_after'][0]:.2f} after ({torch_res['wall_s']:.0f} s). "
+            "The engine is timed through its Python binding (`robottt._engine.Policy.step`, "
+            f"{torch_res.get('engine_module', '?')}: rebuild it with `maturin develop --release` to time "
+            "the same code as the cargo bench)."
+        )
         if not torch_res.get("compile"):
             L.append("torch.compile: not run (--no-torch-compile).")
         elif torch_res.get("compile_error"):
             L.append(f"torch.compile: n/a ({torch_res['compile_error']}).")
         elif torch_res.get("compile_s"):
-            L.append("torch.compile (inductor, vl / cross_kv / head.evaluate compiled; compile time "
-                     + ", ".join(f"{m} {v:.0f} s" for m, v in torch_res["compile_s"].items()) + ", not timed).")
+            L.append(
+                "torch.compile (inductor, vl / cross_kv / head.evaluate compiled; compile time "
+                + ", ".join(f"{m} {v:.0f} s" for m, v in torch_res["compile_s"].items())
+                + ", not timed)."
+            )
         bench = {(r["mixer"], r["context"]): r["p50_ms"] for r in rows}
-        L += ["", "| mixer | context | eager p50 ms | compile p50 ms | engine p50 ms | eager/engine | "
-              "compile/engine | engine p50 in cargo bench | check (max rel err) |", "|---|---|---|---|---|---|---|---|---|"]
+        L += [
+            "",
+            "| mixer | context | eager p50 ms | compile p50 ms | engine p50 ms | eager/engine | "
+            "compile/engine | engine p50 in cargo bench | check (max rel err) |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for m, per in torch_res["results"].items():
             for c, r in per.items():
                 b = bench.get((m, int(c)))
                 errs = ", ".join(f"{k} {v:.1e}" for k, v in r["check_rel_err"].items())
                 errs += f"; from W0 instead: {r['check_rel_err_from_w0']:.1e}"
-                L.append(f"| {m} | {context_label(int(c))} | {fmt(r['eager_p50_ms'])} | "
-                         f"{fmt(r['compiled_p50_ms'], none='n/a')} | {fmt(r['engine_p50_ms'])} | "
-                         f"{ratio_cell(r['eager_over_engine'])} | {ratio_cell(r['compiled_over_engine'])} | "
-                         f"{fmt(b, '.2f', 'not measured')} | {'ok' if r['check_ok'] else '**FAILED**'} ({errs}) |")
+                L.append(
+                    f"| {m} | {context_label(int(c))} | {fmt(r['eager_p50_ms'])} | "
+                    f"{fmt(r['compiled_p50_ms'], none='n/a')} | {fmt(r['engine_p50_ms'])} | "
+                    f"{ratio_cell(r['eager_over_engine'])} | {ratio_cell(r['compiled_over_engine'])} | "
+                    f"{fmt(b, '.2f', 'not measured')} | {'ok' if r['check_ok'] else '**FAILED**'} ({errs}) |"
+                )
     L += ["", "## Targets (issue 8)", "", "| target | measured | |", "|---|---|---|"]
     for t in targets:
         L.append(f"| {t['target']} | {t['measured']} | {met_word(t['met'])} |")
@@ -524,8 +714,11 @@ def markdown(rows: list, mixers: dict, targets: list, machine: Optional[dict], t
     return "\n".join(L) + "\n"
 
 
-def plot(rows: list, mixers: dict, torch_res: Optional[dict], machine: Optional[dict], path: Path) -> None:
+def plot(
+    rows: list, mixers: dict, torch_res: Optional[dict], machine: Optional[dict], path: Path
+) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -535,14 +728,21 @@ def plot(rows: list, mixers: dict, torch_res: Optional[dict], machine: Optional[
         x = [r["context"] for r in rs]
         p50 = [r["p50_ms"] for r in rs]
         (line,) = ax.plot(x, p50, marker="o", label=f"{m} (p50; band to p99)")
-        ax.fill_between(x, p50, [r["p99_ms"] for r in rs], color=line.get_color(), alpha=0.2, linewidth=0)
+        ax.fill_between(
+            x, p50, [r["p99_ms"] for r in rs], color=line.get_color(), alpha=0.2, linewidth=0
+        )
     if torch_res is not None:
         for m, per in torch_res["results"].items():
             cs = sorted(int(c) for c in per)
-            for key, mark, name in (("eager", "s", "PyTorch eager"), ("compiled", "^", "torch.compile")):
+            for key, mark, name in (
+                ("eager", "s", "PyTorch eager"),
+                ("compiled", "^", "torch.compile"),
+            ):
                 ys = [per[str(c)].get(f"{key}_p50_ms") for c in cs]
                 if all(y is not None for y in ys):
-                    ax.plot(cs, ys, linestyle="--", marker=mark, color="gray", label=f"{name} {m} (p50)")
+                    ax.plot(
+                        cs, ys, linestyle="--", marker=mark, color="gray", label=f"{name} {m} (p50)"
+                    )
     ax.set_xscale("log", base=2)
     xs = sorted({r["context"] for r in rows})
     ax.set_xticks(xs, [context_label(c) for c in xs])
@@ -567,8 +767,10 @@ def add_flop_check(rows: list, notes: list) -> None:
     instr = {r.get("instruction") for r in rows}
     instruction = instr.pop() if len(instr) == 1 and None not in instr else BENCH_INSTRUCTION
     if None in {r.get("instruction") for r in rows}:
-        notes.append(f"FLOP check: the bench files name no instruction; counted with {BENCH_INSTRUCTION!r} "
-                     "(that of benches/policy_step.rs)")
+        notes.append(
+            f"FLOP check: the bench files name no instruction; counted with {BENCH_INSTRUCTION!r} "
+            "(that of benches/policy_step.rs)"
+        )
     counts = torch_flop_counts([(r["mixer"], r["context"]) for r in rows], instruction)
     off = []
     for r in rows:
@@ -582,23 +784,43 @@ def add_flop_check(rows: list, notes: list) -> None:
 
 
 def main(argv: Optional[list] = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true", help="the bench's smoke run (contexts 32..256)")
     ap.add_argument("--no-run", action="store_true", help="read the bench's files, do not run it")
-    ap.add_argument("--results-dir", type=Path, default=None, help="default <target>/latency_vs_context")
+    ap.add_argument(
+        "--results-dir", type=Path, default=None, help="default <target>/latency_vs_context"
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "benches" / "out")
-    ap.add_argument("--torch", action=argparse.BooleanOptionalAction, default=True,
-                    help="run the PyTorch comparison (default on)")
-    ap.add_argument("--torch-contexts", type=int, nargs="+", default=None,
-                    help="default 1024 8192 (quick: 32 256)")
+    ap.add_argument(
+        "--torch",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="run the PyTorch comparison (default on)",
+    )
+    ap.add_argument(
+        "--torch-contexts",
+        type=int,
+        nargs="+",
+        default=None,
+        help="default 1024 8192 (quick: 32 256)",
+    )
     ap.add_argument("--torch-mixers", nargs="+", default=["ttt_mlp"], choices=MIXERS)
-    ap.add_argument("--torch-steps", type=int, default=30, help="timed steps per implementation and context")
-    ap.add_argument("--torch-build", choices=("context", "step"), default="context",
-                    help="how the engine builds the context: context-only steps (one evaluation, the "
-                         "default) or full steps (about twice as long)")
+    ap.add_argument(
+        "--torch-steps", type=int, default=30, help="timed steps per implementation and context"
+    )
+    ap.add_argument(
+        "--torch-build",
+        choices=("context", "step"),
+        default="context",
+        help="how the engine builds the context: context-only steps (one evaluation, the "
+        "default) or full steps (about twice as long)",
+    )
     ap.add_argument("--torch-compile", action=argparse.BooleanOptionalAction, default=True)
-    ap.add_argument("--torch-tol", type=float, default=1e-4, help="state-transfer check, max rel err")
+    ap.add_argument(
+        "--torch-tol", type=float, default=1e-4, help="state-transfer check, max rel err"
+    )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
 
@@ -615,13 +837,25 @@ def main(argv: Optional[list] = None) -> int:
     if args.torch:
         threads = int((machine or {}).get("threads") or 1)
         ctxs = args.torch_contexts or ([32, 256] if args.quick else [1024, 8192])
-        torch_res = run_torch(args.torch_mixers, ctxs, threads, args.torch_steps, args.torch_build,
-                              args.torch_tol, args.torch_compile, progress=not args.no_progress)
+        torch_res = run_torch(
+            args.torch_mixers,
+            ctxs,
+            threads,
+            args.torch_steps,
+            args.torch_build,
+            args.torch_tol,
+            args.torch_compile,
+            progress=not args.no_progress,
+        )
         if not all(r["check_ok"] for per in torch_res["results"].values() for r in per.values()):
             notes.append("the state-transfer check failed at some point: its ratios are left out")
         add_flop_check(rows, notes)
 
-    few = [f"{r['mixer']} {context_label(r['context'])} ({r['n_steps']})" for r in rows if r["n_steps"] < 100]
+    few = [
+        f"{r['mixer']} {context_label(r['context'])} ({r['n_steps']})"
+        for r in rows
+        if r["n_steps"] < 100
+    ]
     if few:
         notes.append("fewer than 100 measured steps, so p99 is the slowest step: " + ", ".join(few))
     targets = evaluate_targets(rows, mixers, torch_res)
@@ -633,9 +867,17 @@ def main(argv: Optional[list] = None) -> int:
     except ImportError as e:
         notes.append(f"no plot: {e}")
         print(f"report.py: no plot ({e})", file=sys.stderr)
-    summary = {"generated_unix": time.time(), "host": platform.node(), "results_dir": str(results_dir),
-               "machine": machine, "points": rows, "mixers": mixers, "targets": targets, "torch": torch_res,
-               "notes": notes}
+    summary = {
+        "generated_unix": time.time(),
+        "host": platform.node(),
+        "results_dir": str(results_dir),
+        "machine": machine,
+        "points": rows,
+        "mixers": mixers,
+        "targets": targets,
+        "torch": torch_res,
+        "notes": notes,
+    }
     (args.out / "latency_vs_context.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(md)
     print(f"wrote {args.out / 'latency_vs_context.md'}, .png, .json")

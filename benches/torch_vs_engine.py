@@ -46,11 +46,16 @@ def main() -> None:
 
     rng = np.random.default_rng(0)
     s = cfg.image_size
-    obs = [{"images": rng.integers(0, 256, (cfg.n_cams, s, s, 3), dtype=np.uint8),
+    obs = [
+        {
+            "images": rng.integers(0, 256, (cfg.n_cams, s, s, 3), dtype=np.uint8),
             "state": rng.normal(size=cfg.state_dim).astype(np.float32),
             "noise": rng.normal(size=(cfg.horizon, cfg.action_dim)).astype(np.float32),
-            "instruction": "put the red part in the left socket", "is_first": t == 0}
-           for t in range(args.steps)]
+            "instruction": "put the red part in the left socket",
+            "is_first": t == 0,
+        }
+        for t in range(args.steps)
+    ]
     t_torch, t_eng, worst = [], [], 0.0
     with torch.inference_mode():
         for t, o in enumerate(obs):
@@ -65,8 +70,10 @@ def main() -> None:
             worst = max(worst, float(np.abs(ae - at).max() / max(np.abs(at).max(), 1e-12)))
     q = lambda xs, p: sorted(xs)[min(len(xs) - 1, int(math.ceil(p * len(xs))) - 1)] * 1e3  # noqa: E731
     tm, em = q(t_torch, 0.5), q(t_eng, 0.5)
-    print(f"{args.preset} {args.mixer}, {args.steps} steps, torch threads {torch.get_num_threads()}, "
-          f"engine 1 thread")
+    print(
+        f"{args.preset} {args.mixer}, {args.steps} steps, torch threads {torch.get_num_threads()}, "
+        f"engine 1 thread"
+    )
     print(f"pytorch eager : p50 {tm:7.2f} ms  p90 {q(t_torch, 0.9):7.2f} ms")
     print(f"rust engine   : p50 {em:7.2f} ms  p90 {q(t_eng, 0.9):7.2f} ms")
     print(f"ratio torch/engine (p50): {tm / em:.2f}x   (actions agree to {worst:.1e} relative)")

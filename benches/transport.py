@@ -62,7 +62,10 @@ def observations(n: int, seed: int = 0) -> list:
     # A few distinct frames, cycled: the copy cost is real, the generation is not timed.
     frames = [rng.integers(0, 256, (N_CAMS, SIDE, SIDE, 3), dtype=np.uint8) for _ in range(4)]
     state = np.linspace(0.1, 0.5, STATE_DIM, dtype=np.float32)
-    return [{"images": frames[i % len(frames)], "state": state, "instruction": "bench"} for i in range(n)]
+    return [
+        {"images": frames[i % len(frames)], "state": state, "instruction": "bench"}
+        for i in range(n)
+    ]
 
 
 def serve_binary() -> Path:
@@ -72,14 +75,17 @@ def serve_binary() -> Path:
     cargo = shutil.which("cargo")
     if cargo is None:
         raise SystemExit("cargo not found: build robottt-serve or set ROBOTTT_SERVE")
-    subprocess.run([cargo, "build", "-q", "--release", "--bin", "robottt-serve"], cwd=ROOT, check=True)
+    subprocess.run(
+        [cargo, "build", "-q", "--release", "--bin", "robottt-serve"], cwd=ROOT, check=True
+    )
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
     return target / "release" / "robottt-serve"
 
 
 RUST_LINE = re.compile(
     r"iceoryx2 round trip, Rust client, spin daemon (\d+) us client (\d+) us, n=(\d+): p50 ([\d.]+) us, "
-    r"p90 ([\d.]+) us, p99 ([\d.]+) us, max ([\d.]+) us \(([\d.]+) s, ([\d.]+) s CPU\)")
+    r"p90 ([\d.]+) us, p99 ([\d.]+) us, max ([\d.]+) us \(([\d.]+) s, ([\d.]+) s CPU\)"
+)
 
 
 def parse_rust_lines(text: str) -> dict:
@@ -88,8 +94,14 @@ def parse_rust_lines(text: str) -> dict:
     for m in RUST_LINE.finditer(text):
         d, c, n = int(m[1]), int(m[2]), int(m[3])
         p50, p90, p99, mx, _wall, cpu = (float(m[i]) for i in range(4, 10))
-        out[str(d) if d == c else f"{d}:{c}"] = {"n": n, "p50_us": p50, "p90_us": p90, "p99_us": p99, "max_us": mx,
-                           "cpu_us_per_rtt": cpu / max(n, 1) * 1e6}
+        out[str(d) if d == c else f"{d}:{c}"] = {
+            "n": n,
+            "p50_us": p50,
+            "p90_us": p90,
+            "p99_us": p99,
+            "max_us": mx,
+            "cpu_us_per_rtt": cpu / max(n, 1) * 1e6,
+        }
     return out
 
 
@@ -105,7 +117,9 @@ def bench_rust_client(n: int, spins: list) -> dict:
         raise SystemExit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
     runs = parse_rust_lines(r.stdout)
     if len(runs) != len(spins):
-        raise SystemExit(f"expected {len(spins)} result lines from benches/transport.rs, got:\n{r.stdout}")
+        raise SystemExit(
+            f"expected {len(spins)} result lines from benches/transport.rs, got:\n{r.stdout}"
+        )
     return runs
 
 
@@ -120,13 +134,38 @@ def bench_iceoryx2(n: int, warmup: int, spin_us: int, client_spin_us: int) -> tu
 
     robot = f"bench-{uuid.uuid4().hex[:8]}"
     proc = subprocess.Popen(
-        [str(serve_binary()), "--policy", "null", "--robot", robot, "--null-cameras", str(N_CAMS),
-         "--null-image-size", str(SIDE), "--null-state-dim", str(STATE_DIM), "--null-horizon", str(HORIZON),
-         "--stats-every-s", "0", "--max-velocity", "10", "--max-gripper-step", "1", "--spin-us", str(spin_us)],
-        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        [
+            str(serve_binary()),
+            "--policy",
+            "null",
+            "--robot",
+            robot,
+            "--null-cameras",
+            str(N_CAMS),
+            "--null-image-size",
+            str(SIDE),
+            "--null-state-dim",
+            str(STATE_DIM),
+            "--null-horizon",
+            str(HORIZON),
+            "--stats-every-s",
+            "0",
+            "--max-velocity",
+            "10",
+            "--max-gripper-step",
+            "1",
+            "--spin-us",
+            str(spin_us),
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(line.rstrip() for line in proc.stderr), daemon=True)
+    reader = threading.Thread(
+        target=lambda: lines.extend(line.rstrip() for line in proc.stderr), daemon=True
+    )
     reader.start()
     deadline = time.monotonic() + 60
     while not any("ready" in line for line in lines):
@@ -163,9 +202,20 @@ def bench_websocket(n: int, warmup: int) -> dict:
     from ws_peer import WsClient
 
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "benches" / "ws_peer.py"), "--port", "0",
-         "--horizon", str(HORIZON), "--action-dim", str(ACTION_DIM)],
-        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        [
+            sys.executable,
+            str(ROOT / "benches" / "ws_peer.py"),
+            "--port",
+            "0",
+            "--horizon",
+            str(HORIZON),
+            "--action-dim",
+            str(ACTION_DIM),
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
     )
     line = proc.stdout.readline()
     m = re.match(r"listening 127\.0\.0\.1:(\d+)", line)
@@ -180,7 +230,9 @@ def bench_websocket(n: int, warmup: int) -> dict:
             if i == warmup:
                 cpu0 = cpu_s(os.getpid()) + cpu_s(proc.pid)
             t0 = time.perf_counter_ns()
-            chunk = client.infer({"images": o["images"], "state": o["state"], "prompt": o["instruction"]})
+            chunk = client.infer(
+                {"images": o["images"], "state": o["state"], "prompt": o["instruction"]}
+            )
             t1 = time.perf_counter_ns()
             if chunk.shape != (HORIZON, ACTION_DIM):
                 raise SystemExit(f"bad answer from ws_peer: {chunk.shape}")
@@ -201,12 +253,20 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5000, help="timed round trips per transport")
     p.add_argument("--warmup", type=int, default=500)
-    p.add_argument("--spin-us", default="0,200",
-                   help="comma-separated spin budgets (us), DAEMON[:CLIENT] (the client's defaults to the "
-                        "daemon's), one iceoryx2 run each")
-    p.add_argument("--rust-n", type=int, default=20000, help="timed round trips of the Rust client per spin")
-    p.add_argument("--no-rust-client", action="store_true",
-                   help="skip the Rust client (benches/transport.rs, built with cargo bench)")
+    p.add_argument(
+        "--spin-us",
+        default="0,200",
+        help="comma-separated spin budgets (us), DAEMON[:CLIENT] (the client's defaults to the "
+        "daemon's), one iceoryx2 run each",
+    )
+    p.add_argument(
+        "--rust-n", type=int, default=20000, help="timed round trips of the Rust client per spin"
+    )
+    p.add_argument(
+        "--no-rust-client",
+        action="store_true",
+        help="skip the Rust client (benches/transport.rs, built with cargo bench)",
+    )
     p.add_argument("--json", type=Path, help="also write the figures here")
     a = p.parse_args(argv)
     spins = [v.strip() for v in a.spin_us.split(",")]
@@ -221,29 +281,48 @@ def main(argv=None) -> int:
     for s, r in rust.items():
         rows.append((f"iceoryx2 (Rust client), spin {s} us", r))
     for s, (ice, daemon) in runs.items():
-        rows += [(f"iceoryx2 (Python client), spin {s} us", ice), ("  daemon receive->publish", daemon)]
+        rows += [
+            (f"iceoryx2 (Python client), spin {s} us", ice),
+            ("  daemon receive->publish", daemon),
+        ]
     rows.append(("websocket+msgpack (openpi-style, loopback)", ws))
-    print(f"transport round trip, 3 x {SIDE}x{SIDE} rgb8 + {STATE_DIM}-D state -> {HORIZON}x{ACTION_DIM} f32, "
-          f"null policy, n={a.n}, load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(
+        f"transport round trip, 3 x {SIDE}x{SIDE} rgb8 + {STATE_DIM}-D state -> {HORIZON}x{ACTION_DIM} f32, "
+        f"null policy, n={a.n}, load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
+    )
     print(f"{'':46s} {'p50':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s} {'cpu/rtt':>9s}  (us)")
     for name, r in rows:
         cpu = f"{r['cpu_us_per_rtt']:9.1f}" if "cpu_us_per_rtt" in r else f"{'':9s}"
-        print(f"{name:46s} {r['p50_us']:9.1f} {r['p90_us']:9.1f} {r['p99_us']:9.1f} {r['max_us']:9.1f} {cpu}")
+        print(
+            f"{name:46s} {r['p50_us']:9.1f} {r['p90_us']:9.1f} {r['p99_us']:9.1f} {r['max_us']:9.1f} {cpu}"
+        )
     ratio = {}
     for s, (ice, _) in runs.items():
         ratio[s] = {"p50": ws["p50_us"] / ice["p50_us"], "p99": ws["p99_us"] / ice["p99_us"]}
-        print(f"websocket / iceoryx2 Python client (spin {s} us): p50 {ratio[s]['p50']:.1f}x, "
-              f"p99 {ratio[s]['p99']:.1f}x")
+        print(
+            f"websocket / iceoryx2 Python client (spin {s} us): p50 {ratio[s]['p50']:.1f}x, "
+            f"p99 {ratio[s]['p99']:.1f}x"
+        )
     rust_ratio = {}
     for s, r in rust.items():
         rust_ratio[s] = {"p50": ws["p50_us"] / r["p50_us"], "p99": ws["p99_us"] / r["p99_us"]}
-        print(f"websocket / iceoryx2 Rust client (spin {s} us): p50 {rust_ratio[s]['p50']:.1f}x, "
-              f"p99 {rust_ratio[s]['p99']:.1f}x; p99 {r['p99_us']:.1f} us "
-              f"({'meets' if r['p99_us'] <= 100 else 'misses'} the 100 us target)")
+        print(
+            f"websocket / iceoryx2 Rust client (spin {s} us): p50 {rust_ratio[s]['p50']:.1f}x, "
+            f"p99 {rust_ratio[s]['p99']:.1f}x; p99 {r['p99_us']:.1f} us "
+            f"({'meets' if r['p99_us'] <= 100 else 'misses'} the 100 us target)"
+        )
     if a.json:
-        out = {"load_average": load, "websocket": ws,
-               "iceoryx2": {s: {"round_trip": ice, "daemon": d, "ratio": ratio[s]} for s, (ice, d) in runs.items()},
-               "iceoryx2_rust_client": {s: {"round_trip": r, "ratio": rust_ratio[s]} for s, r in rust.items()}}
+        out = {
+            "load_average": load,
+            "websocket": ws,
+            "iceoryx2": {
+                s: {"round_trip": ice, "daemon": d, "ratio": ratio[s]}
+                for s, (ice, d) in runs.items()
+            },
+            "iceoryx2_rust_client": {
+                s: {"round_trip": r, "ratio": rust_ratio[s]} for s, r in rust.items()
+            },
+        }
         a.json.write_text(json.dumps(out, indent=2))
     return 0
 

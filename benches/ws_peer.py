@@ -27,7 +27,12 @@ def _pack_default(obj):
         if obj.dtype.kind not in "biuf":
             raise TypeError(f"cannot pack arrays of dtype {obj.dtype}")
         arr = np.ascontiguousarray(obj)
-        return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
+        return {
+            b"__ndarray__": True,
+            b"data": arr.tobytes(),
+            b"dtype": arr.dtype.str,
+            b"shape": list(arr.shape),
+        }
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot pack {type(obj).__name__}")

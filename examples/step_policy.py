@@ -41,18 +41,28 @@ def main() -> None:
     s = cfg["image_size"]
     lat = []
     for t in range(100):
-        obs = {"images": rng.integers(0, 256, (cfg["n_cams"], s, s, 3), dtype=np.uint8),
-               "state": np.zeros(cfg["state_dim"], dtype=np.float32),
-               "instruction": "put the red part in the left socket", "is_first": t == 0}
+        obs = {
+            "images": rng.integers(0, 256, (cfg["n_cams"], s, s, 3), dtype=np.uint8),
+            "state": np.zeros(cfg["state_dim"], dtype=np.float32),
+            "instruction": "put the red part in the left socket",
+            "is_first": t == 0,
+        }
         t0 = time.perf_counter()
         chunk = policy.step(obs)
         lat.append((time.perf_counter() - t0) * 1e6)
     lat.sort()
-    print(f"100 steps, context {policy.context_len}: p50 {lat[49]:.0f} µs, p99 {lat[98]:.0f} µs; "
-          f"chunk {chunk.shape}")
+    print(
+        f"100 steps, context {policy.context_len}: p50 {lat[49]:.0f} µs, p99 {lat[98]:.0f} µs; "
+        f"chunk {chunk.shape}"
+    )
     try:
-        policy.step({"images": np.zeros((1, 2, 2, 3), np.uint8), "state": np.zeros(3, np.float32),
-                     "instruction": ""})
+        policy.step(
+            {
+                "images": np.zeros((1, 2, 2, 3), np.uint8),
+                "state": np.zeros(3, np.float32),
+                "instruction": "",
+            }
+        )
     except robottt.ObservationError as e:
         print(f"a malformed observation is an error, not a crash: {e}")
 

@@ -234,7 +234,9 @@ def _check_seed(seed) -> Optional[int]:
     if seed is None:
         return None
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
-        raise ValueError(f"seed must be an int in [0, 2**64) or None, got {type(seed).__name__} {seed!r}")
+        raise ValueError(
+            f"seed must be an int in [0, 2**64) or None, got {type(seed).__name__} {seed!r}"
+        )
     seed = int(seed)
     if not 0 <= seed < 1 << 64:
         raise ValueError(f"seed must be in [0, 2**64), got {seed}")
@@ -279,7 +281,9 @@ class RobotClient:
     the action event. Use as a context manager or call :meth:`close`.
     """
 
-    def __init__(self, robot: str = "yam-bimanual", *, timeout: float = 5.0, spin_us: float = DEFAULT_SPIN_US):
+    def __init__(
+        self, robot: str = "yam-bimanual", *, timeout: float = 5.0, spin_us: float = DEFAULT_SPIN_US
+    ):
         if timeout <= 0:
             raise ValueError(f"timeout must be positive, got {timeout}")
         if not 0 <= spin_us <= 100_000:
@@ -307,7 +311,13 @@ class RobotClient:
             .user_header(ObservationHeader)
             .open_or_create()
         )
-        self._obs_notifier = self._node.service_builder(obs_name).event().open_or_create().notifier_builder().create()
+        self._obs_notifier = (
+            self._node.service_builder(obs_name)
+            .event()
+            .open_or_create()
+            .notifier_builder()
+            .create()
+        )
         act_name = _service_name(self._names["action"])
         self._act_sub = (
             self._node.service_builder(act_name)
@@ -317,7 +327,13 @@ class RobotClient:
             .subscriber_builder()
             .create()
         )
-        self._act_listener = self._node.service_builder(act_name).event().open_or_create().listener_builder().create()
+        self._act_listener = (
+            self._node.service_builder(act_name)
+            .event()
+            .open_or_create()
+            .listener_builder()
+            .create()
+        )
         ctl_name = _service_name(self._names["control"])
         self._ctl_client = (
             self._node.service_builder(ctl_name)
@@ -337,7 +353,9 @@ class RobotClient:
             if self._obs_pub is not None:
                 self._obs_pub.delete()
             size = max(n, 1)
-            self._obs_pub = self._obs_service.publisher_builder().initial_max_slice_len(size).create()
+            self._obs_pub = (
+                self._obs_service.publisher_builder().initial_max_slice_len(size).create()
+            )
             self._obs_pub_len = size
         return self._obs_pub
 
@@ -352,17 +370,23 @@ class RobotClient:
         state = obs.get("state")
         if state is None:
             if not context_only:
-                raise ValueError("observation has no 'state' (only a context-only observation may omit it)")
+                raise ValueError(
+                    "observation has no 'state' (only a context-only observation may omit it)"
+                )
             state = np.zeros(0, dtype=np.float32)
         state = np.ascontiguousarray(state, dtype=np.float32).reshape(-1)
         if state.size > STATE_CAPACITY:
-            raise ValueError(f"state has {state.size} values, the header holds at most {STATE_CAPACITY}")
+            raise ValueError(
+                f"state has {state.size} values, the header holds at most {STATE_CAPACITY}"
+            )
         h = ObservationHeader()
         h.stamp_ns = int(obs.get("stamp_ns", time.monotonic_ns()))
         if obs.get("is_first", False):
             self.episode_id += 1
         h.episode_id = self.episode_id
-        h.flags = (FLAG_IS_FIRST if obs.get("is_first", False) else 0) | (FLAG_CONTEXT_ONLY if context_only else 0)
+        h.flags = (FLAG_IS_FIRST if obs.get("is_first", False) else 0) | (
+            FLAG_CONTEXT_ONLY if context_only else 0
+        )
         h.state_dim = state.size
         ctypes.memmove(h.state, state.ctypes.data, state.nbytes)
         h.n_cams, h.height, h.width = (int(v) for v in images.shape[:3])
@@ -377,7 +401,9 @@ class RobotClient:
         seq = header.seq = self._seq
         publisher = self._publisher(data.size)
         sample = publisher.loan_slice_uninit(data.size)
-        ctypes.memmove(sample.user_header_ptr, ctypes.byref(header), ctypes.sizeof(ObservationHeader))
+        ctypes.memmove(
+            sample.user_header_ptr, ctypes.byref(header), ctypes.sizeof(ObservationHeader)
+        )
         if data.size:
             ctypes.memmove(sample.payload_ptr, data.ctypes.data, data.size)
         sample.assume_init().send()
@@ -450,12 +476,21 @@ class RobotClient:
         chunk = None
         if n:
             if n != h.horizon * h.action_dim:
-                raise DaemonError(f"action payload has {n} values, header says {h.horizon}x{h.action_dim}")
+                raise DaemonError(
+                    f"action payload has {n} values, header says {h.horizon}x{h.action_dim}"
+                )
             values = (ctypes.c_float * n).from_address(sample.payload_ptr)
             chunk = np.ctypeslib.as_array(values).reshape(h.horizon, h.action_dim).copy()
         elif h.status == STATUS_OK:
             raise DaemonError("an ok action without a chunk")
-        return Reply(int(h.seq), int(h.observation_seq), int(h.status), int(h.reason), int(h.latency_ns), chunk)
+        return Reply(
+            int(h.seq),
+            int(h.observation_seq),
+            int(h.status),
+            int(h.reason),
+            int(h.latency_ns),
+            chunk,
+        )
 
     # ---- control ----------------------------------------------------------------------
 
@@ -463,7 +498,9 @@ class RobotClient:
         self._check_open()
         raw = path.encode("utf-8")
         if len(raw) > TEXT_CAPACITY:
-            raise ValueError(f"path is {len(raw)} bytes in UTF-8, the request holds at most {TEXT_CAPACITY}")
+            raise ValueError(
+                f"path is {len(raw)} bytes in UTF-8, the request holds at most {TEXT_CAPACITY}"
+            )
         req = ControlRequest()
         req.command = command
         req.path_len = len(raw)
@@ -478,7 +515,9 @@ class RobotClient:
             response = pending.receive()
             if response is not None:
                 r = response.payload().contents
-                msg = bytes(r.message[: min(r.message_len, TEXT_CAPACITY)]).decode("utf-8", "replace")
+                msg = bytes(r.message[: min(r.message_len, TEXT_CAPACITY)]).decode(
+                    "utf-8", "replace"
+                )
                 out = {
                     "command": int(r.command),
                     "status": int(r.status),

@@ -57,8 +57,15 @@ class DemoConfig:
     # The interlock holds the arms at home through the cue and the delay; the policy acts
     # through the wait (its chunks planned there reach into the act phase), so the memory
     # is asked for at every delay step.
-    task_kwargs: dict = field(default_factory=lambda: {"n_targets": 4, "cue_steps": 5, "delay_steps": 8,
-                                                       "pad_slots": [3, 0, 11, 8], "cue_halo": 0.15})
+    task_kwargs: dict = field(
+        default_factory=lambda: {
+            "n_targets": 4,
+            "cue_steps": 5,
+            "delay_steps": 8,
+            "pad_slots": [3, 0, 11, 8],
+            "cue_halo": 0.15,
+        }
+    )
     train_episodes: int = 64
     data_seed: int = 0
     config: str = "tiny"
@@ -73,9 +80,17 @@ class DemoConfig:
     # 1000 steps (cosine to the end): with this recipe the cue is read and kept between
     # steps 600 and 800 (docs/demo.md); a 1000-step plan's checkpoint at 800 already went
     # to the right pad in 49 of 50 episodes, its end in 50 of 50.
-    config_overrides: dict = field(default_factory=lambda: {"d_model": 64, "n_heads": 2, "vl_layers": 1,
-                                                            "n_registers": 2, "horizon": 16, "gate_init": 0.5,
-                                                            "state_advance": "first"})
+    config_overrides: dict = field(
+        default_factory=lambda: {
+            "d_model": 64,
+            "n_heads": 2,
+            "vl_layers": 1,
+            "n_registers": 2,
+            "horizon": 16,
+            "gate_init": 0.5,
+            "state_advance": "first",
+        }
+    )
     context: int = 32
     segment: int = 32
     steps: int = 1000
@@ -96,8 +111,16 @@ class DemoConfig:
 
     def __post_init__(self) -> None:
         problems = []
-        for name in ("train_episodes", "context", "segment", "steps", "batch_size", "eval_episodes", "execute",
-                     "workers"):
+        for name in (
+            "train_episodes",
+            "context",
+            "segment",
+            "steps",
+            "batch_size",
+            "eval_episodes",
+            "execute",
+            "workers",
+        ):
             if int(getattr(self, name)) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
         if problems:
@@ -105,6 +128,7 @@ class DemoConfig:
 
 
 # ---- content keys ------------------------------------------------------------------------
+
 
 def _source_hash(*packages: str) -> str:
     """sha256 over the .py files of the named robottt subpackages/modules (sorted by path)."""
@@ -124,9 +148,16 @@ def _key(obj) -> str:
 
 
 def data_spec(cfg: DemoConfig) -> dict:
-    return {"task": cfg.task, "task_kwargs": cfg.task_kwargs, "episodes": cfg.train_episodes, "seed": cfg.data_seed,
-            "cameras": ["top"], "image_size": _preset_image_size(cfg), "variant": "plain",
-            "sim_source": _source_hash("sim", "data")}
+    return {
+        "task": cfg.task,
+        "task_kwargs": cfg.task_kwargs,
+        "episodes": cfg.train_episodes,
+        "seed": cfg.data_seed,
+        "cameras": ["top"],
+        "image_size": _preset_image_size(cfg),
+        "variant": "plain",
+        "sim_source": _source_hash("sim", "data"),
+    }
 
 
 def _preset_image_size(cfg: DemoConfig) -> int:
@@ -136,12 +167,23 @@ def _preset_image_size(cfg: DemoConfig) -> int:
 
 
 def train_args(cfg: DemoConfig, mixer: str) -> dict:
-    return {"config": cfg.config, "mixer": mixer, "config_overrides": cfg.config_overrides, "context": cfg.context,
-            "segment": cfg.segment, "steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr,
-            "warmup": cfg.warmup, "seed": cfg.train_seed, "compile": cfg.compile}
+    return {
+        "config": cfg.config,
+        "mixer": mixer,
+        "config_overrides": cfg.config_overrides,
+        "context": cfg.context,
+        "segment": cfg.segment,
+        "steps": cfg.steps,
+        "batch_size": cfg.batch_size,
+        "lr": cfg.lr,
+        "warmup": cfg.warmup,
+        "seed": cfg.train_seed,
+        "compile": cfg.compile,
+    }
 
 
 # ---- stages --------------------------------------------------------------------------------
+
 
 def _banner(msg: str) -> None:
     print(f"\n== {msg}", flush=True)
@@ -159,10 +201,15 @@ def capabilities() -> dict:
         caps["engine"] = str(e)
     try:
         mod = importlib.import_module("robottt.episode_log")
-        caps["episode_log"] = None if all(hasattr(mod, f) for f in ("write_episode", "read_episode")) else \
-            "robottt.episode_log lacks write_episode/read_episode"
+        caps["episode_log"] = (
+            None
+            if all(hasattr(mod, f) for f in ("write_episode", "read_episode"))
+            else "robottt.episode_log lacks write_episode/read_episode"
+        )
     except Exception as e:  # ImportError, or a module that does not match the built engine
-        caps["episode_log"] = f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e})"
+        caps["episode_log"] = (
+            f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e})"
+        )
     try:
         daemon_client_class()  # the client only; whether robottt-serve answers is checked at stage 5
         caps["daemon client"] = None
@@ -177,8 +224,11 @@ def stage_record(cfg: DemoConfig, cache: Path, caps: dict) -> dict:
     spec = data_spec(cfg)
     key = _key(spec)
     if caps["episode_log"] is not None:
-        print(f"episode log unavailable ({caps['episode_log']}): each trainer records the same "
-              f"{cfg.train_episodes} seeded episodes in memory; nothing is written or cached", flush=True)
+        print(
+            f"episode log unavailable ({caps['episode_log']}): each trainer records the same "
+            f"{cfg.train_episodes} seeded episodes in memory; nothing is written or cached",
+            flush=True,
+        )
         return {"mode": "memory", "spec": spec, "key": key, "dir": None}
     d = cache / f"data-{key}"
     marker = d / "complete.json"
@@ -189,13 +239,26 @@ def stage_record(cfg: DemoConfig, cache: Path, caps: dict) -> dict:
 
     if d.exists():
         shutil.rmtree(d)
-    res = record(cfg.task, cfg.train_episodes, d, seed=cfg.data_seed, workers=cfg.workers,
-                 cameras=tuple(spec["cameras"]), image_size=spec["image_size"], progress=cfg.progress,
-                 **cfg.task_kwargs)
+    res = record(
+        cfg.task,
+        cfg.train_episodes,
+        d,
+        seed=cfg.data_seed,
+        workers=cfg.workers,
+        cameras=tuple(spec["cameras"]),
+        image_size=spec["image_size"],
+        progress=cfg.progress,
+        **cfg.task_kwargs,
+    )
     ok = sum(r[1] for r in res)
     if ok < len(res):
-        print(f"note: the expert failed {len(res) - ok} of {len(res)} episodes; they stay in the data", flush=True)
-    marker.write_text(json.dumps({"spec": spec, "expert_success": ok, "steps": sum(r[2] for r in res)}, indent=2))
+        print(
+            f"note: the expert failed {len(res) - ok} of {len(res)} episodes; they stay in the data",
+            flush=True,
+        )
+    marker.write_text(
+        json.dumps({"spec": spec, "expert_success": ok, "steps": sum(r[2] for r in res)}, indent=2)
+    )
     return {"mode": "mcap", "spec": spec, "key": key, "dir": str(d)}
 
 
@@ -203,10 +266,17 @@ def _memory_episodes(spec: dict):
     from robottt.sim import make
     from robottt.sim.record import record_episode
 
-    env = make(spec["task"], seed=0, cameras=tuple(spec["cameras"]), image_size=spec["image_size"],
-               **spec["task_kwargs"])
+    env = make(
+        spec["task"],
+        seed=0,
+        cameras=tuple(spec["cameras"]),
+        image_size=spec["image_size"],
+        **spec["task_kwargs"],
+    )
     try:
-        return [record_episode(spec["task"], spec["seed"] + i, env=env) for i in range(spec["episodes"])]
+        return [
+            record_episode(spec["task"], spec["seed"] + i, env=env) for i in range(spec["episodes"])
+        ]
     finally:
         env.close()
 
@@ -250,7 +320,12 @@ def stage_train(cfg: DemoConfig, cache: Path, data: dict, on_core_free=None) -> 
         targs = train_args(cfg, mixer)
         d = cache / f"train-{mixer}-{_key({'data': data['key'], 'train': targs, 'src': src})}"
         done = (d / "model.safetensors").exists() and (d / "summary.json").exists()
-        runs[mixer] = {"dir": str(d), "checkpoint": str(d / "model.safetensors"), "cached": done, "targs": targs}
+        runs[mixer] = {
+            "dir": str(d),
+            "checkpoint": str(d / "model.safetensors"),
+            "cached": done,
+            "targs": targs,
+        }
     todo = [m for m in MIXERS if not runs[m]["cached"]]
     for m in MIXERS:
         if runs[m]["cached"]:
@@ -259,14 +334,28 @@ def stage_train(cfg: DemoConfig, cache: Path, data: dict, on_core_free=None) -> 
     ctx = mp.get_context("spawn")
     for m in todo:
         Path(runs[m]["dir"]).mkdir(parents=True, exist_ok=True)
-        p = ctx.Process(target=_train_worker, args=(runs[m]["dir"], runs[m]["targs"], data), name=f"train-{m}")
+        p = ctx.Process(
+            target=_train_worker, args=(runs[m]["dir"], runs[m]["targs"], data), name=f"train-{m}"
+        )
         p.start()
         procs[m] = p
     if procs:
-        print(f"training {', '.join(procs)} in parallel ({cfg.steps} steps, batch {cfg.batch_size}, T={cfg.context}); "
-              f"logs: <run>/train.log", flush=True)
-    bars = {m: tqdm(total=cfg.steps, desc=f"train {m:8s}", position=i, unit="step", dynamic_ncols=True,
-                    disable=not cfg.progress) for i, m in enumerate(procs)}
+        print(
+            f"training {', '.join(procs)} in parallel ({cfg.steps} steps, batch {cfg.batch_size}, T={cfg.context}); "
+            f"logs: <run>/train.log",
+            flush=True,
+        )
+    bars = {
+        m: tqdm(
+            total=cfg.steps,
+            desc=f"train {m:8s}",
+            position=i,
+            unit="step",
+            dynamic_ncols=True,
+            disable=not cfg.progress,
+        )
+        for i, m in enumerate(procs)
+    }
     while procs:
         time.sleep(2.0)
         for m in list(procs):
@@ -284,7 +373,9 @@ def stage_train(cfg: DemoConfig, cache: Path, data: dict, on_core_free=None) -> 
                     for other in procs.values():
                         other.terminate()
                     tail = (Path(runs[m]["dir"]) / "train.log").read_text()[-3000:]
-                    raise RuntimeError(f"training {m} failed (exit {code}); end of its log:\n{tail}")
+                    raise RuntimeError(
+                        f"training {m} failed (exit {code}); end of its log:\n{tail}"
+                    )
                 if procs and on_core_free is not None:
                     on_core_free()  # one trainer left: a core is idle until it ends
                     on_core_free = None
@@ -293,7 +384,9 @@ def stage_train(cfg: DemoConfig, cache: Path, data: dict, on_core_free=None) -> 
         if not Path(runs[m]["checkpoint"]).exists():
             raise RuntimeError(f"training {m} ended without {runs[m]['checkpoint']}")
         recs = read_jsonl(Path(runs[m]["dir"]) / "metrics.jsonl")
-        runs[m]["seconds"] = float(recs[-1]["elapsed_s"]) if recs else float(summary.get("seconds", 0.0))
+        runs[m]["seconds"] = (
+            float(recs[-1]["elapsed_s"]) if recs else float(summary.get("seconds", 0.0))
+        )
         runs[m]["final_loss"] = summary.get("final_loss")
     return runs
 
@@ -308,23 +401,44 @@ def stage_export_check(runs: dict) -> None:
 
 
 def _eval_key(cfg: DemoConfig, ckpt: Path, via_daemon: bool) -> str:
-    eargs = {"task": cfg.task, "task_kwargs": cfg.task_kwargs, "episodes": cfg.eval_episodes,
-             "seed": cfg.eval_seed, "execute": cfg.execute, "via_daemon": via_daemon}
+    eargs = {
+        "task": cfg.task,
+        "task_kwargs": cfg.task_kwargs,
+        "episodes": cfg.eval_episodes,
+        "seed": cfg.eval_seed,
+        "execute": cfg.execute,
+        "via_daemon": via_daemon,
+    }
     if via_daemon:
         from robottt.rollout.serve import SIM_GUARD_ARGS
 
         eargs["serve_args"] = list(SIM_GUARD_ARGS) + ["--seed", str(cfg.serve_seed)]
-    return _key({"ckpt": hashlib.sha256(ckpt.read_bytes()).hexdigest(), "eval": eargs,
-                 "src": _source_hash("rollout", "sim", "model")})
+    return _key(
+        {
+            "ckpt": hashlib.sha256(ckpt.read_bytes()).hexdigest(),
+            "eval": eargs,
+            "src": _source_hash("rollout", "sim", "model"),
+        }
+    )
 
 
-def _evaluate_one(cfg: DemoConfig, ckpt: Path, d: Path, m: str, via_daemon: bool, robots=None) -> dict:
+def _evaluate_one(
+    cfg: DemoConfig, ckpt: Path, d: Path, m: str, via_daemon: bool, robots=None
+) -> dict:
     from robottt.rollout.evaluate import evaluate, write_results
     from robottt.sim import viewer
 
-    kw = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute=cfg.execute, workers=cfg.workers,
-              out_dir=d, task_kwargs=cfg.task_kwargs, keep_episodes=True, progress=cfg.progress,
-              desc=f"eval {m}{' (daemon)' if via_daemon else ''}")
+    kw = dict(
+        episodes=cfg.eval_episodes,
+        seed=cfg.eval_seed,
+        execute=cfg.execute,
+        workers=cfg.workers,
+        out_dir=d,
+        task_kwargs=cfg.task_kwargs,
+        keep_episodes=True,
+        progress=cfg.progress,
+        desc=f"eval {m}{' (daemon)' if via_daemon else ''}",
+    )
     res = evaluate(ckpt, cfg.task, via_daemon=via_daemon, robots=robots, **kw)
     episodes = res.pop("_episodes")
     write_results(res, d / "results.json")
@@ -355,13 +469,19 @@ def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict, prebuil
         ckpt = Path(runs[m]["checkpoint"])
         want_daemon = m == "ttt_mlp"
         if want_daemon and caps["daemon client"] is not None:
-            print(f"daemon client unavailable ({caps['daemon client']}); evaluating {m} in process", flush=True)
+            print(
+                f"daemon client unavailable ({caps['daemon client']}); evaluating {m} in process",
+                flush=True,
+            )
             want_daemon = False
         if want_daemon:
             d = cache / f"eval-{m}-daemon-{_eval_key(cfg, ckpt, True)}"
             cached = _cached_eval(d)
             if cached is not None:
-                print(f"reusing {m} evaluation {d / 'results.json'} (through robottt-serve)", flush=True)
+                print(
+                    f"reusing {m} evaluation {d / 'results.json'} (through robottt-serve)",
+                    flush=True,
+                )
                 out[m] = cached
                 continue
             try:
@@ -369,8 +489,11 @@ def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict, prebuil
                 out[m]["eval_dir"] = str(d)
                 continue
             except (DriverUnavailable, _daemon_errors()) as e:
-                print(f"robottt-serve unavailable: {type(e).__name__}: {e}\n-> evaluating {m} in process instead "
-                      f"(results.json says \"via_daemon\": false)", flush=True)
+                print(
+                    f"robottt-serve unavailable: {type(e).__name__}: {e}\n-> evaluating {m} in process instead "
+                    f'(results.json says "via_daemon": false)',
+                    flush=True,
+                )
         d = cache / f"eval-{m}-{_eval_key(cfg, ckpt, False)}"
         cached = _cached_eval(d)
         if cached is not None:
@@ -402,19 +525,34 @@ def _evaluate_via_daemon(cfg: DemoConfig, ckpt: Path, d: Path, m: str, prebuild=
         t = time.perf_counter()
         print("waiting for the background build of robottt-serve", flush=True)
         prebuild.wait()
-        print(f"  done in {time.perf_counter() - t:.0f} s (exit status {prebuild.returncode})", flush=True)
+        print(
+            f"  done in {time.perf_counter() - t:.0f} s (exit status {prebuild.returncode})",
+            flush=True,
+        )
     exe = serve_binary(quiet=not cfg.progress)
     n = min(cfg.workers, cfg.eval_episodes)
     t = time.perf_counter()
-    print(f"starting {n} robottt-serve daemon(s) with {ckpt} (one per rollout worker; logs in {d / 'daemon_logs'})",
-          flush=True)
-    with serve_many(exe, ckpt, n, log_dir=d / "daemon_logs", seed=cfg.serve_seed, prefix="demo") as daemons:
-        print(f"  ready in {time.perf_counter() - t:.1f} s: robots {', '.join(x.robot for x in daemons)}", flush=True)
+    print(
+        f"starting {n} robottt-serve daemon(s) with {ckpt} (one per rollout worker; logs in {d / 'daemon_logs'})",
+        flush=True,
+    )
+    with serve_many(
+        exe, ckpt, n, log_dir=d / "daemon_logs", seed=cfg.serve_seed, prefix="demo"
+    ) as daemons:
+        print(
+            f"  ready in {time.perf_counter() - t:.1f} s: robots {', '.join(x.robot for x in daemons)}",
+            flush=True,
+        )
         res = _evaluate_one(cfg, ckpt, d, m, via_daemon=True, robots=[x.robot for x in daemons])
     codes = [x.returncode for x in daemons]
     print(f"  robottt-serve stopped (exit status {', '.join(map(str, codes))})", flush=True)
-    res["daemon"] = {"binary": str(exe), "robots": [x.robot for x in daemons], "args": daemons[0].args[1:],
-                     "exit_codes": codes, "log_dir": str(d / "daemon_logs")}
+    res["daemon"] = {
+        "binary": str(exe),
+        "robots": [x.robot for x in daemons],
+        "args": daemons[0].args[1:],
+        "exit_codes": codes,
+        "log_dir": str(d / "daemon_logs"),
+    }
     write_results(res, d / "results.json")
     return res
 
@@ -427,7 +565,9 @@ def _wilson(k: int, n: int, z: float = 1.96) -> tuple:
     return max(0.0, c - h), min(1.0, c + h)
 
 
-def stage_report(cfg: DemoConfig, out: Path, cache: Path, runs: dict, evals: dict, t_train: float) -> dict:
+def stage_report(
+    cfg: DemoConfig, out: Path, cache: Path, runs: dict, evals: dict, t_train: float
+) -> dict:
     """The table, results.json, the plots and the sample GIF."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -440,21 +580,39 @@ def stage_report(cfg: DemoConfig, out: Path, cache: Path, runs: dict, evals: dic
     results = {
         "task": cfg.task,
         "task_kwargs": cfg.task_kwargs,
-        "policies": {m: {"success_rate": e["success_rate"], "episodes": e["episodes"], "stages_mean": e["stages_mean"],
-                         "successes": e["successes"], "success_ci95": list(_wilson(e["successes"], e["episodes"])),
-                         "engine": e["engine"], "checkpoint": runs[m]["checkpoint"],
-                         "train_seconds": runs[m]["seconds"], "final_loss": runs[m]["final_loss"],
-                         "latency_ms": e["latency_ms"]}
-                     for m, e in evals.items()},
+        "policies": {
+            m: {
+                "success_rate": e["success_rate"],
+                "episodes": e["episodes"],
+                "stages_mean": e["stages_mean"],
+                "successes": e["successes"],
+                "success_ci95": list(_wilson(e["successes"], e["episodes"])),
+                "engine": e["engine"],
+                "checkpoint": runs[m]["checkpoint"],
+                "train_seconds": runs[m]["seconds"],
+                "final_loss": runs[m]["final_loss"],
+                "latency_ms": e["latency_ms"],
+            }
+            for m, e in evals.items()
+        },
         "latency_ms": {"p50": lat["p50"], "p99": lat["p99"]},
         "via_daemon": bool(ttt["via_daemon"]),
         "daemon": ttt.get("daemon"),
         "daemon_stats": ttt.get("daemon_stats"),
         "train_minutes": t_train / 60.0,
-        "chance": 1.0 / int(cfg.task_kwargs.get("n_targets", 4)) if cfg.task == "reach-cued" else None,
-        "train": {"episodes": cfg.train_episodes, "steps": cfg.steps, "batch_size": cfg.batch_size,
-                  "context": cfg.context, "segment": cfg.segment, "lr": cfg.lr, "config": cfg.config,
-                  "config_overrides": cfg.config_overrides},
+        "chance": 1.0 / int(cfg.task_kwargs.get("n_targets", 4))
+        if cfg.task == "reach-cued"
+        else None,
+        "train": {
+            "episodes": cfg.train_episodes,
+            "steps": cfg.steps,
+            "batch_size": cfg.batch_size,
+            "context": cfg.context,
+            "segment": cfg.segment,
+            "lr": cfg.lr,
+            "config": cfg.config,
+            "config_overrides": cfg.config_overrides,
+        },
         "eval": {"seed": cfg.eval_seed, "execute": cfg.execute},
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -469,7 +627,10 @@ def stage_report(cfg: DemoConfig, out: Path, cache: Path, runs: dict, evals: dic
         recs = read_jsonl(Path(runs[m]["dir"]) / "metrics.jsonl")
         steps, loss = [r["step"] for r in recs], [r["loss"] for r in recs]
         k = max(1, len(loss) // 20)
-        smooth = [sum(loss[max(0, i - k + 1): i + 1]) / len(loss[max(0, i - k + 1): i + 1]) for i in range(len(loss))]
+        smooth = [
+            sum(loss[max(0, i - k + 1) : i + 1]) / len(loss[max(0, i - k + 1) : i + 1])
+            for i in range(len(loss))
+        ]
         ax.plot(steps, loss, lw=0.6, alpha=0.35, color=color)
         ax.plot(steps, smooth, lw=2, color=color, label=f"{m} ({runs[m]['seconds'] / 60:.1f} min)")
     ax.set_yscale("log")
@@ -491,7 +652,9 @@ def stage_report(cfg: DemoConfig, out: Path, cache: Path, runs: dict, evals: dic
     err = [[r - lo for r, (lo, _) in zip(rates, ci)], [hi - r for r, (_, hi) in zip(rates, ci)]]
     ax.bar(names, rates, yerr=err, capsize=6, color=["tab:blue", "tab:gray"][: len(names)])
     if results["chance"] is not None:
-        ax.axhline(results["chance"], ls="--", color="tab:red", label=f"chance {results['chance']:.0%}")
+        ax.axhline(
+            results["chance"], ls="--", color="tab:red", label=f"chance {results['chance']:.0%}"
+        )
         ax.legend()
     ax.set_ylim(0, 1)
     ax.set_ylabel(f"success over {evals[names[0]]['episodes']} episodes")
@@ -531,7 +694,9 @@ def run(cfg: DemoConfig) -> dict:
     t = time.perf_counter()
     prebuilds = []
     try:
-        runs = stage_train(cfg, cache, data, on_core_free=lambda: prebuilds.append(_start_serve_build(cache, caps)))
+        runs = stage_train(
+            cfg, cache, data, on_core_free=lambda: prebuilds.append(_start_serve_build(cache, caps))
+        )
         prebuild = prebuilds[0] if prebuilds else None
         timings["train_s"] = time.perf_counter() - t
         t_train = max(r["seconds"] for r in runs.values())
@@ -539,8 +704,10 @@ def run(cfg: DemoConfig) -> dict:
         _banner("4/6 export (model.safetensors, validated)")
         stage_export_check(runs)
 
-        _banner(f"5/6 evaluate closed loop: {cfg.eval_episodes} held-out episodes each, execute {cfg.execute} of "
-                f"each chunk")
+        _banner(
+            f"5/6 evaluate closed loop: {cfg.eval_episodes} held-out episodes each, execute {cfg.execute} of "
+            f"each chunk"
+        )
         t = time.perf_counter()
         evals = stage_evaluate(cfg, cache, runs, caps, prebuild)
         timings["eval_s"] = time.perf_counter() - t
@@ -556,8 +723,10 @@ def run(cfg: DemoConfig) -> dict:
     results["timings_s"] = timings
     with open(out / "results.json", "w") as f:
         json.dump(results, f, indent=2)
-    print(f"\ntotal {timings['total_s'] / 60:.1f} min (record {timings['record_s']:.0f} s, train "
-          f"{timings['train_s'] / 60:.1f} min, eval {timings['eval_s']:.0f} s); results, plots and a GIF in {out}/")
+    print(
+        f"\ntotal {timings['total_s'] / 60:.1f} min (record {timings['record_s']:.0f} s, train "
+        f"{timings['train_s'] / 60:.1f} min, eval {timings['eval_s']:.0f} s); results, plots and a GIF in {out}/"
+    )
     return results
 
 
@@ -586,8 +755,14 @@ def main(argv=None) -> int:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
-        cfg = dataclasses.replace(d, out=a.out, train_episodes=a.train_episodes, steps=a.steps,
-                                  eval_episodes=a.eval_episodes, progress=not a.no_progress)
+        cfg = dataclasses.replace(
+            d,
+            out=a.out,
+            train_episodes=a.train_episodes,
+            steps=a.steps,
+            eval_episodes=a.eval_episodes,
+            progress=not a.no_progress,
+        )
         run(cfg)
     except (ValueError, RuntimeError) as e:
         print(f"robottt.demo: error: {e}", file=sys.stderr)

@@ -94,7 +94,9 @@ class EpisodeLogWriter:
             int(source),
             int(stage),
             None if action_chunk is None else np.ascontiguousarray(action_chunk, dtype=np.float32),
-            None if action_applied is None else np.ascontiguousarray(action_applied, dtype=np.float32),
+            None
+            if action_applied is None
+            else np.ascontiguousarray(action_applied, dtype=np.float32),
             None if latency_ns is None else int(latency_ns),
         )
 
@@ -182,7 +184,9 @@ def read_episode(path: PathLike, *, allow_truncated: bool = True) -> Episode:
         action_chunk=chunk,
         truncation=raw["truncation"],
         stamp_ns=raw["stamp_ns"],
-        latency_ns=np.where(raw["has_latency"], raw["latency_ns"], 0) if raw["has_latency"].any() else None,
+        latency_ns=np.where(raw["has_latency"], raw["latency_ns"], 0)
+        if raw["has_latency"].any()
+        else None,
     )
     return ep
 

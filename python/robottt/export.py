@@ -34,18 +34,26 @@ KEY_CAMERAS = "robottt.camera_names"
 KEY_INSTRUCTION = "robottt.instruction"
 
 
-def build_metadata(config, normalization: Optional[dict], camera_names: List[str],
-                   instruction: Optional[str] = None) -> Dict[str, str]:
+def build_metadata(
+    config,
+    normalization: Optional[dict],
+    camera_names: List[str],
+    instruction: Optional[str] = None,
+) -> Dict[str, str]:
     """The ``__metadata__`` dict for a policy config (a PolicyConfig) and its data facts."""
     from robottt.data.windows import validate_normalization
 
     if normalization is None:
         raise ValueError("export needs the normalization statistics (the checkpoint has none)")
     validate_normalization(normalization, config.state_dim, config.action_dim)
-    if not isinstance(camera_names, (list, tuple)) or not all(isinstance(c, str) for c in camera_names):
+    if not isinstance(camera_names, (list, tuple)) or not all(
+        isinstance(c, str) for c in camera_names
+    ):
         raise ValueError(f"camera_names must be a list of strings, got {camera_names!r}")
     if len(camera_names) != config.n_cams:
-        raise ValueError(f"{len(camera_names)} camera names for a config with n_cams = {config.n_cams}")
+        raise ValueError(
+            f"{len(camera_names)} camera names for a config with n_cams = {config.n_cams}"
+        )
     meta = {
         KEY_VERSION: str(FORMAT_VERSION),
         KEY_CONFIG: config.to_json(),
@@ -57,7 +65,9 @@ def build_metadata(config, normalization: Optional[dict], camera_names: List[str
     return meta
 
 
-def save_policy(policy, path: Union[str, Path], camera_names: List[str], instruction: Optional[str] = None) -> None:
+def save_policy(
+    policy, path: Union[str, Path], camera_names: List[str], instruction: Optional[str] = None
+) -> None:
     """Write a RoboTTTPolicy (its ``state_dict``, config and normalization) as safetensors."""
     import torch
     from safetensors.torch import save_file
@@ -120,7 +130,9 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
         problems = []
         version = meta.get(KEY_VERSION)
         if version is None:
-            raise ValueError(f"{str(path)!r}: metadata lacks {KEY_VERSION!r}; not a RoboTTT checkpoint")
+            raise ValueError(
+                f"{str(path)!r}: metadata lacks {KEY_VERSION!r}; not a RoboTTT checkpoint"
+            )
         if version != str(FORMAT_VERSION):
             raise ValueError(
                 f"{str(path)!r}: unknown {KEY_VERSION} {version!r}; this version of robottt reads {FORMAT_VERSION}"
@@ -145,7 +157,9 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
             if not isinstance(cams, list) or not all(isinstance(c, str) for c in cams):
                 problems.append(f"{KEY_CAMERAS} must be a JSON list of strings")
             elif config is not None and len(cams) != config.n_cams:
-                problems.append(f"{KEY_CAMERAS} names {len(cams)} cameras, config has n_cams = {config.n_cams}")
+                problems.append(
+                    f"{KEY_CAMERAS} names {len(cams)} cameras, config has n_cams = {config.n_cams}"
+                )
         except KeyError:
             problems.append(f"metadata lacks {KEY_CAMERAS!r}")
         except ValueError as e:
@@ -163,7 +177,9 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
             t = f.get_tensor(name)
             want = tuple(expected[name].shape)
             if t.dtype != torch.float32:
-                problems.append(f"{name}: dtype {str(t.dtype).replace('torch.', '')}, expected float32")
+                problems.append(
+                    f"{name}: dtype {str(t.dtype).replace('torch.', '')}, expected float32"
+                )
             if tuple(t.shape) != want:
                 problems.append(f"{name}: shape {list(t.shape)}, expected {list(want)}")
             elif t.is_floating_point() and not torch.isfinite(t).all():
@@ -183,7 +199,9 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m robottt.export", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m robottt.export", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("ckpt", help="training checkpoint (ckpt.pt)")
     parser.add_argument("out", help="output .safetensors path")
     args = parser.parse_args(argv)

@@ -18,11 +18,16 @@ report = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(report)
 
 PEAK = 100.0  # GFLOP/s
-FLOPS = 4e8   # per step: 40 GFLOP/s (40% of peak) at a 10 ms p50
+FLOPS = 4e8  # per step: 40 GFLOP/s (40% of peak) at a 10 ms p50
 BASE_MS = {  # (mixer, context) -> p50 in ms
-    ("ttt_mlp", 1024): 10.0, ("ttt_mlp", 2048): 10.1, ("ttt_mlp", 4096): 10.1, ("ttt_mlp", 8192): 10.2,
-    ("gdn", 1024): 8.0, ("gdn", 8192): 8.8,
-    ("kv_attention", 1024): 10.0, ("kv_attention", 2048): 20.0,  # the bench may stop kv_attention early
+    ("ttt_mlp", 1024): 10.0,
+    ("ttt_mlp", 2048): 10.1,
+    ("ttt_mlp", 4096): 10.1,
+    ("ttt_mlp", 8192): 10.2,
+    ("gdn", 1024): 8.0,
+    ("gdn", 8192): 8.8,
+    ("kv_attention", 1024): 10.0,
+    ("kv_attention", 2048): 20.0,  # the bench may stop kv_attention early
 }
 
 
@@ -31,18 +36,39 @@ def step_ns(base_ms: float) -> list:
     return [b] * 98 + [int(b * 1.2), 2 * b]
 
 
-def write_point(d: Path, mixer: str, context: int, base_ms: float, quick: bool = False, kv: int = 0) -> None:
+def write_point(
+    d: Path, mixer: str, context: int, base_ms: float, quick: bool = False, kv: int = 0
+) -> None:
     fw = 0 if mixer == "kv_attention" else 4 * 4 * 2 * 64 * 256 * 4
-    (d / f"{mixer}_{context}.json").write_text(json.dumps({
-        "mixer": mixer, "preset": "small", "context": context, "context_start": context,
-        "context_end": context + 100, "threads": 1, "quick": quick, "step_ns": step_ns(base_ms),
-        "state_bytes": {"fast_weights": fw, "kv_cache": kv, "total": fw + kv},
-        "flops_per_step": FLOPS}))
+    (d / f"{mixer}_{context}.json").write_text(
+        json.dumps(
+            {
+                "mixer": mixer,
+                "preset": "small",
+                "context": context,
+                "context_start": context,
+                "context_end": context + 100,
+                "threads": 1,
+                "quick": quick,
+                "step_ns": step_ns(base_ms),
+                "state_bytes": {"fast_weights": fw, "kv_cache": kv, "total": fw + kv},
+                "flops_per_step": FLOPS,
+            }
+        )
+    )
 
 
 def write_machine(d: Path) -> None:
-    (d / "machine.json").write_text(json.dumps({"gemm_peak_gflops": PEAK, "gemm": "512x512x512 f32, 1 thread",
-                                                "cpu": "Test CPU", "threads": 1}))
+    (d / "machine.json").write_text(
+        json.dumps(
+            {
+                "gemm_peak_gflops": PEAK,
+                "gemm": "512x512x512 f32, 1 thread",
+                "cpu": "Test CPU",
+                "threads": 1,
+            }
+        )
+    )
 
 
 def test_percentile_is_nearest_rank():
@@ -62,7 +88,20 @@ def test_report_table_from_bench_files(tmp_path):
     for (m, c), ms in BASE_MS.items():
         write_point(res, m, c, ms, kv=c * 21 * 256 * 2 * 4 * 4 if m == "kv_attention" else 0)
     write_machine(res)
-    assert report.main(["--no-run", "--no-torch", "--no-progress", "--results-dir", str(res), "--out", str(out)]) == 0
+    assert (
+        report.main(
+            [
+                "--no-run",
+                "--no-torch",
+                "--no-progress",
+                "--results-dir",
+                str(res),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
 
     summary = json.loads((out / "latency_vs_context.json").read_text())
     rows = {(r["mixer"], r["context"]): r for r in summary["points"]}
@@ -84,7 +123,10 @@ def test_report_table_from_bench_files(tmp_path):
     assert mixers["ttt_mlp"]["ratio_label"] == "8K/1K" and mixers["ttt_mlp"]["ratio_is_8k_1k"]
     assert mixers["gdn"]["ratio"] == pytest.approx(1.1)
     assert mixers["kv_attention"]["ratio"] == pytest.approx(2.0)
-    assert mixers["kv_attention"]["ratio_label"] == "2K/1K" and not mixers["kv_attention"]["ratio_is_8k_1k"]
+    assert (
+        mixers["kv_attention"]["ratio_label"] == "2K/1K"
+        and not mixers["kv_attention"]["ratio_is_8k_1k"]
+    )
 
     met = {t["target"]: t["met"] for t in summary["targets"]}
     assert met["ttt_mlp: 8K/1K p50 ≤ 1.03"] is True
@@ -97,7 +139,10 @@ def test_report_table_from_bench_files(tmp_path):
     assert met["≥ 40% of GEMM peak at every point"] is False
 
     md = (out / "latency_vs_context.md").read_text()
-    assert "| ttt_mlp | 8K | 100 | 10.200 | 12.240 | 1.20 | 2.0 MiB | 0 B | 0.400 | 39.2 | 39.2 |" in md
+    assert (
+        "| ttt_mlp | 8K | 100 | 10.200 | 12.240 | 1.20 | 2.0 MiB | 0 B | 0.400 | 39.2 | 39.2 |"
+        in md
+    )
     assert "| gdn | 8K/1K | 1.100 | yes |" in md
     assert "2K/1K (largest/smallest measured; 8K/1K absent)" in md
     assert "**missed**" in md and "Not run (`--no-torch`)" in md
@@ -111,8 +156,21 @@ def test_quick_files_and_a_missing_machine_file(tmp_path):
     for c in (32, 64, 128, 256):
         write_point(res, "ttt_linear", c, 5.0 + c / 1000, quick=True)
     write_point(res, "ttt_linear", 1024, 99.0, quick=False)  # a full-run file is not mixed in
-    assert report.main(["--quick", "--no-run", "--no-torch", "--no-progress",
-                        "--results-dir", str(res), "--out", str(out)]) == 0
+    assert (
+        report.main(
+            [
+                "--quick",
+                "--no-run",
+                "--no-torch",
+                "--no-progress",
+                "--results-dir",
+                str(res),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "latency_vs_context.json").read_text())
     assert [r["context"] for r in summary["points"]] == [32, 64, 128, 256]
     s = summary["mixers"]["ttt_linear"]
@@ -126,8 +184,16 @@ def test_torch_part_transfers_the_engine_state():
     loaded into the PyTorch policy, gives the engine's action (and W0 would not)."""
     pytest.importorskip("torch")
     pytest.importorskip("robottt._engine")
-    res = report.run_torch(["ttt_mlp"], [2, 5], threads=1, steps=2, build="context", tol=1e-4,
-                           use_compile=False, progress=False)
+    res = report.run_torch(
+        ["ttt_mlp"],
+        [2, 5],
+        threads=1,
+        steps=2,
+        build="context",
+        tol=1e-4,
+        use_compile=False,
+        progress=False,
+    )
     assert res["contexts"] == [2, 5] and res["compile_error"] is None
     for c in ("2", "5"):
         r = res["results"]["ttt_mlp"][c]

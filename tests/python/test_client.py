@@ -17,15 +17,36 @@ from robottt import client as rc  # noqa: E402
 
 
 def test_header_layouts_match_the_wire_format():
-    sizes = {rc.ObservationHeader: 176, rc.ActionHeader: 40, rc.ControlRequest: 280, rc.ControlResponse: 312}
+    sizes = {
+        rc.ObservationHeader: 176,
+        rc.ActionHeader: 40,
+        rc.ControlRequest: 280,
+        rc.ControlResponse: 312,
+    }
     for t, size in sizes.items():
         assert ctypes.sizeof(t) == size, t
     assert ctypes.alignment(rc.ObservationHeader) == 8 and ctypes.alignment(rc.ControlRequest) == 8
-    offsets = {"seq": 0, "stamp_ns": 8, "episode_id": 16, "flags": 24, "state_dim": 28, "state": 32, "n_cams": 160,
-               "height": 164, "width": 168, "reserved": 172}
+    offsets = {
+        "seq": 0,
+        "stamp_ns": 8,
+        "episode_id": 16,
+        "flags": 24,
+        "state_dim": 28,
+        "state": 32,
+        "n_cams": 160,
+        "height": 164,
+        "width": 168,
+        "reserved": 172,
+    }
     for name, off in offsets.items():
         assert getattr(rc.ObservationHeader, name).offset == off, name
-    for name, off in {"latency_ns": 16, "status": 24, "reason": 28, "horizon": 32, "action_dim": 36}.items():
+    for name, off in {
+        "latency_ns": 16,
+        "status": 24,
+        "reason": 28,
+        "horizon": 32,
+        "action_dim": 36,
+    }.items():
         assert getattr(rc.ActionHeader, name).offset == off, name
     for name, off in {"path_len": 4, "path": 8, "flags": 264, "reserved": 268, "seed": 272}.items():
         assert getattr(rc.ControlRequest, name).offset == off, name
@@ -42,7 +63,13 @@ def test_observation_dicts_are_checked_and_encoded():
         img = np.zeros((2, 4, 6, 3), np.uint8)
         state = np.arange(14, dtype=np.float64)  # converted to float32
         h, images = c.header({"images": img, "state": state, "is_first": True})
-        assert (h.n_cams, h.height, h.width, h.state_dim, h.flags) == (2, 4, 6, 14, rc.FLAG_IS_FIRST)
+        assert (h.n_cams, h.height, h.width, h.state_dim, h.flags) == (
+            2,
+            4,
+            6,
+            14,
+            rc.FLAG_IS_FIRST,
+        )
         assert list(h.state)[:14] == list(range(14)) and h.state[14] == 0.0
         assert abs(h.stamp_ns - time.monotonic_ns()) < 1e9
         assert images.flags["C_CONTIGUOUS"] and images.nbytes == 2 * 4 * 6 * 3

@@ -11,21 +11,46 @@ import pytest
 engine = pytest.importorskip("robottt._engine")
 import robottt  # noqa: E402
 
-CFG = dict(name="tiny", d_model=32, n_heads=2, vl_layers=1, dit_blocks=2, n_registers=2, horizon=4,
-           num_inference_steps=2, n_cams=1, image_size=16, patch_size=8, state_dim=3, action_dim=2,
-           max_lang_tokens=8, mlp_ratio=2, mixer="ttt_linear", hist_frames=0)
+CFG = dict(
+    name="tiny",
+    d_model=32,
+    n_heads=2,
+    vl_layers=1,
+    dit_blocks=2,
+    n_registers=2,
+    horizon=4,
+    num_inference_steps=2,
+    n_cams=1,
+    image_size=16,
+    patch_size=8,
+    state_dim=3,
+    action_dim=2,
+    max_lang_tokens=8,
+    mlp_ratio=2,
+    mixer="ttt_linear",
+    hist_frames=0,
+)
 
 
 def write_checkpoint(path, cfg=CFG, drop=None, nan=None):
     """A random checkpoint written with the safetensors package only (no torch)."""
     st = pytest.importorskip("safetensors.numpy")
-    D, P, S, A, H, R = (cfg[k] for k in ("d_model", "patch_size", "state_dim", "action_dim", "horizon",
-                                         "n_registers"))
+    D, P, S, A, H, R = (
+        cfg[k]
+        for k in ("d_model", "patch_size", "state_dim", "action_dim", "horizon", "n_registers")
+    )
     nh, d, hid = cfg["n_heads"], cfg["d_model"] // cfg["n_heads"], cfg["mlp_ratio"] * cfg["d_model"]
     np_ = (cfg["image_size"] // P) ** 2
-    t = {"vl.patch_embed.weight": (D, 3 * P * P), "vl.patch_embed.bias": (D,), "vl.cam_pos": (cfg["n_cams"], D),
-         "vl.patch_pos": (np_, D), "vl.lang_embed.weight": (257, D), "vl.lang_pos": (cfg["max_lang_tokens"], D),
-         "vl.norm_out.weight": (D,), "vl.norm_out.bias": (D,)}
+    t = {
+        "vl.patch_embed.weight": (D, 3 * P * P),
+        "vl.patch_embed.bias": (D,),
+        "vl.cam_pos": (cfg["n_cams"], D),
+        "vl.patch_pos": (np_, D),
+        "vl.lang_embed.weight": (257, D),
+        "vl.lang_pos": (cfg["max_lang_tokens"], D),
+        "vl.norm_out.weight": (D,),
+        "vl.norm_out.bias": (D,),
+    }
     for i in range(cfg["vl_layers"]):
         p = f"vl.layers.{i}"
         for n in ("norm1", "norm2"):
@@ -34,9 +59,17 @@ def write_checkpoint(path, cfg=CFG, drop=None, nan=None):
             t[f"{p}.attn.{n}_proj.weight"], t[f"{p}.attn.{n}_proj.bias"] = (D, D), (D,)
         t[f"{p}.mlp.fc1.weight"], t[f"{p}.mlp.fc1.bias"] = (hid, D), (hid,)
         t[f"{p}.mlp.fc2.weight"], t[f"{p}.mlp.fc2.bias"] = (D, hid), (D,)
-    lin = {"time_mlp.fc1": (D, D), "time_mlp.fc2": (D, D), "state_mlp.fc1": (D, S), "state_mlp.fc2": (D, D),
-           "action_in.fc1": (D, A), "action_in.fc2": (D, 2 * D), "action_in.fc3": (D, D),
-           "final_adaln": (2 * D, D), "action_out": (A, D)}
+    lin = {
+        "time_mlp.fc1": (D, D),
+        "time_mlp.fc2": (D, D),
+        "state_mlp.fc1": (D, S),
+        "state_mlp.fc2": (D, D),
+        "action_in.fc1": (D, A),
+        "action_in.fc2": (D, 2 * D),
+        "action_in.fc3": (D, D),
+        "final_adaln": (2 * D, D),
+        "action_out": (A, D),
+    }
     for i in range(cfg["dit_blocks"]):
         b = f"blocks.{i}"
         lin[f"{b}.adaln"] = (6 * D, D)
@@ -45,30 +78,65 @@ def write_checkpoint(path, cfg=CFG, drop=None, nan=None):
                 lin[f"{b}.{a}.{n}_proj"] = (D, D)
         lin[f"{b}.ffn.fc1"], lin[f"{b}.ffn.fc2"] = (hid, D), (D, hid)
         tm = f"head.{b}.temporal"
-        t.update({f"head.{b}.temporal_norm.weight": (D,), f"head.{b}.temporal_norm.bias": (D,),
-                  f"head.{b}.gate_alpha": (D,), f"{tm}.lr_proj.weight": (nh, D), f"{tm}.lr_proj.bias": (nh,),
-                  f"{tm}.ttt_norm.weight": (nh, d), f"{tm}.ttt_norm.bias": (nh, d), f"{tm}.W0": (nh, d, d),
-                  f"{tm}.b0": (nh, d), f"{tm}.post_norm.weight": (D,), f"{tm}.post_norm.bias": (D,)})
+        t.update(
+            {
+                f"head.{b}.temporal_norm.weight": (D,),
+                f"head.{b}.temporal_norm.bias": (D,),
+                f"head.{b}.gate_alpha": (D,),
+                f"{tm}.lr_proj.weight": (nh, D),
+                f"{tm}.lr_proj.bias": (nh,),
+                f"{tm}.ttt_norm.weight": (nh, d),
+                f"{tm}.ttt_norm.bias": (nh, d),
+                f"{tm}.W0": (nh, d, d),
+                f"{tm}.b0": (nh, d),
+                f"{tm}.post_norm.weight": (D,),
+                f"{tm}.post_norm.bias": (D,),
+            }
+        )
         for n in ("q", "k", "v", "g", "o"):
             t[f"{tm}.{n}_proj.weight"] = (D, D)
     for n, s in lin.items():
         t[f"head.{n}.weight"], t[f"head.{n}.bias"] = s, s[:1]
-    t.update({"head.no_state": (D,), "head.registers": (R, D), "head.action_pos": (H, D), "head.no_action": (D,)})
+    t.update(
+        {
+            "head.no_state": (D,),
+            "head.registers": (R, D),
+            "head.action_pos": (H, D),
+            "head.no_action": (D,),
+        }
+    )
     rng = np.random.default_rng(0)
-    arrays = {k: (rng.normal(size=s) / np.sqrt(s[-1] if len(s) > 1 else 10)).astype(np.float32)
-              for k, s in t.items() if k != drop}
+    arrays = {
+        k: (rng.normal(size=s) / np.sqrt(s[-1] if len(s) > 1 else 10)).astype(np.float32)
+        for k, s in t.items()
+        if k != drop
+    }
     if nan:
         arrays[nan].flat[0] = np.nan
-    norm = {"state": {"mean": [0.0] * S, "std": [1.0] * S}, "action": {"mean": [1.0] * A, "std": [2.0] * A}}
-    st.save_file(arrays, str(path), metadata={
-        "robottt.format_version": "1", "robottt.config": json.dumps(cfg),
-        "robottt.normalization": json.dumps(norm), "robottt.camera_names": json.dumps(["top"])})
+    norm = {
+        "state": {"mean": [0.0] * S, "std": [1.0] * S},
+        "action": {"mean": [1.0] * A, "std": [2.0] * A},
+    }
+    st.save_file(
+        arrays,
+        str(path),
+        metadata={
+            "robottt.format_version": "1",
+            "robottt.config": json.dumps(cfg),
+            "robottt.normalization": json.dumps(norm),
+            "robottt.camera_names": json.dumps(["top"]),
+        },
+    )
     return path
 
 
 def obs(rng, first=False, **kw):
-    o = {"images": rng.integers(0, 256, size=(1, 16, 16, 3), dtype=np.uint8),
-         "state": rng.normal(size=3).astype(np.float32), "instruction": "pick", "is_first": first}
+    o = {
+        "images": rng.integers(0, 256, size=(1, 16, 16, 3), dtype=np.uint8),
+        "state": rng.normal(size=3).astype(np.float32),
+        "instruction": "pick",
+        "is_first": first,
+    }
     o.update(kw)
     return o
 
@@ -103,7 +171,9 @@ def test_step_context_state_restore(tmp_path):
     pol.reset()
     assert pol.context_len == 0
     names = pol.state_tensors()
-    assert sorted(names) == sorted(f"head.blocks.{i}.temporal.{n}" for i in range(2) for n in ("W", "b"))
+    assert sorted(names) == sorted(
+        f"head.blocks.{i}.temporal.{n}" for i in range(2) for n in ("W", "b")
+    )
     assert names["head.blocks.0.temporal.W"].shape == (2, 16, 16)
 
 
@@ -129,21 +199,28 @@ def test_errors_have_their_classes(tmp_path):
     with pytest.raises(robottt.StateError):
         pol.restore(b"not a snapshot")
     with pytest.raises(robottt.CheckpointError, match="missing tensor `head.registers`"):
-        robottt.Policy.load(str(write_checkpoint(tmp_path / "d.safetensors", drop="head.registers")))
+        robottt.Policy.load(
+            str(write_checkpoint(tmp_path / "d.safetensors", drop="head.registers"))
+        )
     with pytest.raises(robottt.CheckpointError, match="vl.cam_pos.*NaN"):
         robottt.Policy.load(str(write_checkpoint(tmp_path / "n.safetensors", nan="vl.cam_pos")))
     with pytest.raises(robottt.CheckpointError, match="format_version"):
         st = pytest.importorskip("safetensors.numpy")
-        st.save_file({"x": np.zeros(1, np.float32)}, str(tmp_path / "v.safetensors"),
-                     metadata={"robottt.format_version": "7"})
+        st.save_file(
+            {"x": np.zeros(1, np.float32)},
+            str(tmp_path / "v.safetensors"),
+            metadata={"robottt.format_version": "7"},
+        )
         robottt.Policy.load(str(tmp_path / "v.safetensors"))
     with pytest.raises(robottt.CheckpointError):
         robottt.Policy.load(str(tmp_path / "nothing.safetensors"))
 
 
 def test_import_robottt_needs_no_torch():
-    code = ("import sys; sys.modules['torch'] = None\n"
-            "import robottt\n"
-            "assert robottt.Policy.__module__ == 'robottt._engine'\n"
-            "assert 'torch' not in [m for m, v in sys.modules.items() if v is not None]\n")
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "import robottt\n"
+        "assert robottt.Policy.__module__ == 'robottt._engine'\n"
+        "assert 'torch' not in [m for m, v in sys.modules.items() if v is not None]\n"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)

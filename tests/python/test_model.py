@@ -18,7 +18,9 @@ SHRINK = dict(d_model=64, n_heads=2, horizon=8, image_size=24, max_lang_tokens=1
 
 def make_policy(mixer="ttt_mlp", seed=0, shrink=True, **kw):
     torch.manual_seed(seed)
-    return RoboTTTPolicy(PolicyConfig.preset("tiny", mixer=mixer, **{**(SHRINK if shrink else {}), **kw}))
+    return RoboTTTPolicy(
+        PolicyConfig.preset("tiny", mixer=mixer, **{**(SHRINK if shrink else {}), **kw})
+    )
 
 
 def make_batch(cfg, B=B, T=T, seed=0):
@@ -29,9 +31,13 @@ def make_batch(cfg, B=B, T=T, seed=0):
         images=torch.randint(0, 256, (B, T, cfg.n_cams, s, s, 3), generator=g, dtype=torch.uint8),
         state=torch.randn(B, T, cfg.state_dim, generator=g),
         actions=torch.randn(B, T, cfg.horizon, cfg.action_dim, generator=g),
-        lang_tokens=tokenize_batch(["put the red cube in the box", "wave"][:B] + ["x"] * max(0, B - 2),
-                                   cfg.max_lang_tokens),
-        is_first=f(), context_only=f(), supervise=~f(), valid=~f(),
+        lang_tokens=tokenize_batch(
+            ["put the red cube in the box", "wave"][:B] + ["x"] * max(0, B - 2), cfg.max_lang_tokens
+        ),
+        is_first=f(),
+        context_only=f(),
+        supervise=~f(),
+        valid=~f(),
         tau=torch.rand(B, T, generator=g),
         noise=torch.randn(B, T, cfg.horizon, cfg.action_dim, generator=g),
     )
@@ -53,6 +59,7 @@ def assert_states_close(a, b, tol=1e-5):
 
 
 # ---- state_dict names: the list of docs/model.md ------------------------------------
+
 
 def expected_state_dict(cfg):
     D, nh, d, r = cfg.d_model, cfg.n_heads, cfg.head_dim, cfg.mlp_ratio
@@ -150,17 +157,24 @@ def test_state_dict_names_and_shapes_match_model_md(mixer, extra, shrink):
 
 def test_normalization_is_not_in_state_dict_but_exposed():
     cfg = PolicyConfig()
-    norm = {"state": {"mean": [1.0] * 14, "std": [2.0] * 14}, "action": {"mean": [0.5] * 14, "std": [3.0] * 14}}
+    norm = {
+        "state": {"mean": [1.0] * 14, "std": [2.0] * 14},
+        "action": {"mean": [0.5] * 14, "std": [3.0] * 14},
+    }
     p = RoboTTTPolicy(cfg, normalization=norm)
     assert not any("mean" in k or "std" in k for k in p.state_dict())
     assert p.normalization == norm
-    bad = {"state": {"mean": [0.0] * 3, "std": [1.0] * 14}, "action": {"mean": [0.0] * 14, "std": [0.0] * 14}}
+    bad = {
+        "state": {"mean": [0.0] * 3, "std": [1.0] * 14},
+        "action": {"mean": [0.0] * 14, "std": [0.0] * 14},
+    }
     with pytest.raises(ValueError) as e:
         RoboTTTPolicy(cfg, normalization=bad)
     assert "['state']['mean']" in str(e.value) and "['action']['std']" in str(e.value)
 
 
 # ---- training -----------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("mixer", MIXERS)
 def test_forward_backward_every_mixer(mixer):
@@ -250,11 +264,15 @@ def test_is_first_inside_a_segment_resets(mixer):
     tail = {k: (v[:, 2:] if k != "lang_tokens" else v) for k, v in batch.items()}
     tail["is_first"][:, 0] = True
     _, info_tail, state_tail = p(tail)
-    torch.testing.assert_close(info["per_step_mse"][0, 2:], info_tail["per_step_mse"][0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        info["per_step_mse"][0, 2:], info_tail["per_step_mse"][0], rtol=1e-5, atol=1e-6
+    )
     assert_states_close(flat(state, 0), flat(state_tail, 0))
     # Sequence 1 did not reset: its tail differs from a fresh start (unless there is no memory).
     if mixer != "none":
-        assert not torch.allclose(info["per_step_mse"][1, 2:], info_tail["per_step_mse"][1], rtol=1e-4)
+        assert not torch.allclose(
+            info["per_step_mse"][1, 2:], info_tail["per_step_mse"][1], rtol=1e-4
+        )
 
 
 @pytest.mark.parametrize("mixer", ["ttt_mlp", "gdn", "kv_attention"])
@@ -273,7 +291,9 @@ def test_padding_steps_do_not_advance_the_state(mixer):
     assert info["loss"] == pytest.approx(info_s["loss"], rel=1e-5)
     assert_states_close(flat(state), flat(state_s))
     for k, g in grads.items():  # a padding step adds nothing to any gradient
-        torch.testing.assert_close(g, dict(p.named_parameters())[k].grad, rtol=1e-5, atol=1e-7, msg=k)
+        torch.testing.assert_close(
+            g, dict(p.named_parameters())[k].grad, rtol=1e-5, atol=1e-7, msg=k
+        )
 
 
 def test_shared_tau_draws_one_tau_per_sequence():
@@ -311,9 +331,14 @@ def test_batch_errors_name_the_fields():
 
 # ---- inference ----------------------------------------------------------------------
 
+
 def obs_at(batch, t, b=0, instruction="put the red cube in the box", noise=True):
-    o = {"images": batch["images"][b, t].numpy(), "state": batch["state"][b, t].numpy(),
-         "instruction": instruction, "is_first": bool(batch["is_first"][b, t])}
+    o = {
+        "images": batch["images"][b, t].numpy(),
+        "state": batch["state"][b, t].numpy(),
+        "instruction": instruction,
+        "is_first": bool(batch["is_first"][b, t]),
+    }
     if noise:
         o["noise"] = batch["noise"][b, t].numpy()
     return o
@@ -407,7 +432,9 @@ def test_state_advance_first_carries_the_noise_evaluation_and_no_ground_truth(mi
     q = make_policy(mixer, hist_frames=1)
     _, _, a = q(batch)
     _, _, b = q(other)
-    assert any(not torch.allclose(x, flat(b)[k]) for k, x in flat(a).items() if x.dtype != torch.uint8)
+    assert any(
+        not torch.allclose(x, flat(b)[k]) for k, x in flat(a).items() if x.dtype != torch.uint8
+    )
     with pytest.raises(ValueError, match="state_advance"):
         PolicyConfig.preset("tiny", state_advance="middle")
 
@@ -423,7 +450,9 @@ def test_state_advance_first_one_pass_equals_two_evaluations(mixer):
         p = make_policy(mixer, state_advance="first", hist_frames=1)
         p.pair_in_one_pass = one_pass
         batch = make_batch(p.cfg, B=B_, T=T_)
-        batch["noise0"] = torch.randn(batch["noise"].shape, generator=torch.Generator().manual_seed(7))
+        batch["noise0"] = torch.randn(
+            batch["noise"].shape, generator=torch.Generator().manual_seed(7)
+        )
         batch["is_first"][1, 3] = True
         batch["valid"][2, 4] = False
         batch["context_only"][0, 2] = True
@@ -455,8 +484,11 @@ def test_compiled_head_trains_like_the_eager_one():
         batch = batch or make_batch(cfg, B=2, T=3)
         loss, _, state = p(batch)
         loss.backward()
-        out[compiled] = (float(loss.detach()), {k: v.grad.clone() for k, v in p.named_parameters() if v.grad is not None},
-                         flat(state))
+        out[compiled] = (
+            float(loss.detach()),
+            {k: v.grad.clone() for k, v in p.named_parameters() if v.grad is not None},
+            flat(state),
+        )
     assert out[True][0] == pytest.approx(out[False][0], rel=1e-5)
     for k, g in out[False][1].items():
         torch.testing.assert_close(out[True][1][k], g, rtol=1e-3, atol=1e-5, msg=k)
@@ -484,8 +516,10 @@ def test_a_failing_compiled_head_falls_back_to_eager_with_a_warning():
 def test_step_returns_physical_units():
     cfg = PolicyConfig.preset("tiny", **SHRINK)
     mean, std = np.linspace(-1, 1, 14), np.linspace(0.5, 2, 14)
-    norm = {"state": {"mean": [0.0] * 14, "std": [1.0] * 14},
-            "action": {"mean": mean.tolist(), "std": std.tolist()}}
+    norm = {
+        "state": {"mean": [0.0] * 14, "std": [1.0] * 14},
+        "action": {"mean": mean.tolist(), "std": std.tolist()},
+    }
     torch.manual_seed(0)
     p_phys = RoboTTTPolicy(cfg, normalization=norm)
     p_id = RoboTTTPolicy(cfg)
@@ -518,8 +552,9 @@ def test_state_export_round_trips():
     batch = make_batch(p.cfg, B=1, T=3)
     p.step(obs_at(batch, 0))
     snap = p.inference_state.to_flat_dict()
-    assert set(snap) == {f"head.blocks.{i}.temporal.{n}" for i in range(2)
-                         for n in ("W1", "b1", "W2", "b2")} | {"vl.history"}
+    assert set(snap) == {
+        f"head.blocks.{i}.temporal.{n}" for i in range(2) for n in ("W1", "b1", "W2", "b2")
+    } | {"vl.history"}
     c = p.cfg
     assert snap["head.blocks.0.temporal.W1"].shape == (c.n_heads, c.head_dim, 4 * c.head_dim)
     assert snap["vl.history"].shape == (1, 1, c.image_size, c.image_size, 3)
@@ -535,7 +570,9 @@ def test_state_export_round_trips():
 def test_obs_errors_name_the_fields():
     p = make_policy("none")
     with pytest.raises(ValueError) as e:
-        p.step({"images": np.zeros((1, 32, 32, 3), np.uint8), "state": np.zeros(3), "instruction": "x"})
+        p.step(
+            {"images": np.zeros((1, 32, 32, 3), np.uint8), "state": np.zeros(3), "instruction": "x"}
+        )
     assert "images" in str(e.value) and "state" in str(e.value)
     with pytest.raises(ValueError, match="instruction"):
         p.step({"images": np.zeros((1, 24, 24, 3), np.uint8), "state": np.zeros(14)})

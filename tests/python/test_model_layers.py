@@ -20,6 +20,7 @@ MODEL_MD = Path(__file__).resolve().parents[2] / "docs" / "model.md"
 
 # ---- config ---------------------------------------------------------------------------
 
+
 def test_config_fields_are_those_of_model_md():
     text = MODEL_MD.read_text()
     table = text.split("## Configuration")[1].split("\n## ")[0]
@@ -32,15 +33,31 @@ def test_config_fields_are_those_of_model_md():
     assert list(json.loads(cfg.to_json())) == names
 
 
-@pytest.mark.parametrize("name,d,nh,vl,dit,R,cams,img,patch", [
-    ("tiny", 128, 4, 2, 2, 4, 1, 48, 8),
-    ("small", 256, 4, 2, 4, 4, 3, 64, 8),
-    ("base", 512, 8, 4, 8, 8, 3, 128, 16),
-])
+@pytest.mark.parametrize(
+    "name,d,nh,vl,dit,R,cams,img,patch",
+    [
+        ("tiny", 128, 4, 2, 2, 4, 1, 48, 8),
+        ("small", 256, 4, 2, 4, 4, 3, 64, 8),
+        ("base", 512, 8, 4, 8, 8, 3, 128, 16),
+    ],
+)
 def test_presets_follow_design(name, d, nh, vl, dit, R, cams, img, patch):
     c = PolicyConfig.preset(name)
-    assert (c.name, c.d_model, c.n_heads, c.vl_layers, c.dit_blocks, c.n_registers) == (name, d, nh, vl, dit, R)
-    assert (c.horizon, c.num_inference_steps, c.n_cams, c.image_size, c.patch_size) == (16, 4, cams, img, patch)
+    assert (c.name, c.d_model, c.n_heads, c.vl_layers, c.dit_blocks, c.n_registers) == (
+        name,
+        d,
+        nh,
+        vl,
+        dit,
+        R,
+    )
+    assert (c.horizon, c.num_inference_steps, c.n_cams, c.image_size, c.patch_size) == (
+        16,
+        4,
+        cams,
+        img,
+        patch,
+    )
 
 
 def test_config_json_round_trip_and_overrides():
@@ -52,16 +69,19 @@ def test_config_json_round_trip_and_overrides():
     assert PolicyConfig(ttt_base_lr=0.5).base_lr == 0.5
 
 
-@pytest.mark.parametrize("kwargs,field", [
-    (dict(d_model=130), "n_heads"),
-    (dict(mixer="lstm"), "mixer"),
-    (dict(image_size=50), "patch_size"),
-    (dict(gdn_a_init=[0.2, 0.1]), "gdn_a_init"),
-    (dict(hist_frames=-1), "hist_frames"),
-    (dict(horizon=0), "horizon"),
-    (dict(ttt_base_lr=-1.0), "ttt_base_lr"),
-    (dict(ttt_use_gate=1), "ttt_use_gate"),
-])
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [
+        (dict(d_model=130), "n_heads"),
+        (dict(mixer="lstm"), "mixer"),
+        (dict(image_size=50), "patch_size"),
+        (dict(gdn_a_init=[0.2, 0.1]), "gdn_a_init"),
+        (dict(hist_frames=-1), "hist_frames"),
+        (dict(horizon=0), "horizon"),
+        (dict(ttt_base_lr=-1.0), "ttt_base_lr"),
+        (dict(ttt_use_gate=1), "ttt_use_gate"),
+    ],
+)
 def test_config_validation_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         PolicyConfig(**kwargs)
@@ -89,6 +109,7 @@ def test_tokenize_bytes_truncation_and_padding():
 
 # ---- inner gradients ------------------------------------------------------------------
 
+
 def _inner_inputs(B=2, nh=3, n=5, d=8, dtype=torch.float32, seed=0):
     g = torch.Generator().manual_seed(seed)
     r = lambda *s, std=1.0: (torch.randn(*s, generator=g) * std).to(dtype)  # noqa: E731
@@ -99,7 +120,10 @@ def _inner_inputs(B=2, nh=3, n=5, d=8, dtype=torch.float32, seed=0):
 
 
 def _ln(Z, gamma, beta, eps=1e-6):
-    return torch.nn.functional.layer_norm(Z, Z.shape[-1:], eps=eps) * gamma[None, :, None] + beta[None, :, None]
+    return (
+        torch.nn.functional.layer_norm(Z, Z.shape[-1:], eps=eps) * gamma[None, :, None]
+        + beta[None, :, None]
+    )
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 2e-5), (torch.float64, 1e-12)])
@@ -125,8 +149,9 @@ def test_ttt_mlp_hand_gradient_matches_autograd(dtype, tol):
     Z2 = gelu(k @ W1 + b1[:, :, None]) @ W2 + b2[:, :, None]
     loss = (0.5 * (_ln(Z2, gamma, beta) - target).pow(2).sum(-1) * weight).sum()
     auto = torch.autograd.grad(loss, [W1, b1, W2, b2])
-    hand = ttt_mlp_hand_grad(W1.detach(), b1.detach(), W2.detach(), b2.detach(), k, target, weight,
-                             gamma, beta, 1e-6)
+    hand = ttt_mlp_hand_grad(
+        W1.detach(), b1.detach(), W2.detach(), b2.detach(), k, target, weight, gamma, beta, 1e-6
+    )
     for h, a in zip(hand, auto):
         assert a.abs().max() > 1e-4
         torch.testing.assert_close(h, a, rtol=tol, atol=tol * a.abs().max())
@@ -145,7 +170,9 @@ def test_ttt_layer_autograd_and_hand_paths_agree(cls, l2):
     out_h, st_h = layer(x, state)
     torch.testing.assert_close(out_h, out_a, rtol=1e-5, atol=1e-6)
     for name, t in st_a.tensors().items():
-        torch.testing.assert_close(st_h.tensors()[name], t, rtol=1e-5, atol=2e-5 * t.abs().max().item())
+        torch.testing.assert_close(
+            st_h.tensors()[name], t, rtol=1e-5, atol=2e-5 * t.abs().max().item()
+        )
         assert not torch.equal(t, state.tensors()[name]), f"{name} did not change"
 
 
@@ -180,12 +207,13 @@ def test_ttt_inner_step_is_one_gradient_step_at_w_t():
 
 # ---- flow matching ---------------------------------------------------------------------
 
+
 def test_tau_sampler_range_and_mean():
     tau = fm.sample_tau((200_000,), torch.Generator().manual_seed(0))
     assert tau.min() >= 0.0 and tau.max() <= 0.999
     # s ~ Beta(1.5, 1): E[s] = 0.6, so E[τ] = 0.999·0.4; P(τ < 0.5) = 1 − 0.5^1.5.
     assert abs(tau.mean().item() - 0.999 * 0.4) < 0.003
-    assert abs((tau < 0.999 * 0.5).float().mean().item() - (1 - 0.5 ** 1.5)) < 0.005
+    assert abs((tau < 0.999 * 0.5).float().mean().item() - (1 - 0.5**1.5)) < 0.005
 
 
 def test_interpolation_and_euler_reach_the_data():
@@ -204,9 +232,11 @@ def test_interpolation_and_euler_reach_the_data():
 
 # ---- GDN ----------------------------------------------------------------------------
 
+
 def test_gdn_closed_form_equals_token_loop():
     from robottt.model.gdn import gated_delta_chunk, gated_delta_sequential
     from robottt.model.layers import l2norm
+
     g = torch.Generator().manual_seed(0)
     B, nh, n, d = 2, 3, 13, 8
     q = l2norm(torch.randn(B, nh, n, d, generator=g, dtype=torch.float64))
@@ -231,6 +261,7 @@ def test_gdn_closed_form_equals_token_loop():
 
 def test_gdn_forgets_with_its_decay():
     from robottt.model.gdn import GatedDeltaNet
+
     torch.manual_seed(0)
     fast = GatedDeltaNet(PolicyConfig(d_model=32, n_heads=2, mixer="gdn", gdn_a_init=[1.0, 16.0]))
     slow = GatedDeltaNet(PolicyConfig(d_model=32, n_heads=2, mixer="gdn"))

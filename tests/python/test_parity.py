@@ -55,7 +55,10 @@ def randomize(policy: RoboTTTPolicy, seed: int) -> None:
             elif name.endswith("A_log"):
                 p.copy_(torch.log(0.01 + 0.1 * torch.rand(p.shape, generator=g)))
             elif p.dim() >= 2:
-                p.copy_(torch.randn(p.shape, generator=g) / math.sqrt(p.shape[-2 if p.dim() == 3 else -1]))
+                p.copy_(
+                    torch.randn(p.shape, generator=g)
+                    / math.sqrt(p.shape[-2 if p.dim() == 3 else -1])
+                )
             elif "norm" in name and name.endswith("weight"):
                 p.copy_(1.0 + 0.1 * torch.randn(p.shape, generator=g))
             else:
@@ -66,10 +69,14 @@ def make_policy(case: str, seed: int = 0) -> RoboTTTPolicy:
     cfg = PolicyConfig.preset("tiny", **{**SHRINK, **CASES[case]})
     rng = np.random.default_rng(seed)
     norm = {
-        "state": {"mean": rng.normal(size=cfg.state_dim).tolist(),
-                  "std": (0.5 + rng.random(cfg.state_dim)).tolist()},
-        "action": {"mean": rng.normal(size=cfg.action_dim).tolist(),
-                   "std": (0.5 + rng.random(cfg.action_dim)).tolist()},
+        "state": {
+            "mean": rng.normal(size=cfg.state_dim).tolist(),
+            "std": (0.5 + rng.random(cfg.state_dim)).tolist(),
+        },
+        "action": {
+            "mean": rng.normal(size=cfg.action_dim).tolist(),
+            "std": (0.5 + rng.random(cfg.action_dim)).tolist(),
+        },
     }
     policy = RoboTTTPolicy(cfg, normalization=norm).eval()
     randomize(policy, seed)

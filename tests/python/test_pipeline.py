@@ -16,7 +16,13 @@ torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
 from robottt.demo import MIXERS, DemoConfig, _key, data_spec, run, train_args  # noqa: E402
-from robottt.rollout.serve import DaemonUnavailable, ServeProcess, build_in_background, repo_root, serve_binary  # noqa: E402,E501
+from robottt.rollout.serve import (
+    DaemonUnavailable,
+    ServeProcess,
+    build_in_background,
+    repo_root,
+    serve_binary,
+)  # noqa: E402,E501
 
 
 @pytest.fixture(scope="module")
@@ -34,13 +40,33 @@ def serve_exe():
 def fast_config(out) -> DemoConfig:
     return DemoConfig(
         out=str(out),
-        task_kwargs={"n_targets": 4, "cue_steps": 3, "delay_steps": 3, "act_steps": 6, "pad_slots": [3, 0, 11, 8],
-                     "cue_halo": 0.15},
+        task_kwargs={
+            "n_targets": 4,
+            "cue_steps": 3,
+            "delay_steps": 3,
+            "act_steps": 6,
+            "pad_slots": [3, 0, 11, 8],
+            "cue_halo": 0.15,
+        },
         train_episodes=3,
-        config_overrides={"d_model": 32, "n_heads": 2, "vl_layers": 1, "dit_blocks": 1, "n_registers": 1,
-                          "horizon": 4, "state_advance": "first"},
-        context=12, segment=6, steps=3, batch_size=2, warmup=1,
-        eval_episodes=2, execute=2, workers=1, progress=False,
+        config_overrides={
+            "d_model": 32,
+            "n_heads": 2,
+            "vl_layers": 1,
+            "dit_blocks": 1,
+            "n_registers": 1,
+            "horizon": 4,
+            "state_advance": "first",
+        },
+        context=12,
+        segment=6,
+        steps=3,
+        batch_size=2,
+        warmup=1,
+        eval_episodes=2,
+        execute=2,
+        workers=1,
+        progress=False,
     )
 
 
@@ -54,7 +80,9 @@ def test_background_build_is_the_build_serve_binary_runs(serve_exe, tmp_path, mo
         assert build_in_background(tmp_path / "build.log") is None
         return
     proc = build_in_background(tmp_path / "build.log")
-    assert proc is not None and proc.wait(timeout=900) == 0, (tmp_path / "build.log").read_text()[-2000:]
+    assert proc is not None and proc.wait(timeout=900) == 0, (tmp_path / "build.log").read_text()[
+        -2000:
+    ]
     assert os.getpriority(os.PRIO_PROCESS, os.getpid()) == 0  # only the child was niced
     assert serve_binary(quiet=True).is_file()
 
@@ -84,10 +112,17 @@ def test_demo_pipeline_end_to_end_and_cached(serve_exe, tmp_path, capsys, monkey
         assert roll["mixer"] == m and roll["success_rate"] == p["success_rate"]
         assert [e["seed"] for e in roll["per_episode"]] == [cfg.eval_seed, cfg.eval_seed + 1]
         # Training handed its export to evaluation: the evaluated file is the run's checkpoint.
-        assert roll["checkpoint"] == p["checkpoint"] and p["checkpoint"].endswith("model.safetensors")
-        steps = [json.loads(line)["step"] for line in (out / f"metrics_{m}.jsonl").read_text().splitlines()]
+        assert roll["checkpoint"] == p["checkpoint"] and p["checkpoint"].endswith(
+            "model.safetensors"
+        )
+        steps = [
+            json.loads(line)["step"]
+            for line in (out / f"metrics_{m}.jsonl").read_text().splitlines()
+        ]
         assert steps == [1, 2, 3]
-    assert saved["latency_ms"]["p50"] > 0 and saved["latency_ms"]["p99"] >= saved["latency_ms"]["p50"]
+    assert (
+        saved["latency_ms"]["p50"] > 0 and saved["latency_ms"]["p99"] >= saved["latency_ms"]["p50"]
+    )
     assert saved["train_minutes"] > 0
 
     # The TTT policy went through the daemon the demo started, and the daemon was stopped

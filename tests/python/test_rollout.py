@@ -10,8 +10,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
-from robottt.rollout import (ChunkExecutor, DriverUnavailable, evaluate, format_table, make_driver,  # noqa: E402
-                             resolve_engine, run_episode, summarize, write_results)
+from robottt.rollout import (
+    ChunkExecutor,
+    DriverUnavailable,
+    evaluate,
+    format_table,
+    make_driver,  # noqa: E402
+    resolve_engine,
+    run_episode,
+    summarize,
+    write_results,
+)
 from robottt.rollout.drivers import engine_policy_class  # noqa: E402
 from robottt.rollout.evaluate import RESULT_KEYS, leak_warning  # noqa: E402
 from robottt.sim import make  # noqa: E402
@@ -22,11 +31,14 @@ FAST = {"n_targets": 4, "cue_steps": 3, "delay_steps": 3}
 
 # ---- chunk execution -------------------------------------------------------------------------
 
+
 def test_chunk_executor_executes_n_then_replans():
     ex = ChunkExecutor(execute=3, horizon=5)
     sent = []
     for t in range(8):
-        chunk = np.arange(5, dtype=np.float32)[:, None] + 100 * t  # row k of the chunk made at t: 100 t + k
+        chunk = (
+            np.arange(5, dtype=np.float32)[:, None] + 100 * t
+        )  # row k of the chunk made at t: 100 t + k
         sent.append(float(ex.offer(chunk)[0]))
     # Adopted at t = 0, 3, 6; in between the adopted chunk's next element goes out.
     assert sent == [0, 1, 2, 300, 301, 302, 600, 601]
@@ -48,6 +60,7 @@ def test_chunk_executor_receding_horizon_and_bounds():
 
 
 # ---- scripted drivers on the real station ---------------------------------------------------
+
 
 class ScriptedDriver:
     """Plans H copies of a scripted policy's action for the current state of ``env``."""
@@ -85,7 +98,9 @@ class MarkerDriver:
 
     def step(self, obs):
         chunk = np.repeat(self.home[None], self.horizon, 0)
-        chunk[:, 0] += 0.01 * self.t + 0.001 * np.arange(self.horizon)  # left joint 1: 0.01 t + 0.001 k
+        chunk[:, 0] += 0.01 * self.t + 0.001 * np.arange(
+            self.horizon
+        )  # left joint 1: 0.01 t + 0.001 k
         self.t += 1
         return chunk
 
@@ -149,14 +164,23 @@ def test_run_episode_applies_the_adopted_chunk_and_times_every_step(env):
 
 # ---- drivers, evaluate, results JSON -------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     from robottt.export import save_policy
     from robottt.model import PolicyConfig, RoboTTTPolicy
 
     torch.manual_seed(0)
-    cfg = PolicyConfig.preset("tiny", mixer="ttt_mlp", d_model=32, n_heads=2, vl_layers=1, dit_blocks=1,
-                              n_registers=1, horizon=4)
+    cfg = PolicyConfig.preset(
+        "tiny",
+        mixer="ttt_mlp",
+        d_model=32,
+        n_heads=2,
+        vl_layers=1,
+        dit_blocks=1,
+        n_registers=1,
+        horizon=4,
+    )
     path = tmp_path_factory.mktemp("ckpt") / "model.safetensors"
     save_policy(RoboTTTPolicy(cfg), path, ["top"], "touch the pad that lit up")
     return path
@@ -172,8 +196,19 @@ def test_torch_driver_is_deterministic_per_seed(checkpoint, env):
 
 
 def test_evaluate_results_schema(checkpoint, tmp_path):
-    res = evaluate(checkpoint, "reach-cued", episodes=2, seed=50, execute=2, engine="torch", workers=1,
-                   out_dir=tmp_path, task_kwargs={**FAST, "act_steps": 4}, progress=False, keep_episodes=True)
+    res = evaluate(
+        checkpoint,
+        "reach-cued",
+        episodes=2,
+        seed=50,
+        execute=2,
+        engine="torch",
+        workers=1,
+        out_dir=tmp_path,
+        task_kwargs={**FAST, "act_steps": 4},
+        progress=False,
+        keep_episodes=True,
+    )
     assert set(RESULT_KEYS) <= set(res)
     assert res["episodes"] == 2 == len(res["per_episode"]) == len(res["_episodes"])
     assert [r["seed"] for r in res["per_episode"]] == [50, 51]
@@ -190,7 +225,14 @@ def test_evaluate_results_schema(checkpoint, tmp_path):
 
 
 def test_parallel_workers_match_one_worker(checkpoint, tmp_path):
-    kw = dict(episodes=2, seed=70, execute=4, engine="torch", task_kwargs={**FAST, "act_steps": 3}, progress=False)
+    kw = dict(
+        episodes=2,
+        seed=70,
+        execute=4,
+        engine="torch",
+        task_kwargs={**FAST, "act_steps": 3},
+        progress=False,
+    )
     one = evaluate(checkpoint, "reach-cued", workers=1, **kw)
     two = evaluate(checkpoint, "reach-cued", workers=2, **kw)
     strip = lambda r: [{k: v for k, v in e.items() if k != "latency_ms"} for e in r["per_episode"]]  # noqa: E731
@@ -242,7 +284,9 @@ def test_fixed_layout_hides_the_cue_from_a_memoryless_policy():
             firsts.append(obs["images"])
             for t in range(FAST["cue_steps"] + FAST["delay_steps"]):
                 a = yam.home_action()
-                a[0 if e.layout.cue < 2 else 7] += 0.2 * (e.layout.cue + 1)  # a cue-dependent command
+                a[0 if e.layout.cue < 2 else 7] += 0.2 * (
+                    e.layout.cue + 1
+                )  # a cue-dependent command
                 obs, *_ = e.step(a)
             acts.append(obs["images"])
             states.append(obs["state"])
@@ -300,7 +344,7 @@ def test_memory_probe_tells_a_policy_that_knows_the_cue_from_one_that_does_not()
                 acts.append(self.twin.expert_action())
                 self.twin.step(acts[-1])
             self.t += 1
-            return np.array(acts[-self.horizon:], dtype=np.float32)
+            return np.array(acts[-self.horizon :], dtype=np.float32)
 
         def close(self):
             self.twin.close()
@@ -310,7 +354,9 @@ def test_memory_probe_tells_a_policy_that_knows_the_cue_from_one_that_does_not()
             return np.repeat(yam.home_action()[None].astype(np.float32), self.horizon, 0)
 
     good = memory_probe(None, kw, t=5, reps=2, driver_factory=Oracle)
-    assert good["hits"] == good["n"] == 8 and good["rows"] == [2, 3, 4, 5] and good["chance"] == 0.25
+    assert (
+        good["hits"] == good["n"] == 8 and good["rows"] == [2, 3, 4, 5] and good["chance"] == 0.25
+    )
     bad = memory_probe(None, kw, t=5, reps=2, driver_factory=Constant)
     assert bad["hits"] == 2  # the same guess for every cue: right for one cue's 2 draws
     with pytest.raises(ValueError, match="must be in the delay"):

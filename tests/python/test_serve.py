@@ -134,9 +134,13 @@ class Daemon:
                     return line
             if self.proc.poll() is not None:
                 self._reader.join(5)
-                raise AssertionError(f"robottt-serve exited with {self.proc.returncode}:\n" + "\n".join(self.lines))
+                raise AssertionError(
+                    f"robottt-serve exited with {self.proc.returncode}:\n" + "\n".join(self.lines)
+                )
             time.sleep(0.02)
-        raise AssertionError(f"no {text!r} from robottt-serve within {timeout} s:\n" + "\n".join(self.lines))
+        raise AssertionError(
+            f"no {text!r} from robottt-serve within {timeout} s:\n" + "\n".join(self.lines)
+        )
 
     def stop(self, sig=signal.SIGTERM) -> int:
         if self.proc.poll() is None:
@@ -173,8 +177,23 @@ def in_process(path: Path) -> "engine.Policy":
 def start(serve_bin, path, tmp_path, tag, *extra):
     robot = robot_name(tag)
     log_dir = tmp_path / "logs"
-    d = Daemon(serve_bin, robot, "--checkpoint", str(path), "--log-dir", str(log_dir), "--seed", str(SEED),
-               "--instruction", INSTRUCTION, "--max-velocity", "1.0", "--max-gripper-step", "1.0", *extra)
+    d = Daemon(
+        serve_bin,
+        robot,
+        "--checkpoint",
+        str(path),
+        "--log-dir",
+        str(log_dir),
+        "--seed",
+        str(SEED),
+        "--instruction",
+        INSTRUCTION,
+        "--max-velocity",
+        "1.0",
+        "--max-gripper-step",
+        "1.0",
+        *extra,
+    )
     return d, log_dir
 
 
@@ -221,8 +240,15 @@ def test_500_steps_match_the_engine_and_are_logged(serve_bin, ckpt, tmp_path):
             assert reader.get_summary() is not None
             for _schema, channel, _message in reader.iter_messages():
                 counts[channel.topic] = counts.get(channel.topic, 0) + 1
-        for topic in ("/observation/state", "/camera/cam0", "/camera/cam1", "/action/chunk", "/action/applied",
-                      "/step", "/policy/latency"):
+        for topic in (
+            "/observation/state",
+            "/camera/cam0",
+            "/camera/cam1",
+            "/action/chunk",
+            "/action/applied",
+            "/step",
+            "/policy/latency",
+        ):
             assert counts.get(topic) == 250, (f, topic, counts)
 
         ep = episode_log.read_episode(f)
@@ -239,7 +265,9 @@ def test_500_steps_match_the_engine_and_are_logged(serve_bin, ckpt, tmp_path):
 
 
 @pytest.mark.parametrize("spin_us", [0, 300], ids=["no-spin", "spin-300us"])
-def test_bad_input_gets_a_hold_with_its_reason_and_the_daemon_keeps_serving(serve_bin, ckpt, tmp_path, spin_us):
+def test_bad_input_gets_a_hold_with_its_reason_and_the_daemon_keeps_serving(
+    serve_bin, ckpt, tmp_path, spin_us
+):
     # The same answers whether the daemon and the client spin before they sleep or not.
     path, cfg = ckpt
     d, _ = start(serve_bin, path, tmp_path, "bad", "--spin-us", str(spin_us))
@@ -269,26 +297,38 @@ def test_bad_input_gets_a_hold_with_its_reason_and_the_daemon_keeps_serving(serv
                 "payload_length_mismatch": bad(lambda h, im: im.reshape(-1)[:-1]),
                 "image_shape_out_of_bounds": bad(lambda h, im: setattr(h, "n_cams", 0)),
                 "state_dim_over_capacity": bad(lambda h, im: setattr(h, "state_dim", 40)),
-                "stale": bad(lambda h, im: setattr(h, "stamp_ns", time.monotonic_ns() - 5_000_000_000)),
+                "stale": bad(
+                    lambda h, im: setattr(h, "stamp_ns", time.monotonic_ns() - 5_000_000_000)
+                ),
             }
             for name, r in cases.items():
                 assert r.reason_name == name, (name, r.reason_name)
                 # The hold target is the last applied command, repeated over the chunk.
-                assert r.chunk is not None and np.array_equal(r.chunk, np.repeat(first[:1], cfg.horizon, 0))
+                assert r.chunk is not None and np.array_equal(
+                    r.chunk, np.repeat(first[:1], cfg.horizon, 0)
+                )
             # A sequence number that goes back.
             client._seq -= 10
             r = client.send(observation(cfg, rng, 1))
             assert not r.ok and r.reason_name == "out_of_order"
             client._seq += 20
             with pytest.raises(rc.HoldError, match="non_finite_state"):
-                client.step({**observation(cfg, rng, 1), "state": np.array([np.inf] * cfg.state_dim, np.float32)})
+                client.step(
+                    {
+                        **observation(cfg, rng, 1),
+                        "state": np.array([np.inf] * cfg.state_dim, np.float32),
+                    }
+                )
             # Still serving.
             ok = client.step(observation(cfg, rng, 1))
             assert ok.shape == (cfg.horizon, cfg.action_dim) and np.isfinite(ok).all()
             stats = client.stats()
             assert stats["holds"] == len(cases) + 2 and stats["ok"] == 2
             # Context-only steps advance the state without an action.
-            assert client.step({"images": observation(cfg, rng, 1)["images"], "context_only": True}) is None
+            assert (
+                client.step({"images": observation(cfg, rng, 1)["images"], "context_only": True})
+                is None
+            )
             assert client.stats()["context_len"] == 3
             # An unknown control command is refused with a message, not a crash.
             with pytest.raises(rc.ControlError, match="unknown command"):
@@ -304,8 +344,22 @@ def test_guard_clamps_out_of_limit_actions_and_reports_it(serve_bin, tmp_path):
     cfg = write_checkpoint(path, action_std=3.0, seed=3)
     robot = robot_name("guard")
     max_step = 0.05
-    d = Daemon(serve_bin, robot, "--checkpoint", str(path), "--log-dir", str(tmp_path / "logs"), "--seed", str(SEED),
-               "--instruction", INSTRUCTION, "--max-velocity", str(max_step), "--max-gripper-step", "0.1")
+    d = Daemon(
+        serve_bin,
+        robot,
+        "--checkpoint",
+        str(path),
+        "--log-dir",
+        str(tmp_path / "logs"),
+        "--seed",
+        str(SEED),
+        "--instruction",
+        INSTRUCTION,
+        "--max-velocity",
+        str(max_step),
+        "--max-gripper-step",
+        "0.1",
+    )
     eng = in_process(path)
     lo, hi = yam_limits()
     rng = np.random.default_rng(4)
@@ -361,15 +415,31 @@ def test_control_reset_context_snapshot_restore(serve_bin, ckpt, tmp_path):
 
             # Context from an MCAP episode log: its frames through observe_context.
             ctx = tmp_path / "context.mcap"
-            meta = {"robot": "yam-bimanual", "task": "demo", "instruction": INSTRUCTION, "seed": 0, "fps": 30.0,
-                    "camera_names": ["cam0", "cam1"], "image_height": cfg.image_size,
-                    "image_width": cfg.image_size, "state_dim": cfg.state_dim, "action_dim": cfg.action_dim,
-                    "action_horizon": 0}
+            meta = {
+                "robot": "yam-bimanual",
+                "task": "demo",
+                "instruction": INSTRUCTION,
+                "seed": 0,
+                "fps": 30.0,
+                "camera_names": ["cam0", "cam1"],
+                "image_height": cfg.image_size,
+                "image_width": cfg.image_size,
+                "state_dim": cfg.state_dim,
+                "action_dim": cfg.action_dim,
+                "action_horizon": 0,
+            }
             frames = [observation(cfg, rng, t) for t in range(4)]
             with episode_log.EpisodeLogWriter(ctx, meta) as w:
                 for t, f in enumerate(frames):
-                    w.write_step(t, state=np.zeros(cfg.state_dim, np.float32), images=f["images"],
-                                 is_first=t == 0, context_only=True, supervise=False, source=3)
+                    w.write_step(
+                        t,
+                        state=np.zeros(cfg.state_dim, np.float32),
+                        images=f["images"],
+                        is_first=t == 0,
+                        context_only=True,
+                        supervise=False,
+                        source=3,
+                    )
             r = client.load_context(ctx)
             assert "fed 4 context steps" in r["message"] and r["context_len"] == 10
             for f in frames:
@@ -380,8 +450,14 @@ def test_control_reset_context_snapshot_restore(serve_bin, ckpt, tmp_path):
                 bad_meta = dict(meta, camera_names=["cam0"])
                 bad = tmp_path / "one_cam.mcap"
                 with episode_log.EpisodeLogWriter(bad, bad_meta) as w:
-                    w.write_step(0, state=np.zeros(cfg.state_dim, np.float32), images=frames[0]["images"][:1],
-                                 is_first=True, context_only=True, supervise=False)
+                    w.write_step(
+                        0,
+                        state=np.zeros(cfg.state_dim, np.float32),
+                        images=frames[0]["images"][:1],
+                        is_first=True,
+                        context_only=True,
+                        supervise=False,
+                    )
                 client.load_context(bad)
 
             # Reset: W0 and the seed again, a new episode file.
@@ -399,7 +475,9 @@ def test_control_reset_context_snapshot_restore(serve_bin, ckpt, tmp_path):
     assert [len(episode_log.read_episode(f)) for f in files] == [10, 3]
 
 
-def test_a_reset_seed_is_the_episodes_noise_and_the_daemon_driver_sends_it(serve_bin, ckpt, tmp_path):
+def test_a_reset_seed_is_the_episodes_noise_and_the_daemon_driver_sends_it(
+    serve_bin, ckpt, tmp_path
+):
     from robottt.rollout.drivers import DaemonDriver
 
     path, cfg = ckpt
@@ -422,7 +500,9 @@ def test_a_reset_seed_is_the_episodes_noise_and_the_daemon_driver_sends_it(serve
             for seed, got in ((11, a), (12, other), (SEED, default)):
                 eng.reset()
                 eng.set_seed(seed)
-                np.testing.assert_array_equal(got, np.stack([eng.step(f) for f in frames]), err_msg=f"seed {seed}")
+                np.testing.assert_array_equal(
+                    got, np.stack([eng.step(f) for f in frames]), err_msg=f"seed {seed}"
+                )
             for bad in (-1, 2**64, 1.5, "11"):
                 with pytest.raises(ValueError, match="seed"):
                     client.reset(seed=bad)
@@ -478,8 +558,20 @@ def test_kill_9_leaves_a_readable_log_and_a_restart_serves_at_once(serve_bin, ck
     # Same robot name: the dead daemon's iceoryx2 resources are cleaned (at the latest by
     # the new daemon's node creation) and serving resumes at once.
     t0 = time.monotonic()
-    d2 = Daemon(serve_bin, robot, "--checkpoint", str(path), "--seed", str(SEED), "--instruction", INSTRUCTION,
-                "--max-velocity", "1.0", "--max-gripper-step", "1.0")
+    d2 = Daemon(
+        serve_bin,
+        robot,
+        "--checkpoint",
+        str(path),
+        "--seed",
+        str(SEED),
+        "--instruction",
+        INSTRUCTION,
+        "--max-velocity",
+        "1.0",
+        "--max-gripper-step",
+        "1.0",
+    )
     try:
         with rc.RobotClient(robot, timeout=10) as client:
             chunk = client.step(observation(cfg, rng, 0))

@@ -39,11 +39,18 @@ def test_observation_layout():
     assert not obs["is_first"]
 
 
-@pytest.mark.parametrize("bad", [
-    dict(name="nope"), dict(name="reach-cued", cameras=("side",)), dict(name="reach-cued", image_size=4),
-    dict(name="reach-cued", n_targets=1), dict(name="sequence-recall", k=11), dict(name="assemble", k=0),
-    dict(name="reach-cued", k=3),
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(name="nope"),
+        dict(name="reach-cued", cameras=("side",)),
+        dict(name="reach-cued", image_size=4),
+        dict(name="reach-cued", n_targets=1),
+        dict(name="sequence-recall", k=11),
+        dict(name="assemble", k=0),
+        dict(name="reach-cued", k=3),
+    ],
+)
 def test_bad_arguments_raise(bad):
     with pytest.raises(ValueError):
         make(**bad)
@@ -84,7 +91,9 @@ def test_same_seed_same_episode(name, kw):
         if aa is not None:
             np.testing.assert_array_equal(aa, ab)
     c, _ = _run_expert(make(name, seed=0, cameras=("top",), image_size=32, **kw), seed=6)
-    assert len(c) != len(a) or any(not np.array_equal(x[0]["images"], y[0]["images"]) for x, y in zip(a, c))
+    assert len(c) != len(a) or any(
+        not np.array_equal(x[0]["images"], y[0]["images"]) for x, y in zip(a, c)
+    )
 
 
 def test_reach_cued_interlock_holds_the_arms_until_the_go_lamp():
@@ -97,7 +106,9 @@ def test_reach_cued_interlock_holds_the_arms_until_the_go_lamp():
 
     def wild(cue, t):  # cue-dependent commands, large enough to move any joint
         a = home.copy()
-        a[[0, 1, 7, 8]] += 0.25 * (cue + 1) * np.array([1.0, -0.5, -1.0, 0.5]) * min(1.0, 0.3 * (t + 1))
+        a[[0, 1, 7, 8]] += (
+            0.25 * (cue + 1) * np.array([1.0, -0.5, -1.0, 0.5]) * min(1.0, 0.3 * (t + 1))
+        )
         return a
 
     for hold in (True, False):
@@ -114,11 +125,15 @@ def test_reach_cued_interlock_holds_the_arms_until_the_go_lamp():
             assert env.phase == "act"
             at_go.append((obs["state"].copy(), obs["images"].copy()))
             if hold:
-                np.testing.assert_allclose(np.array(applied), np.repeat(home[None], len(applied), 0), atol=1e-6)
+                np.testing.assert_allclose(
+                    np.array(applied), np.repeat(home[None], len(applied), 0), atol=1e-6
+                )
                 np.testing.assert_allclose(obs["state"], home, atol=2e-3)
             # In the act phase the commands are applied again.
             obs, _, _, _, info = env.step(wild(cue, 99))
-            np.testing.assert_allclose(info["applied_action"], np.clip(wild(cue, 99), env.lo, env.hi), atol=1e-6)
+            np.testing.assert_allclose(
+                info["applied_action"], np.clip(wild(cue, 99), env.lo, env.hi), atol=1e-6
+            )
         env.close()
         states = np.array([s for s, _ in at_go])
         if hold:
@@ -126,14 +141,18 @@ def test_reach_cued_interlock_holds_the_arms_until_the_go_lamp():
                 np.testing.assert_array_equal(s, at_go[0][0])
                 np.testing.assert_array_equal(img, at_go[0][1])
         else:
-            assert np.abs(states[3] - states[0]).max() > 0.1, "without the interlock the commands move the arm"
+            assert np.abs(states[3] - states[0]).max() > 0.1, (
+                "without the interlock the commands move the arm"
+            )
     with pytest.raises(ValueError, match="hold_until_go"):
         make("reach-cued", seed=0, render=False, hold_until_go=1)
 
 
 def test_reach_cued_observe_until_go_makes_the_wait_context_only():
     kw = {"n_targets": 4, "cue_steps": 3, "delay_steps": 4, "layout_seed": 3}
-    ep = record_episode("reach-cued", 2, cameras=("top",), image_size=32, observe_until_go=True, **kw)
+    ep = record_episode(
+        "reach-cued", 2, cameras=("top",), image_size=32, observe_until_go=True, **kw
+    )
     wait = kw["cue_steps"] + kw["delay_steps"]
     assert ep.success and ep.is_first[0]
     assert ep.context_only[:wait].all() and not ep.context_only[wait:].any()
@@ -148,11 +167,14 @@ def test_reach_cued_observe_until_go_makes_the_wait_context_only():
         make("reach-cued", seed=0, render=False, observe_until_go="yes")
 
 
-@pytest.mark.parametrize("name,kw,cues", [
-    ("reach-cued", {"n_targets": 4}, (0, 3)),
-    ("sequence-recall", {"k": 3}, ([0, 5, 2], [7, 1, 4])),
-    ("assemble", {"k": 2}, ([0, 1], [1, 0])),
-])
+@pytest.mark.parametrize(
+    "name,kw,cues",
+    [
+        ("reach-cued", {"n_targets": 4}, (0, 3)),
+        ("sequence-recall", {"k": 3}, ([0, 5, 2], [7, 1, 4])),
+        ("assemble", {"k": 2}, ([0, 1], [1, 0])),
+    ],
+)
 def test_cue_is_hidden_after_the_cue_phase(name, kw, cues):
     """Two episodes differing only in the cue look the same once the cue phase is over."""
     envs = [make(name, seed=0, image_size=32, **kw) for _ in cues]
@@ -181,14 +203,18 @@ def test_expert_succeeds(name, kw, variant):
         assert ep.success, f"{name}/{variant} seed {seed} failed"
         assert ep.stages_completed == len(env.layout.subgoals)
         if name != "assemble":
-            assert len(env.layout.subgoals) == {"reach-cued": 1, "sequence-recall": kw.get("k")}[name]
+            assert (
+                len(env.layout.subgoals) == {"reach-cued": 1, "sequence-recall": kw.get("k")}[name]
+            )
 
 
 def test_assemble_hands_a_far_part_over():
     env = make("assemble", seed=0, k=2, far_prob=1.0, cameras=("top",), image_size=32)
     env.reset(seed=0)
     subs = env.layout.subgoals
-    assert len(subs) == 4 and [g.socket for g in subs[::2]] == [2, 2], "each part goes via the handover spot"
+    assert len(subs) == 4 and [g.socket for g in subs[::2]] == [2, 2], (
+        "each part goes via the handover spot"
+    )
     holders = {0: set(), 1: set()}
     while True:
         _, _, term, trunc, info = env.step(env.expert_action())
@@ -265,7 +291,9 @@ def test_record_writes_one_file_per_episode(tmp_path):
         assert isinstance(episode, Episode)
         got[path] = episode
 
-    res = record("reach-cued", 3, tmp_path, seed=4, workers=1, writer=writer, progress=False, image_size=32)
+    res = record(
+        "reach-cued", 3, tmp_path, seed=4, workers=1, writer=writer, progress=False, image_size=32
+    )
     assert [r[0] for r in res] == [4, 5, 6]
     assert sorted(got) == sorted(r[3] for r in res)
     assert all(e.task == "reach-cued" and e.camera_names == ["top"] for e in got.values())
@@ -280,12 +308,26 @@ def _marker_writer(path, episode):
 
 
 def test_record_in_parallel_workers(tmp_path):
-    res = record("reach-cued", 2, tmp_path, seed=0, workers=2, writer=_marker_writer, progress=False, image_size=32)
+    res = record(
+        "reach-cued",
+        2,
+        tmp_path,
+        seed=0,
+        workers=2,
+        writer=_marker_writer,
+        progress=False,
+        image_size=32,
+    )
     assert [r[0] for r in res] == [0, 1]
     for seed, ok, steps, path in res:
         from pathlib import Path
 
-        assert Path(path + ".done").read_text().split() == ["reach-cued", str(seed), str(steps), str(int(ok))]
+        assert Path(path + ".done").read_text().split() == [
+            "reach-cued",
+            str(seed),
+            str(steps),
+            str(int(ok)),
+        ]
     serial = record_episode("reach-cued", 1, image_size=32)
     assert res[1][2] == len(serial), "a worker's episode differs from the same seed in-process"
 
@@ -308,7 +350,9 @@ def test_record_without_the_mcap_writer_says_so(tmp_path, monkeypatch):
 def test_viewer_writes_gif_and_png(tmp_path):
     from robottt.sim import viewer
 
-    ep = record_episode("reach-cued", 0, "video_preroll", cameras=("top", "left_wrist"), image_size=32)
+    ep = record_episode(
+        "reach-cued", 0, "video_preroll", cameras=("top", "left_wrist"), image_size=32
+    )
     tiles = viewer.frames(ep)
     assert tiles.shape == (len(ep), 32, 64, 3)
     gif = viewer.to_gif(ep, tmp_path / "ep.gif")
@@ -325,13 +369,17 @@ def test_viewer_writes_gif_and_png(tmp_path):
 @pytest.mark.parametrize("name,kw", TASKS)
 @pytest.mark.parametrize("variant", ["plain", "perturb", "video_preroll", "dagger"])
 def test_expert_success_rate(name, kw, variant):
-    ok = sum(record_episode(name, seed, variant, image_size=32, **kw).success for seed in range(100, 140))
+    ok = sum(
+        record_episode(name, seed, variant, image_size=32, **kw).success for seed in range(100, 140)
+    )
     print(f"{name} {variant}: {ok}/40")
     assert ok >= 38
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("cameras,size", [(("top",), 48), (("top", "left_wrist", "right_wrist"), 64)])
+@pytest.mark.parametrize(
+    "cameras,size", [(("top",), 48), (("top", "left_wrist", "right_wrist"), 64)]
+)
 def test_step_rate_with_rendering(cameras, size):
     env = make("reach-cued", seed=0, cameras=cameras, image_size=size)
     env.reset()
@@ -355,14 +403,38 @@ def test_recorded_episode_round_trips_through_the_mcap_log(tmp_path):
         log = importlib.import_module("robottt.episode_log")
     except (ImportError, AttributeError) as e:
         pytest.skip(f"robottt.episode_log is not built yet: {e}")
-    ep = record_episode("reach-cued", 0, "video_preroll", cameras=("top", "left_wrist"), image_size=32)
-    res = record("reach-cued", 1, tmp_path, seed=0, variant="video_preroll", workers=1, progress=False,
-                 cameras=("top", "left_wrist"), image_size=32)
+    ep = record_episode(
+        "reach-cued", 0, "video_preroll", cameras=("top", "left_wrist"), image_size=32
+    )
+    res = record(
+        "reach-cued",
+        1,
+        tmp_path,
+        seed=0,
+        variant="video_preroll",
+        workers=1,
+        progress=False,
+        cameras=("top", "left_wrist"),
+        image_size=32,
+    )
     back = log.read_episode(res[0][3])
-    for name in ("images", "state", "action", "is_first", "context_only", "supervise", "source", "stage"):
+    for name in (
+        "images",
+        "state",
+        "action",
+        "is_first",
+        "context_only",
+        "supervise",
+        "source",
+        "stage",
+    ):
         np.testing.assert_array_equal(getattr(back, name), getattr(ep, name), err_msg=name)
     assert (back.task, back.camera_names, back.success, back.stages_completed) == (
-        "reach-cued", ["top", "left_wrist"], True, ep.stages_completed)
+        "reach-cued",
+        ["top", "left_wrist"],
+        True,
+        ep.stages_completed,
+    )
     from robottt.sim import viewer
 
     assert viewer.main([res[0][3], "--gif", str(tmp_path / "ep.gif")]) == 0
@@ -373,8 +445,14 @@ def test_reach_cued_pad_slots_fix_the_station_and_the_expert_touches_every_corne
 
     kw = {"n_targets": 4, "cue_steps": 3, "delay_steps": 4, "pad_slots": CORNER_SLOTS}
     env = make("reach-cued", seed=0, render=False, **kw)
-    want = np.array([[PAD_SLOTS_X[0], PAD_SLOTS_Y[3]], [PAD_SLOTS_X[0], PAD_SLOTS_Y[0]],
-                     [-PAD_SLOTS_X[0], PAD_SLOTS_Y[3]], [-PAD_SLOTS_X[0], PAD_SLOTS_Y[0]]])
+    want = np.array(
+        [
+            [PAD_SLOTS_X[0], PAD_SLOTS_Y[3]],
+            [PAD_SLOTS_X[0], PAD_SLOTS_Y[0]],
+            [-PAD_SLOTS_X[0], PAD_SLOTS_Y[3]],
+            [-PAD_SLOTS_X[0], PAD_SLOTS_Y[0]],
+        ]
+    )
     for seed in (0, 7):  # the layout does not follow the episode seed
         env.reset(seed=seed)
         np.testing.assert_allclose(env.layout.pads, want)
@@ -389,11 +467,13 @@ def test_reach_cued_pad_slots_fix_the_station_and_the_expert_touches_every_corne
                 break
         assert env.success, (cue, env.failed)
     env.close()
-    for bad, msg in (({"pad_slots": (0, 1, 2)}, "pad_slots must be 4 distinct"),
-                     ({"pad_slots": (0, 1, 2, 2)}, "pad_slots must be 4 distinct"),
-                     ({"pad_slots": (0, 1, 2, 16)}, "pad_slots must be 4 distinct"),
-                     ({"pad_slots": (0, 1, 2, True)}, "pad_slots must be 4 distinct"),
-                     ({"pad_slots": CORNER_SLOTS, "layout_seed": 3}, "not both")):
+    for bad, msg in (
+        ({"pad_slots": (0, 1, 2)}, "pad_slots must be 4 distinct"),
+        ({"pad_slots": (0, 1, 2, 2)}, "pad_slots must be 4 distinct"),
+        ({"pad_slots": (0, 1, 2, 16)}, "pad_slots must be 4 distinct"),
+        ({"pad_slots": (0, 1, 2, True)}, "pad_slots must be 4 distinct"),
+        ({"pad_slots": CORNER_SLOTS, "layout_seed": 3}, "not both"),
+    ):
         with pytest.raises(ValueError, match=msg):
             make("reach-cued", seed=0, render=False, n_targets=4, **bad)
 

@@ -9,8 +9,12 @@ from robottt.sim.urdf import UrdfModel
 
 
 def test_generated_files_are_up_to_date():
-    assert assets.MJCF_PATH.read_text() == assets.station_mjcf(), "run `python -m robottt.sim.assets`"
-    assert assets.URDF_PATH.read_text() == assets.station_urdf(), "run `python -m robottt.sim.assets`"
+    assert assets.MJCF_PATH.read_text() == assets.station_mjcf(), (
+        "run `python -m robottt.sim.assets`"
+    )
+    assert assets.URDF_PATH.read_text() == assets.station_urdf(), (
+        "run `python -m robottt.sim.assets`"
+    )
 
 
 def _random_q(rng):
@@ -63,7 +67,10 @@ def test_urdf_names_limits_and_masses():
     np.testing.assert_allclose(np.degrees(lo[:6]), [-150, 0, 0, -97, -90, -120], atol=0.05)
     np.testing.assert_allclose(np.degrees(hi[:6]), [180, 210, 180, 90, 90, 120], atol=0.05)
     model = mujoco.MjModel.from_xml_path(str(assets.MJCF_PATH))
-    arm_mass = sum(model.body(f"left_{l}").mass[0] for l in ("base", "link1", "link2", "link3", "link4", "link5"))
+    arm_mass = sum(
+        model.body(f"left_{l}").mass[0]
+        for l in ("base", "link1", "link2", "link3", "link4", "link5")
+    )
     assert arm_mass == pytest.approx(4.292, abs=1e-3)
 
 

@@ -20,9 +20,32 @@ torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[2]
 SETS = [arg for k, v in CPU_OVERRIDES.items() for arg in ("--set", f"{k}={json.dumps(v)}")]
-ARGS = ["--synthetic", "cue-memory", "--synthetic-episodes", "16", "--config", "tiny", "--mixer", "ttt_mlp",
-        "--context", "8", "--segment", "4", "--steps", "3", "--batch-size", "4", "--warmup", "1", "--lr", "1e-3",
-        "--threads", "1", "--no-progress", *SETS]
+ARGS = [
+    "--synthetic",
+    "cue-memory",
+    "--synthetic-episodes",
+    "16",
+    "--config",
+    "tiny",
+    "--mixer",
+    "ttt_mlp",
+    "--context",
+    "8",
+    "--segment",
+    "4",
+    "--steps",
+    "3",
+    "--batch-size",
+    "4",
+    "--warmup",
+    "1",
+    "--lr",
+    "1e-3",
+    "--threads",
+    "1",
+    "--no-progress",
+    *SETS,
+]
 
 
 def _env():
@@ -47,7 +70,14 @@ def single_run(tmp_path_factory):
 
 def test_cli_writes_every_output(single_run, tmp_path):
     out = single_run
-    for name in ("ckpt.pt", "metrics.jsonl", "metrics.csv", "loss.png", "model.safetensors", "summary.json"):
+    for name in (
+        "ckpt.pt",
+        "metrics.jsonl",
+        "metrics.csv",
+        "loss.png",
+        "model.safetensors",
+        "summary.json",
+    ):
         assert (out / name).is_file(), name
     records = read_jsonl(out / "metrics.jsonl")
     assert [r["step"] for r in records] == [1, 2, 3]
@@ -57,32 +87,89 @@ def test_cli_writes_every_output(single_run, tmp_path):
     assert (out / "metrics.csv").read_text().splitlines()[0] == ",".join(COLUMNS)
     assert (out / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     ckpt = load_checkpoint(out / "ckpt.pt")  # weights_only=True inside
-    assert ckpt["step"] == 3 and ckpt["config"]["mixer"] == "ttt_mlp" and ckpt["config"]["d_model"] == 32
+    assert (
+        ckpt["step"] == 3
+        and ckpt["config"]["mixer"] == "ttt_mlp"
+        and ckpt["config"]["d_model"] == 32
+    )
     assert set(ckpt["normalization"]) == {"state", "action"}
     assert ckpt["optimizer"]["state"], "optimizer moments are saved"
     policy = load_safetensors(out / "model.safetensors")
     for k, v in ckpt["model"].items():
         torch.testing.assert_close(policy.state_dict()[k], v, rtol=0, atol=0)
     # the export CLI writes the same file from the checkpoint
-    r = _run([sys.executable, "-m", "robottt.export", str(out / "ckpt.pt"), str(tmp_path / "again.safetensors")])
+    r = _run(
+        [
+            sys.executable,
+            "-m",
+            "robottt.export",
+            str(out / "ckpt.pt"),
+            str(tmp_path / "again.safetensors"),
+        ]
+    )
     assert r.returncode == 0, r.stderr
     a, b = load_file(str(out / "model.safetensors")), load_file(str(tmp_path / "again.safetensors"))
     assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_cli_errors_are_clear(tmp_path):
-    r = _run([sys.executable, "-m", "robottt.train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o")])
+    r = _run(
+        [
+            sys.executable,
+            "-m",
+            "robottt.train",
+            "--data",
+            str(tmp_path / "none"),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert r.returncode == 2 and "does not exist" in r.stderr
-    r = _run([sys.executable, "-m", "robottt.train", *ARGS, "--segment", "0", "--out", str(tmp_path / "o")])
+    r = _run(
+        [
+            sys.executable,
+            "-m",
+            "robottt.train",
+            *ARGS,
+            "--segment",
+            "0",
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert r.returncode == 2 and "segment must be >= 1" in r.stderr
-    r = _run([sys.executable, "-m", "robottt.export", str(tmp_path / "missing.pt"), str(tmp_path / "x.safetensors")])
+    r = _run(
+        [
+            sys.executable,
+            "-m",
+            "robottt.export",
+            str(tmp_path / "missing.pt"),
+            str(tmp_path / "x.safetensors"),
+        ]
+    )
     assert r.returncode == 2 and "does not exist" in r.stderr
 
 
 def _cfg(out, **kw):
-    base = dict(out=str(out), synthetic="cue-memory", synthetic_episodes=16, config="tiny", mixer="ttt_mlp",
-                config_overrides=dict(CPU_OVERRIDES), context=8, segment=4, steps=4, batch_size=4, warmup=1,
-                lr=1e-3, threads=1, ckpt_every=0, progress=False, export=False, device="cpu")
+    base = dict(
+        out=str(out),
+        synthetic="cue-memory",
+        synthetic_episodes=16,
+        config="tiny",
+        mixer="ttt_mlp",
+        config_overrides=dict(CPU_OVERRIDES),
+        context=8,
+        segment=4,
+        steps=4,
+        batch_size=4,
+        warmup=1,
+        lr=1e-3,
+        threads=1,
+        ckpt_every=0,
+        progress=False,
+        export=False,
+        device="cpu",
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -108,8 +195,21 @@ def test_resume_continues_identically(tmp_path):
 @pytest.mark.slow
 def test_torchrun_two_gloo_ranks_match_one_process(single_run, tmp_path):
     out = tmp_path / "ddp"
-    r = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-              "-m", "robottt.train", *ARGS, "--out", str(out)])
+    r = _run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc-per-node",
+            "2",
+            "-m",
+            "robottt.train",
+            *ARGS,
+            "--out",
+            str(out),
+        ]
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     one = read_jsonl(single_run / "metrics.jsonl")
     two = read_jsonl(out / "metrics.jsonl")
@@ -117,6 +217,9 @@ def test_torchrun_two_gloo_ranks_match_one_process(single_run, tmp_path):
     for a, b in zip(one, two):
         assert b["loss"] == pytest.approx(a["loss"], rel=1e-5)
         assert b["grad_norm"] == pytest.approx(a["grad_norm"], rel=1e-4)
-    wa, wb = load_file(str(single_run / "model.safetensors")), load_file(str(out / "model.safetensors"))
+    wa, wb = (
+        load_file(str(single_run / "model.safetensors")),
+        load_file(str(out / "model.safetensors")),
+    )
     for k in wa:
         torch.testing.assert_close(wb[k], wa[k], rtol=1e-4, atol=1e-5)

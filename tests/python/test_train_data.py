@@ -29,7 +29,11 @@ def _episode(n, source="expert", action=None, n_cams=1, size=8):
     act = np.arange(n, dtype=np.float32)[:, None].repeat(2, 1) if action is None else action
     is_first = np.zeros(n, bool)
     is_first[0] = True
-    src = np.full(n, SOURCES.index(source), np.uint8) if isinstance(source, str) else np.asarray(source, np.uint8)
+    src = (
+        np.full(n, SOURCES.index(source), np.uint8)
+        if isinstance(source, str)
+        else np.asarray(source, np.uint8)
+    )
     return Episode(
         images=np.full((n, n_cams, size, size, 3), 7, np.uint8),
         state=np.ones((n, 3), np.float32),
@@ -113,7 +117,11 @@ def test_window_sampler_pads_and_covers():
     assert len(s) == 1 + 5  # one window of the short episode, 5 positions in the long one
     w = s.window(0, 0)
     np.testing.assert_array_equal(w["valid"], [True] * 5 + [False] * 3)
-    assert not w["supervise"][5:].any() and (w["images"][5:] == 0).all() and (w["actions"][5:] == 0).all()
+    assert (
+        not w["supervise"][5:].any()
+        and (w["images"][5:] == 0).all()
+        and (w["actions"][5:] == 0).all()
+    )
     np.testing.assert_array_equal(w["actions"][4, :, 0], [4, 4, 4])  # held at the episode's end
     w = s.window(1, 3)
     assert w["is_first"][0] and not w["is_first"][1:].any()
@@ -156,7 +164,9 @@ def test_loader_reports_missing_reader(tmp_path):
         "except ImportError as e:\n"
         "    print('IMPORT-ERROR', e)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
     assert "IMPORT-ERROR" in out and "robottt.episode_log" in out and "make setup" in out
 
 

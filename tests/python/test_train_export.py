@@ -45,8 +45,15 @@ def _step_chunks(policy, ep, steps=3):
     rng = np.random.default_rng(0)
     out = []
     for t in range(steps):
-        obs = {"images": ep.images[t], "state": ep.state[t], "instruction": ep.instruction, "is_first": t == 0,
-               "noise": rng.standard_normal((policy.cfg.horizon, policy.cfg.action_dim)).astype(np.float32)}
+        obs = {
+            "images": ep.images[t],
+            "state": ep.state[t],
+            "instruction": ep.instruction,
+            "is_first": t == 0,
+            "noise": rng.standard_normal((policy.cfg.horizon, policy.cfg.action_dim)).astype(
+                np.float32
+            ),
+        }
         out.append(policy.step(obs))
     return np.stack(out)
 
@@ -99,8 +106,14 @@ def test_all_tensor_mismatches_in_one_error(exported, tmp_path):
     with pytest.raises(ValueError) as e:
         load_safetensors(bad)
     msg = str(e.value)
-    for part in ("5 problem(s)", "missing tensors: ['head.registers']", "unexpected tensors: ['head.extra']",
-                 "head.action_pos: shape [3, 3]", "vl.cam_pos: dtype float64", "head.no_state: has NaN/Inf"):
+    for part in (
+        "5 problem(s)",
+        "missing tensors: ['head.registers']",
+        "unexpected tensors: ['head.extra']",
+        "head.action_pos: shape [3, 3]",
+        "vl.cam_pos: dtype float64",
+        "head.no_state: has NaN/Inf",
+    ):
         assert part in msg, (part, msg)
 
 
@@ -127,7 +140,10 @@ def test_config_mismatch_reports_every_tensor(exported, tmp_path):
         (lambda m: m.__setitem__(KEY_CONFIG, '{"d_model": 33}'), "robottt.config is invalid"),
         (lambda m: m.__setitem__(KEY_CONFIG, '{"colour": 1}'), "unknown PolicyConfig fields"),
         (lambda m: m.pop(KEY_NORMALIZATION), "lacks 'robottt.normalization'"),
-        (lambda m: m.__setitem__(KEY_NORMALIZATION, '{"state": {}}'), "robottt.normalization is invalid"),
+        (
+            lambda m: m.__setitem__(KEY_NORMALIZATION, '{"state": {}}'),
+            "robottt.normalization is invalid",
+        ),
         (lambda m: m.__setitem__(KEY_CAMERAS, '["a", "b"]'), "names 2 cameras"),
     ],
 )
@@ -171,6 +187,13 @@ def test_engine_loads_the_export_and_agrees(exported):
     policy.eval().reset()
     ep = eps[0]
     for t in range(4):
-        obs = {"images": ep.images[t], "state": ep.state[t], "instruction": ep.instruction, "is_first": t == 0,
-               "noise": rng.standard_normal((policy.cfg.horizon, policy.cfg.action_dim)).astype(np.float32)}
+        obs = {
+            "images": ep.images[t],
+            "state": ep.state[t],
+            "instruction": ep.instruction,
+            "is_first": t == 0,
+            "noise": rng.standard_normal((policy.cfg.horizon, policy.cfg.action_dim)).astype(
+                np.float32
+            ),
+        }
         np.testing.assert_allclose(engine.step(obs), policy.step(obs), rtol=1e-4, atol=1e-5)

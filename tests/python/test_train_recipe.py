@@ -32,8 +32,15 @@ def _policy(mixer="ttt_mlp", seed=0):
 
 def _batch(policy, eps, T, B=2, seed=0, shared=False):
     sampler = WindowSampler(eps, T, policy.cfg.horizon)
-    return draw_batch(sampler, B, policy.cfg, np.random.default_rng(seed), torch.Generator().manual_seed(seed),
-                      tokenize, shared_tau=shared)
+    return draw_batch(
+        sampler,
+        B,
+        policy.cfg,
+        np.random.default_rng(seed),
+        torch.Generator().manual_seed(seed),
+        tokenize,
+        shared_tau=shared,
+    )
 
 
 # ---- learning-rate schedule
@@ -45,7 +52,9 @@ def test_lr_schedule_values():
     assert lr_at(4, **kw) == pytest.approx(5e-4)
     assert lr_at(9, **kw) == pytest.approx(1e-3)
     assert lr_at(10, **kw) == pytest.approx(1e-3)  # cosine starts at the peak
-    assert lr_at(10 + 50, **kw) == pytest.approx(1e-4 + 0.5 * 9e-4 * (1 + math.cos(math.pi * 50 / 99)))
+    assert lr_at(10 + 50, **kw) == pytest.approx(
+        1e-4 + 0.5 * 9e-4 * (1 + math.cos(math.pi * 50 / 99))
+    )
     assert lr_at(109, **kw) == pytest.approx(1e-4)  # last planned step: the floor
     assert lr_at(500, **kw) == pytest.approx(1e-4)  # past the plan: stays at the floor
     vals = [lr_at(s, **kw) for s in range(10, 110)]
@@ -87,7 +96,11 @@ def test_trainer_batch_feeds_tau_to_model(shared):
 
 
 def _w0_params(policy):
-    return {n: p for n, p in policy.named_parameters() if n.endswith("_0") or n.endswith(".W0") or n.endswith(".b0")}
+    return {
+        n: p
+        for n, p in policy.named_parameters()
+        if n.endswith("_0") or n.endswith(".W0") or n.endswith(".b0")
+    }
 
 
 def test_tbptt_cuts_gradient_at_segment_boundary():
@@ -177,8 +190,10 @@ def _graph_peak(T, S, B=2):
 def test_tbptt_peak_graph_memory_depends_on_segment_not_window():
     S = 4
     short, long_, no_cut = _graph_peak(S, S), _graph_peak(4 * S, S), _graph_peak(4 * S, 4 * S)
-    print(f"saved-tensor peak: T=S={S}: {short / 2**20:.2f} MiB, T=4S: {long_ / 2**20:.2f} MiB, "
-          f"T=4S without cuts: {no_cut / 2**20:.2f} MiB")
+    print(
+        f"saved-tensor peak: T=S={S}: {short / 2**20:.2f} MiB, T=4S: {long_ / 2**20:.2f} MiB, "
+        f"T=4S without cuts: {no_cut / 2**20:.2f} MiB"
+    )
     assert long_ <= 1.15 * short
     assert no_cut >= 3 * short  # the measure does see the graph grow with the segment
 
@@ -217,12 +232,19 @@ def test_tbptt_process_peak_rss_tiny():
     env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", MALLOC_TRIM_THRESHOLD_="65536")
     out = {}
     for T, seg in ((S, S), (4 * S, S), (4 * S, 4 * S)):
-        r = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, str(T), str(seg), str(B)], capture_output=True,
-                           text=True, check=True, env=env)
+        r = subprocess.run(
+            [sys.executable, "-c", _RSS_SCRIPT, str(T), str(seg), str(B)],
+            capture_output=True,
+            text=True,
+            check=True,
+            env=env,
+        )
         out[(T, seg)] = json.loads(r.stdout.strip().splitlines()[-1])
     for (T, seg), rec in out.items():
-        print(f"T={T} S={seg}: peak RSS {rec['maxrss_kib'] / 1024:.0f} MiB (before the window "
-              f"{rec['maxrss_before_kib'] / 1024:.0f} MiB)")
+        print(
+            f"T={T} S={seg}: peak RSS {rec['maxrss_kib'] / 1024:.0f} MiB (before the window "
+            f"{rec['maxrss_before_kib'] / 1024:.0f} MiB)"
+        )
 
     def growth(k):
         return out[k]["maxrss_kib"] - out[k]["maxrss_before_kib"]
@@ -290,7 +312,9 @@ def test_dagger_policy_steps_are_context_with_state():
     windows = WindowSampler([sample], len(sample), cfg.horizon).sample(1, np.random.default_rng(0))
     batch = to_batch(windows, max_lang_tokens=cfg.max_lang_tokens, tokenize=tokenize)
     g = torch.Generator().manual_seed(1)
-    batch["tau"] = torch.full((1, len(sample)), 0.9)  # near data: the action tokens carry the actions
+    batch["tau"] = torch.full(
+        (1, len(sample)), 0.9
+    )  # near data: the action tokens carry the actions
     batch["noise"] = torch.randn(1, len(sample), cfg.horizon, cfg.action_dim, generator=g)
     assert n_supervised(batch) == len(sample) - 10 and not batch["context_only"].any()
     loss_a, info, _ = policy(batch, policy.initial_state(1))

@@ -15,8 +15,12 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_wheel_in_clean_venv(tmp_path):
     wheels = tmp_path / "wheels"
     env = dict(os.environ, VIRTUAL_ENV=str(Path(sys.executable).parent.parent))
-    subprocess.run([sys.executable, "-m", "maturin", "build", "--release", "-q", "-o", str(wheels)],
-                   cwd=ROOT, check=True, env=env)
+    subprocess.run(
+        [sys.executable, "-m", "maturin", "build", "--release", "-q", "-o", str(wheels)],
+        cwd=ROOT,
+        check=True,
+        env=env,
+    )
     (wheel,) = wheels.glob("py_robottt-*.whl")
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)

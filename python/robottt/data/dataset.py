@@ -12,7 +12,10 @@ from robottt.data.episode import Episode
 def _read_episode_fn():
     try:
         module = importlib.import_module("robottt.episode_log")
-    except (ImportError, AttributeError) as e:  # AttributeError: a native module older than the wrapper
+    except (
+        ImportError,
+        AttributeError,
+    ) as e:  # AttributeError: a native module older than the wrapper
         raise ImportError(
             "reading MCAP episodes needs robottt.episode_log (the Rust MCAP reader in the "
             "native module robottt._engine); build or rebuild it with `make setup` (maturin "
@@ -46,7 +49,9 @@ def load_episode_dir(directory: Union[str, Path]) -> List[Episode]:
         except Exception as e:  # the reader's own error types; name the file
             raise ValueError(f"could not read episode {str(path)!r}: {e}") from e
         if not isinstance(ep, Episode):
-            raise ValueError(f"read_episode({str(path)!r}) returned {type(ep).__name__}, not an Episode")
+            raise ValueError(
+                f"read_episode({str(path)!r}) returned {type(ep).__name__}, not an Episode"
+            )
         if len(ep) == 0:
             continue
         episodes.append(ep)

@@ -80,14 +80,24 @@ class Episode:
             problems.append(f"state must be [T, state_dim], got {self.state.shape}")
         if self.action.ndim != 2:
             problems.append(f"action must be [T, action_dim], got {self.action.shape}")
-        for name in ("images", "action", "is_first", "context_only", "supervise", "source", "stage"):
+        for name in (
+            "images",
+            "action",
+            "is_first",
+            "context_only",
+            "supervise",
+            "source",
+            "stage",
+        ):
             n = len(getattr(self, name))
             if n != t:
                 problems.append(f"{name} has {n} steps, state has {t}")
         if self.action_chunk is not None:
             self.action_chunk = np.ascontiguousarray(self.action_chunk, dtype=np.float32)
             if self.action_chunk.ndim != 3 or len(self.action_chunk) != t:
-                problems.append(f"action_chunk must be [T, H, action_dim], got {self.action_chunk.shape}")
+                problems.append(
+                    f"action_chunk must be [T, H, action_dim], got {self.action_chunk.shape}"
+                )
         if self.source.size and int(self.source.max()) >= len(SOURCES):
             problems.append(f"source codes must be < {len(SOURCES)}")
         if not np.all(np.isfinite(self.state)) or not np.all(np.isfinite(self.action)):

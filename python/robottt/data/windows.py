@@ -79,7 +79,9 @@ def video_imitation_sample(video: Episode, robot: Episode) -> Episode:
         raise ValueError("video_imitation_sample needs a non-empty video and robot episode")
     _check_compatible(video, robot, "video and robot episode are incompatible")
     if robot.camera_names != video.camera_names:
-        raise ValueError(f"camera names differ: video {video.camera_names} vs robot {robot.camera_names}")
+        raise ValueError(
+            f"camera names differ: video {video.camera_names} vs robot {robot.camera_names}"
+        )
     nv, nr = len(video), len(robot)
     is_first = np.zeros(nv + nr, dtype=bool)
     is_first[0] = True
@@ -189,7 +191,9 @@ class WindowSampler:
     def window(self, episode_index: int, start: int) -> Dict[str, np.ndarray]:
         """The window of ``context`` steps of episode ``episode_index`` from ``start``."""
         if not 0 <= episode_index < len(self.episodes):
-            raise ValueError(f"episode_index {episode_index} out of range [0, {len(self.episodes)})")
+            raise ValueError(
+                f"episode_index {episode_index} out of range [0, {len(self.episodes)})"
+            )
         ep = self.episodes[episode_index]
         if not 0 <= start < len(ep):
             raise ValueError(f"start {start} out of range for an episode of {len(ep)} steps")
@@ -240,7 +244,9 @@ def collate(windows: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
     return out
 
 
-def normalization_stats(episodes: Sequence[Episode], std_floor: float = 1e-2) -> Dict[str, Dict[str, list]]:
+def normalization_stats(
+    episodes: Sequence[Episode], std_floor: float = 1e-2
+) -> Dict[str, Dict[str, list]]:
     """Per-dimension mean/std of state and action over the dataset's robot steps.
 
     Context-only steps (no proprioception, no action) are left out. The std is floored at

@@ -14,12 +14,36 @@ MIXERS = ("ttt_mlp", "ttt_linear", "gdn", "kv_attention", "none")
 
 # DESIGN.md §3.5b; every other field keeps its default.
 PRESETS = {
-    "tiny": dict(d_model=128, n_heads=4, vl_layers=2, dit_blocks=2, n_registers=4,
-                 n_cams=1, image_size=48, patch_size=8),
-    "small": dict(d_model=256, n_heads=4, vl_layers=2, dit_blocks=4, n_registers=4,
-                  n_cams=3, image_size=64, patch_size=8),
-    "base": dict(d_model=512, n_heads=8, vl_layers=4, dit_blocks=8, n_registers=8,
-                 n_cams=3, image_size=128, patch_size=16),
+    "tiny": dict(
+        d_model=128,
+        n_heads=4,
+        vl_layers=2,
+        dit_blocks=2,
+        n_registers=4,
+        n_cams=1,
+        image_size=48,
+        patch_size=8,
+    ),
+    "small": dict(
+        d_model=256,
+        n_heads=4,
+        vl_layers=2,
+        dit_blocks=4,
+        n_registers=4,
+        n_cams=3,
+        image_size=64,
+        patch_size=8,
+    ),
+    "base": dict(
+        d_model=512,
+        n_heads=8,
+        vl_layers=4,
+        dit_blocks=8,
+        n_registers=8,
+        n_cams=3,
+        image_size=128,
+        patch_size=16,
+    ),
 }
 
 
@@ -64,9 +88,21 @@ class PolicyConfig:
         problems = []
         if not isinstance(self.name, str) or not self.name:
             problems.append(f"name must be a non-empty string, got {self.name!r}")
-        positive = ("d_model", "n_heads", "vl_layers", "dit_blocks", "horizon",
-                    "num_inference_steps", "n_cams", "image_size", "patch_size",
-                    "state_dim", "action_dim", "max_lang_tokens", "mlp_ratio")
+        positive = (
+            "d_model",
+            "n_heads",
+            "vl_layers",
+            "dit_blocks",
+            "horizon",
+            "num_inference_steps",
+            "n_cams",
+            "image_size",
+            "patch_size",
+            "state_dim",
+            "action_dim",
+            "max_lang_tokens",
+            "mlp_ratio",
+        )
         for f in positive:
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -77,33 +113,47 @@ class PolicyConfig:
                 problems.append(f"{f} must be a non-negative integer, got {v!r}")
         if not problems:
             if self.d_model % self.n_heads != 0:
-                problems.append(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+                problems.append(
+                    f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})"
+                )
             if self.d_model % 2 != 0:
                 problems.append(f"d_model ({self.d_model}) must be even (sinusoidal τ embedding)")
             if self.image_size % self.patch_size != 0:
                 problems.append(
-                    f"image_size ({self.image_size}) must be divisible by patch_size ({self.patch_size})")
+                    f"image_size ({self.image_size}) must be divisible by patch_size ({self.patch_size})"
+                )
         if self.mixer not in MIXERS:
             problems.append(f"mixer must be one of {MIXERS}, got {self.mixer!r}")
         if isinstance(self.gate_init, bool) or not isinstance(self.gate_init, (int, float)):
             problems.append(f"gate_init must be a number, got {self.gate_init!r}")
         if self.ttt_base_lr is not None and (
-                isinstance(self.ttt_base_lr, bool) or not isinstance(self.ttt_base_lr, (int, float))
-                or not self.ttt_base_lr > 0):
-            problems.append(f"ttt_base_lr must be null or a positive number, got {self.ttt_base_lr!r}")
+            isinstance(self.ttt_base_lr, bool)
+            or not isinstance(self.ttt_base_lr, (int, float))
+            or not self.ttt_base_lr > 0
+        ):
+            problems.append(
+                f"ttt_base_lr must be null or a positive number, got {self.ttt_base_lr!r}"
+            )
         for f in ("ttt_qk_l2_norm", "ttt_use_gate"):
             if not isinstance(getattr(self, f), bool):
                 problems.append(f"{f} must be a bool, got {getattr(self, f)!r}")
         a = self.gdn_a_init
-        if (not isinstance(a, (list, tuple)) or len(a) != 2
-                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in a)
-                or not 0 < a[0] < a[1]):
+        if (
+            not isinstance(a, (list, tuple))
+            or len(a) != 2
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in a)
+            or not 0 < a[0] < a[1]
+        ):
             problems.append(f"gdn_a_init must be [lo, hi] with 0 < lo < hi, got {a!r}")
         else:
             self.gdn_a_init = [float(a[0]), float(a[1])]
         if self.state_advance not in ("last", "first"):
             problems.append(f"state_advance must be 'last' or 'first', got {self.state_advance!r}")
-        if isinstance(self.ln_eps, bool) or not isinstance(self.ln_eps, (int, float)) or not self.ln_eps > 0:
+        if (
+            isinstance(self.ln_eps, bool)
+            or not isinstance(self.ln_eps, (int, float))
+            or not self.ln_eps > 0
+        ):
             problems.append(f"ln_eps must be a positive number, got {self.ln_eps!r}")
         if problems:
             raise ValueError("invalid PolicyConfig: " + "; ".join(problems))

@@ -144,8 +144,13 @@ class FlowHead(nn.Module):
         """# Shapes: tau [...] → c [..., D]."""
         return self.time_mlp(tau)
 
-    def embed_tokens(self, state: torch.Tensor, x_tau: torch.Tensor, tau: torch.Tensor,
-                     context_only: torch.Tensor) -> torch.Tensor:
+    def embed_tokens(
+        self,
+        state: torch.Tensor,
+        x_tau: torch.Tensor,
+        tau: torch.Tensor,
+        context_only: torch.Tensor,
+    ) -> torch.Tensor:
         """The n = 1 + R + H input tokens of an evaluation.
 
         # Shapes: state [..., S] (normalized), x_tau [..., H, A], tau [...], context_only
@@ -154,12 +159,21 @@ class FlowHead(nn.Module):
         """
         ctx = context_only[..., None]
         s = torch.where(ctx, self.no_state, self.state_mlp(state))[..., None, :]
-        a = torch.where(ctx[..., None], self.no_action, self.action_in(x_tau, tau)) + self.action_pos
+        a = (
+            torch.where(ctx[..., None], self.no_action, self.action_in(x_tau, tau))
+            + self.action_pos
+        )
         r = self.registers.expand(*s.shape[:-2], *self.registers.shape)
         return torch.cat([s, r, a], -2)
 
-    def evaluate(self, tokens: torch.Tensor, c: torch.Tensor, cross_kv: list,
-                 key_mask: torch.Tensor, states: list) -> tuple:
+    def evaluate(
+        self,
+        tokens: torch.Tensor,
+        c: torch.Tensor,
+        cross_kv: list,
+        key_mask: torch.Tensor,
+        states: list,
+    ) -> tuple:
         """One DiT pass.
 
         # Shapes: tokens [B, n, D], c [B, D], cross_kv per block, key_mask [B, m],
@@ -172,5 +186,5 @@ class FlowHead(nn.Module):
             h, s = block(h, c_act, kv, key_mask, s)
             new_states.append(s)
         shift, scale = self.final_adaln(c_act).chunk(2, dim=-1)
-        h = modulate(h[:, -self.cfg.horizon:], shift, scale, self.cfg.ln_eps)
+        h = modulate(h[:, -self.cfg.horizon :], shift, scale, self.cfg.ln_eps)
         return self.action_out(h), new_states

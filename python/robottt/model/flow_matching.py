@@ -38,8 +38,9 @@ def euler_taus(num_steps: int) -> list:
     return [k / num_steps for k in range(num_steps)]
 
 
-def euler_integrate(velocity: Callable[[torch.Tensor, float], torch.Tensor], noise: torch.Tensor,
-                    num_steps: int) -> torch.Tensor:
+def euler_integrate(
+    velocity: Callable[[torch.Tensor, float], torch.Tensor], noise: torch.Tensor, num_steps: int
+) -> torch.Tensor:
     """x_0 = ε; x ← x + v(x, τ)/K for τ = k/K; returns x_1, the sampled action chunk."""
     x = noise
     for tau in euler_taus(num_steps):

@@ -34,7 +34,10 @@ def gated_delta_sequential(q, k, v, alpha, beta, S):
         ki, vi, qi = k[:, :, i], v[:, :, i], q[:, :, i]
         ai, bi = alpha[:, :, i, None, None], beta[:, :, i, None, None]
         kS = torch.einsum("bhd,bhde->bhe", ki, S)
-        S = ai * (S - bi * ki[..., :, None] * kS[..., None, :]) + bi * ki[..., :, None] * vi[..., None, :]
+        S = (
+            ai * (S - bi * ki[..., :, None] * kS[..., None, :])
+            + bi * ki[..., :, None] * vi[..., None, :]
+        )
         outs.append(torch.einsum("bhde,bhd->bhe", S, qi))
     return torch.stack(outs, 2), S
 
@@ -52,8 +55,9 @@ def gated_delta_chunk(q, k, v, alpha, beta, S):
     g = torch.cumsum(torch.log(alpha), -1)  # log γ, [B, nh, n]
     diff = g[..., :, None] - g[..., None, :]  # log(γ_i/γ_j)
     causal = torch.ones(n, n, dtype=torch.bool, device=q.device).tril()
-    decay = torch.where(causal, torch.exp(torch.where(causal, diff, torch.zeros_like(diff))),
-                        torch.zeros_like(diff))
+    decay = torch.where(
+        causal, torch.exp(torch.where(causal, diff, torch.zeros_like(diff))), torch.zeros_like(diff)
+    )
     gamma = torch.exp(g)[..., None]
     L = (beta[..., None] * decay * (k @ k.transpose(-1, -2))).tril(-1)
     eye = torch.eye(n, dtype=q.dtype, device=q.device)
@@ -98,7 +102,9 @@ class GatedDeltaNet(nn.Module):
         a, b = self.a_proj(x), self.b_proj(x)
         with torch.autocast(device_type=x.device.type, enabled=False):
             q, k, v = l2norm(q.float(), self.eps), l2norm(k.float(), self.eps), v.float()
-            alpha = torch.exp(-torch.exp(self.A_log.float()) * F.softplus(a.float() + self.dt_bias.float()))
+            alpha = torch.exp(
+                -torch.exp(self.A_log.float()) * F.softplus(a.float() + self.dt_bias.float())
+            )
             beta = torch.sigmoid(b.float())  # alpha, beta: [B, n, nh]
             o, S = gated_delta_chunk(q, k, v, alpha.transpose(1, 2), beta.transpose(1, 2), state.S)
         o = merge_heads(self.o_norm(o).to(x.dtype))

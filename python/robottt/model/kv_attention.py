@@ -30,7 +30,9 @@ class KVAttention(nn.Module):
     def initial_state(self, batch_size: int) -> KVState:
         dev = self.q_proj.weight.device
         empty = torch.zeros(batch_size, self.n_heads, 0, self.head_dim, device=dev)
-        return KVState(empty, empty.clone(), torch.zeros(batch_size, 0, dtype=torch.bool, device=dev))
+        return KVState(
+            empty, empty.clone(), torch.zeros(batch_size, 0, dtype=torch.bool, device=dev)
+        )
 
     def forward(self, x: torch.Tensor, state: KVState):
         """# Shapes: x [B, n, D] → (out [B, n, D], cache with this evaluation's n entries appended)."""

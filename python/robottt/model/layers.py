@@ -21,13 +21,17 @@ def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
 def gelu_tanh_grad(x: torch.Tensor) -> torch.Tensor:
     """d gelu_tanh(x) / dx (used by the TTT-MLP hand gradient)."""
     c = math.sqrt(2.0 / math.pi)
-    inner = c * (x + 0.044715 * x ** 3)
+    inner = c * (x + 0.044715 * x**3)
     t = torch.tanh(inner)
     return 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3 * 0.044715 * x * x)
 
 
-def layer_norm(x: torch.Tensor, weight: Optional[torch.Tensor] = None,
-               bias: Optional[torch.Tensor] = None, eps: float = 1e-6) -> torch.Tensor:
+def layer_norm(
+    x: torch.Tensor,
+    weight: Optional[torch.Tensor] = None,
+    bias: Optional[torch.Tensor] = None,
+    eps: float = 1e-6,
+) -> torch.Tensor:
     """LayerNorm over the last axis, biased variance; weight/bias broadcast against x."""
     mu = x.mean(-1, keepdim=True)
     var = (x - mu).pow(2).mean(-1, keepdim=True)
@@ -61,8 +65,9 @@ def merge_heads(x: torch.Tensor) -> torch.Tensor:
     return x.transpose(-3, -2).reshape(*lead, n, nh * d)
 
 
-def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-              key_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+def attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: Optional[torch.Tensor] = None
+) -> torch.Tensor:
     """Scaled dot-product attention, scale 1/√d, softmax over keys.
 
     # Shapes: q [B, nh, n, d], k/v [B, nh, m, d], key_mask bool [B, m] (True = attend)
@@ -116,11 +121,17 @@ class MultiHeadAttention(nn.Module):
 
     def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """# Shapes: ctx [B, m, D] → (k, v) each [B, nh, m, d]."""
-        return split_heads(self.k_proj(ctx), self.n_heads), split_heads(self.v_proj(ctx), self.n_heads)
+        return split_heads(self.k_proj(ctx), self.n_heads), split_heads(
+            self.v_proj(ctx), self.n_heads
+        )
 
-    def forward(self, x: torch.Tensor, ctx: Optional[torch.Tensor] = None,
-                key_mask: Optional[torch.Tensor] = None,
-                kv: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        ctx: Optional[torch.Tensor] = None,
+        key_mask: Optional[torch.Tensor] = None,
+        kv: Optional[tuple[torch.Tensor, torch.Tensor]] = None,
+    ) -> torch.Tensor:
         """# Shapes: x [B, n, D], ctx [B, m, D] (default x) or precomputed kv → [B, n, D]."""
         if kv is None:
             kv = self.project_kv(x if ctx is None else ctx)
@@ -150,4 +161,3 @@ def sinusoidal_embedding(tau: torch.Tensor, dim: int) -> torch.Tensor:
     f = torch.exp(-math.log(10000.0) * j / half)
     arg = 1000.0 * tau.float()[..., None] * f
     return torch.cat([torch.cos(arg), torch.sin(arg)], dim=-1)
-

@@ -29,8 +29,11 @@ FLAGS = ("is_first", "context_only", "supervise", "valid")
 def _normalization_tensors(normalization: Optional[dict], cfg: PolicyConfig) -> dict:
     dims = {"state": cfg.state_dim, "action": cfg.action_dim}
     if normalization is None:
-        return {f"{k}_{s}": torch.full((n,), 0.0 if s == "mean" else 1.0)
-                for k, n in dims.items() for s in ("mean", "std")}
+        return {
+            f"{k}_{s}": torch.full((n,), 0.0 if s == "mean" else 1.0)
+            for k, n in dims.items()
+            for s in ("mean", "std")
+        }
     problems, out = [], {}
     for k, n in dims.items():
         for s in ("mean", "std"):
@@ -40,9 +43,14 @@ def _normalization_tensors(normalization: Optional[dict], cfg: PolicyConfig) -> 
                 problems.append(f"normalization[{k!r}][{s!r}] missing or not numeric ({e})")
                 continue
             if v.shape != (n,):
-                problems.append(f"normalization[{k!r}][{s!r}] must have {n} values, got shape {tuple(v.shape)}")
+                problems.append(
+                    f"normalization[{k!r}][{s!r}] must have {n} values, got shape {tuple(v.shape)}"
+                )
             elif not torch.isfinite(v).all() or (s == "std" and not (v > 0).all()):
-                problems.append(f"normalization[{k!r}][{s!r}] must be finite" + (" and > 0" if s == "std" else ""))
+                problems.append(
+                    f"normalization[{k!r}][{s!r}] must be finite"
+                    + (" and > 0" if s == "std" else "")
+                )
             out[f"{k}_{s}"] = v
     if problems:
         raise ValueError("invalid normalization: " + "; ".join(problems))
@@ -61,8 +69,9 @@ class RoboTTTPolicy(nn.Module):
             TTT inner gradient; inference without grad mode always uses the hand formula.
     """
 
-    def __init__(self, cfg: PolicyConfig, normalization: Optional[dict] = None,
-                 inner_grad: str = "autograd"):
+    def __init__(
+        self, cfg: PolicyConfig, normalization: Optional[dict] = None, inner_grad: str = "autograd"
+    ):
         super().__init__()
         self.cfg = cfg
         self.vl = VLEncoder(cfg)
@@ -84,7 +93,9 @@ class RoboTTTPolicy(nn.Module):
         hold autograd's create_graph inner gradient). If compiling fails (no C++ compiler,
         an unsupported platform), a warning is printed once and the step runs eagerly.
         """
-        if self.head.blocks and any(getattr(b.temporal, "inner_grad", "hand") != "hand" for b in self.head.blocks):
+        if self.head.blocks and any(
+            getattr(b.temporal, "inner_grad", "hand") != "hand" for b in self.head.blocks
+        ):
             raise ValueError('compile_head needs the policy built with inner_grad="hand"')
         self._compiled_evaluate = torch.compile(self.head.evaluate, dynamic=False)
 
@@ -92,11 +103,15 @@ class RoboTTTPolicy(nn.Module):
         if self._compiled_evaluate is not None and torch.is_grad_enabled():
             try:
                 return self._compiled_evaluate(*args)
-            except Exception as e:  # a compiler failure: fall back for good (real errors re-raise below)
+            except (
+                Exception
+            ) as e:  # a compiler failure: fall back for good (real errors re-raise below)
                 import warnings
 
-                warnings.warn(f"torch.compile of the head failed ({type(e).__name__}: {str(e)[:300]}); "
-                              "running eagerly")
+                warnings.warn(
+                    f"torch.compile of the head failed ({type(e).__name__}: {str(e)[:300]}); "
+                    "running eagerly"
+                )
                 self._compiled_evaluate = None
         return self.head.evaluate(*args)
 
@@ -104,8 +119,13 @@ class RoboTTTPolicy(nn.Module):
 
     @property
     def normalization(self) -> dict:
-        return {k: {"mean": getattr(self, f"{k}_mean").tolist(), "std": getattr(self, f"{k}_std").tolist()}
-                for k in ("state", "action")}
+        return {
+            k: {
+                "mean": getattr(self, f"{k}_mean").tolist(),
+                "std": getattr(self, f"{k}_std").tolist(),
+            }
+            for k in ("state", "action")
+        }
 
     @property
     def device(self) -> torch.device:
@@ -127,14 +147,26 @@ class RoboTTTPolicy(nn.Module):
         cfg, dev = self.cfg, self.device
         hist = None
         if cfg.hist_frames > 0:
-            hist = torch.zeros(batch_size, cfg.hist_frames, cfg.n_cams, cfg.image_size, cfg.image_size, 3,
-                               dtype=torch.uint8, device=dev)
-        return PolicyState(self.head.initial_states(batch_size), hist,
-                           torch.zeros(batch_size, dtype=torch.bool, device=dev),
-                           torch.zeros(batch_size, dtype=torch.long, device=dev))
+            hist = torch.zeros(
+                batch_size,
+                cfg.hist_frames,
+                cfg.n_cams,
+                cfg.image_size,
+                cfg.image_size,
+                3,
+                dtype=torch.uint8,
+                device=dev,
+            )
+        return PolicyState(
+            self.head.initial_states(batch_size),
+            hist,
+            torch.zeros(batch_size, dtype=torch.bool, device=dev),
+            torch.zeros(batch_size, dtype=torch.long, device=dev),
+        )
 
-    def frames_with_history(self, images: torch.Tensor, history: Optional[torch.Tensor],
-                            history_valid: torch.Tensor) -> tuple:
+    def frames_with_history(
+        self, images: torch.Tensor, history: Optional[torch.Tensor], history_valid: torch.Tensor
+    ) -> tuple:
         """Frames fed to the VL encoder at one step and the history after it.
 
         # Shapes: images uint8 [B, C, Hi, Wi, 3], history [B, k, C, Hi, Wi, 3] → (frames
@@ -161,14 +193,19 @@ class RoboTTTPolicy(nn.Module):
             raise ValueError("invalid batch: " + "; ".join(problems))
         st = batch["state"]
         if st.dim() != 3 or st.shape[-1] != cfg.state_dim:
-            raise ValueError(f"invalid batch: state must be [B, T, {cfg.state_dim}], got {tuple(st.shape)}")
+            raise ValueError(
+                f"invalid batch: state must be [B, T, {cfg.state_dim}], got {tuple(st.shape)}"
+            )
         B, T = st.shape[:2]
         s = cfg.image_size
-        want = {"images": ((B, T, cfg.n_cams, s, s, 3), torch.uint8),
-                "actions": ((B, T, cfg.horizon, cfg.action_dim), None),
-                "tau": ((B, T), None), "noise": ((B, T, cfg.horizon, cfg.action_dim), None),
-                "noise0": ((B, T, cfg.horizon, cfg.action_dim), None),
-                **{f: ((B, T), torch.bool) for f in FLAGS}}
+        want = {
+            "images": ((B, T, cfg.n_cams, s, s, 3), torch.uint8),
+            "actions": ((B, T, cfg.horizon, cfg.action_dim), None),
+            "tau": ((B, T), None),
+            "noise": ((B, T, cfg.horizon, cfg.action_dim), None),
+            "noise0": ((B, T, cfg.horizon, cfg.action_dim), None),
+            **{f: ((B, T), torch.bool) for f in FLAGS},
+        }
         for key, (shape, dtype) in want.items():
             if key not in batch or batch[key] is None:
                 continue
@@ -179,7 +216,9 @@ class RoboTTTPolicy(nn.Module):
                 problems.append(f"{key} must be {dtype}, got {v.dtype}")
         lt = batch["lang_tokens"]
         if lt.dim() != 2 or lt.shape[0] != B or lt.shape[1] > cfg.max_lang_tokens:
-            problems.append(f"lang_tokens must be [B={B}, L ≤ {cfg.max_lang_tokens}], got {list(lt.shape)}")
+            problems.append(
+                f"lang_tokens must be [B={B}, L ≤ {cfg.max_lang_tokens}], got {list(lt.shape)}"
+            )
         elif lt.dtype != torch.long:
             problems.append(f"lang_tokens must be int64, got {lt.dtype}")
         elif lt.numel() and ((lt < 0).any() or (lt > PAD_TOKEN).any()):
@@ -190,8 +229,13 @@ class RoboTTTPolicy(nn.Module):
             raise ValueError("invalid batch: " + "; ".join(problems))
         return B, T
 
-    def forward(self, batch: dict, state: Optional[PolicyState] = None, shared_tau: bool = False,
-                generator: Optional[torch.Generator] = None) -> tuple:
+    def forward(
+        self,
+        batch: dict,
+        state: Optional[PolicyState] = None,
+        shared_tau: bool = False,
+        generator: Optional[torch.Generator] = None,
+    ) -> tuple:
         """One training segment: B episodes × T steps.
 
         Args:
@@ -241,7 +285,10 @@ class RoboTTTPolicy(nn.Module):
         vl, key_mask = self.vl(frames, lang)
         # Per-step views by unbind (one backward op), not x[:, t] inside the loop: the backward
         # of each index op zero-fills a full [B, T, ...] gradient, O(T²) work per segment.
-        cross = [list(zip(*(x.unflatten(0, (B, T)).unbind(1) for x in kv))) for kv in self.head.cross_kv(vl)]
+        cross = [
+            list(zip(*(x.unflatten(0, (B, T)).unbind(1) for x in kv)))
+            for kv in self.head.cross_kv(vl)
+        ]
         key_mask = key_mask.unflatten(0, (B, T))
 
         c = self.head.embed_time(tau).unbind(1)  # T × [B, D]
@@ -251,7 +298,9 @@ class RoboTTTPolicy(nn.Module):
         # chunk input is fresh noise (as the first Euler evaluation at inference), so it holds
         # nothing of the noised ground truth x_τ; the loss evaluation reads from the same W_t
         # and its update is dropped. On context-only steps the two evaluations are the same.
-        advance_first = cfg.state_advance == "first" and any(b.temporal is not None for b in self.head.blocks)
+        advance_first = cfg.state_advance == "first" and any(
+            b.temporal is not None for b in self.head.blocks
+        )
         # The two evaluations of a step run as one pass over a doubled batch [2B]: rows B..2B
         # are the τ = 0 evaluation. Every op is per sequence (the inner losses are summed over
         # the batch, DESIGN §3.4), so this is the same computation with half the op count.
@@ -264,7 +313,9 @@ class RoboTTTPolicy(nn.Module):
             tokens0 = self.head.embed_tokens(q_norm, noise0, zero, ctx).unbind(1)
             c = [torch.cat(pair) for pair in zip(c, c0)]
             tokens = [torch.cat(pair) for pair in zip(tokens, tokens0)]
-            cross = [[tuple(torch.cat([x, x]) for x in kv) for kv in per_block] for per_block in cross]
+            cross = [
+                [tuple(torch.cat([x, x]) for x in kv) for kv in per_block] for per_block in cross
+            ]
             key_mask = torch.cat([key_mask, key_mask])
 
         init = self.initial_state(B)
@@ -278,7 +329,9 @@ class RoboTTTPolicy(nn.Module):
         for t in range(T):
             reset = is_first[:, t]
             if any_reset[t]:
-                blocks = [None if s is None else s.reset(reset, i) for s, i in zip(blocks, init.blocks)]
+                blocks = [
+                    None if s is None else s.reset(reset, i) for s, i in zip(blocks, init.blocks)
+                ]
                 steps = torch.where(reset, torch.zeros_like(steps), steps)
             if all_hold[t]:
                 # Padding for every sequence (a window past its episodes' ends): the state is
@@ -287,10 +340,20 @@ class RoboTTTPolicy(nn.Module):
                 continue
             kv_t = [kv[t] for kv in cross]
             if advance_first and not self.pair_in_one_pass:
-                v, _ = self._evaluate(tokens[t][:B], c[t][:B], [tuple(x[:B] for x in kv) for kv in kv_t],
-                                      key_mask[:B, t], blocks)
-                _, new_blocks = self._evaluate(tokens[t][B:], c[t][B:], [tuple(x[B:] for x in kv) for kv in kv_t],
-                                               key_mask[B:, t], blocks)
+                v, _ = self._evaluate(
+                    tokens[t][:B],
+                    c[t][:B],
+                    [tuple(x[:B] for x in kv) for kv in kv_t],
+                    key_mask[:B, t],
+                    blocks,
+                )
+                _, new_blocks = self._evaluate(
+                    tokens[t][B:],
+                    c[t][B:],
+                    [tuple(x[B:] for x in kv) for kv in kv_t],
+                    key_mask[B:, t],
+                    blocks,
+                )
             elif advance_first:
                 both = [None if s is None else s.doubled() for s in blocks]
                 v, new_blocks = self._evaluate(tokens[t], c[t], kv_t, key_mask[:, t], both)
@@ -300,22 +363,37 @@ class RoboTTTPolicy(nn.Module):
                 v, new_blocks = self._evaluate(tokens[t], c[t], kv_t, key_mask[:, t], blocks)
             if any_hold[t]:
                 hold = ~valid[:, t]
-                new_blocks = [None if n is None else n.keep(hold, o) for n, o in zip(new_blocks, blocks)]
+                new_blocks = [
+                    None if n is None else n.keep(hold, o) for n, o in zip(new_blocks, blocks)
+                ]
             blocks = new_blocks
             steps = steps + valid[:, t].long()
             velocities.append(v)
         done = next((x for x in velocities if x is not None), None)
-        pad = torch.zeros(B, cfg.horizon, cfg.action_dim, device=dev,
-                          dtype=done.dtype if done is not None else torch.float32)
+        pad = torch.zeros(
+            B,
+            cfg.horizon,
+            cfg.action_dim,
+            device=dev,
+            dtype=done.dtype if done is not None else torch.float32,
+        )
         v = torch.stack([pad if x is None else x for x in velocities], 1).float()  # [B, T, H, A]
 
         per_step = (v - u).pow(2).mean((-1, -2))
         n_sup = int(loss_mask.sum())
         loss = (per_step * loss_mask).sum() / max(n_sup, 1)
-        gates = [torch.tanh(b.gate_alpha.detach()).abs().mean() for b in self.head.blocks if b.temporal is not None]
-        info = {"loss": float(loss.detach()), "n_supervised": n_sup,
-                "per_step_mse": per_step.detach(), "tau": tau.detach(),
-                "gate_abs_mean": float(torch.stack(gates).mean()) if gates else 0.0}
+        gates = [
+            torch.tanh(b.gate_alpha.detach()).abs().mean()
+            for b in self.head.blocks
+            if b.temporal is not None
+        ]
+        info = {
+            "loss": float(loss.detach()),
+            "n_supervised": n_sup,
+            "per_step_mse": per_step.detach(),
+            "tau": tau.detach(),
+            "gate_abs_mean": float(torch.stack(gates).mean()) if gates else 0.0,
+        }
         return loss, info, PolicyState(blocks, hist, hv, steps)
 
     # ---- inference ----------------------------------------------------------------------
@@ -346,7 +424,9 @@ class RoboTTTPolicy(nn.Module):
         images = torch.as_tensor(np.asarray(obs["images"]))
         s = cfg.image_size
         if tuple(images.shape) != (cfg.n_cams, s, s, 3) or images.dtype != torch.uint8:
-            problems.append(f"images must be uint8 [{cfg.n_cams}, {s}, {s}, 3], got {images.dtype} {list(images.shape)}")
+            problems.append(
+                f"images must be uint8 [{cfg.n_cams}, {s}, {s}, 3], got {images.dtype} {list(images.shape)}"
+            )
         q = torch.zeros(cfg.state_dim)
         if not context_only:
             q = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32))
@@ -356,21 +436,31 @@ class RoboTTTPolicy(nn.Module):
         if noise is not None:
             noise = torch.as_tensor(np.asarray(noise, dtype=np.float32))
             if tuple(noise.shape) != (cfg.horizon, cfg.action_dim):
-                problems.append(f"noise must have shape [{cfg.horizon}, {cfg.action_dim}], got {list(noise.shape)}")
+                problems.append(
+                    f"noise must have shape [{cfg.horizon}, {cfg.action_dim}], got {list(noise.shape)}"
+                )
         if not isinstance(obs["instruction"], str):
             problems.append("instruction must be a str")
         if problems:
             raise ValueError("invalid obs: " + "; ".join(problems))
-        lang = torch.tensor([tokenize(obs["instruction"], cfg.max_lang_tokens)], dtype=torch.long).view(1, -1)
-        return {"images": images[None].to(dev), "state": q[None].to(dev), "lang": lang.to(dev),
-                "noise": None if noise is None else noise[None].to(dev),
-                "is_first": bool(obs.get("is_first", False))}
+        lang = torch.tensor(
+            [tokenize(obs["instruction"], cfg.max_lang_tokens)], dtype=torch.long
+        ).view(1, -1)
+        return {
+            "images": images[None].to(dev),
+            "state": q[None].to(dev),
+            "lang": lang.to(dev),
+            "noise": None if noise is None else noise[None].to(dev),
+            "is_first": bool(obs.get("is_first", False)),
+        }
 
     def _begin_step(self, o: dict) -> tuple:
         """State entering the step (reset on is_first), the cross-attention keys/values, key mask."""
         state = self._state if self._state is not None else self.initial_state(1)
         if o["is_first"] or self._state is None:
-            state = state.reset(torch.ones(1, dtype=torch.bool, device=self.device), self.initial_state(1))
+            state = state.reset(
+                torch.ones(1, dtype=torch.bool, device=self.device), self.initial_state(1)
+            )
         frames, hist = self.frames_with_history(o["images"], state.history, state.history_valid)
         vl, key_mask = self.vl(frames, o["lang"])
         return state, hist, self.head.cross_kv(vl), key_mask
@@ -387,21 +477,29 @@ class RoboTTTPolicy(nn.Module):
         o = self._obs_tensors(obs, context_only=False)
         state, hist, cross, key_mask = self._begin_step(o)
         q = self.normalize_state(o["state"])
-        x = o["noise"] if o["noise"] is not None else torch.randn(1, cfg.horizon, cfg.action_dim, device=self.device)
+        x = (
+            o["noise"]
+            if o["noise"] is not None
+            else torch.randn(1, cfg.horizon, cfg.action_dim, device=self.device)
+        )
         not_ctx = torch.zeros(1, dtype=torch.bool, device=self.device)
         K = cfg.num_inference_steps
         records, blocks, kept = [], state.blocks, None
         for tau_k in fm.euler_taus(K):
             tau = torch.full((1,), tau_k, device=self.device)
             tokens = self.head.embed_tokens(q, x, tau, not_ctx)
-            v, blocks = self.head.evaluate(tokens, self.head.embed_time(tau), cross, key_mask, state.blocks)
+            v, blocks = self.head.evaluate(
+                tokens, self.head.embed_time(tau), cross, key_mask, state.blocks
+            )
             if kept is None and cfg.state_advance == "first":
                 kept = blocks
             if trace:
                 records.append((tau_k, x.clone(), blocks))
             x = x + v / K
         blocks = kept if kept is not None else blocks
-        self._state = PolicyState(blocks, hist, torch.ones_like(state.history_valid), state.steps + 1)
+        self._state = PolicyState(
+            blocks, hist, torch.ones_like(state.history_valid), state.steps + 1
+        )
         return self.unnormalize_action(x)[0].float().cpu().numpy(), records
 
     def step(self, obs: dict) -> np.ndarray:
@@ -421,5 +519,9 @@ class RoboTTTPolicy(nn.Module):
         ctx = torch.ones(1, dtype=torch.bool, device=self.device)
         x = torch.zeros(1, cfg.horizon, cfg.action_dim, device=self.device)
         tokens = self.head.embed_tokens(o["state"], x, tau, ctx)
-        _, blocks = self.head.evaluate(tokens, self.head.embed_time(tau), cross, key_mask, state.blocks)
-        self._state = PolicyState(blocks, hist, torch.ones_like(state.history_valid), state.steps + 1)
+        _, blocks = self.head.evaluate(
+            tokens, self.head.embed_time(tau), cross, key_mask, state.blocks
+        )
+        self._state = PolicyState(
+            blocks, hist, torch.ones_like(state.history_valid), state.steps + 1
+        )

@@ -34,7 +34,9 @@ class FastWeights:
 
     def where(self, mask: torch.Tensor, other):
         """Take ``other`` for the sequences where ``mask`` [B] is True, self elsewhere."""
-        return replace(self, **{k: _where(mask, getattr(other, k), v) for k, v in self.tensors().items()})
+        return replace(
+            self, **{k: _where(mask, getattr(other, k), v) for k, v in self.tensors().items()}
+        )
 
     def reset(self, mask: torch.Tensor, init):
         """Back to the initial state ``init`` where ``mask`` [B] (is_first)."""
@@ -57,7 +59,10 @@ class FastWeights:
 
     def load_flat(self, flat: dict, prefix: str):
         """Inverse of ``flat`` for batch 1."""
-        return replace(self, **{k: flat[f"{prefix}.{k}"].to(v)[None].clone() for k, v in self.tensors().items()})
+        return replace(
+            self,
+            **{k: flat[f"{prefix}.{k}"].to(v)[None].clone() for k, v in self.tensors().items()},
+        )
 
 
 @dataclass
@@ -114,23 +119,33 @@ class KVState:
 
     def doubled(self) -> "KVState":
         """The batch twice over, [2B, ...] (see FastWeights.doubled)."""
-        return KVState(torch.cat([self.k, self.k]), torch.cat([self.v, self.v]), torch.cat([self.mask, self.mask]))
+        return KVState(
+            torch.cat([self.k, self.k]),
+            torch.cat([self.v, self.v]),
+            torch.cat([self.mask, self.mask]),
+        )
 
     def rows(self, start: int, stop: int) -> "KVState":
         return KVState(self.k[start:stop], self.v[start:stop], self.mask[start:stop])
 
-    def append(self, k: torch.Tensor, v: torch.Tensor, valid: Optional[torch.Tensor] = None) -> "KVState":
+    def append(
+        self, k: torch.Tensor, v: torch.Tensor, valid: Optional[torch.Tensor] = None
+    ) -> "KVState":
         """Append one step's keys/values k, v [B, nh, n, d]; ``valid`` [B] masks the new slots."""
         B, _, n, _ = k.shape
         new = torch.ones(B, n, dtype=torch.bool, device=k.device)
         if valid is not None:
             new = new & valid[:, None]
-        return KVState(torch.cat([self.k, k], 2), torch.cat([self.v, v], 2), torch.cat([self.mask, new], 1))
+        return KVState(
+            torch.cat([self.k, k], 2), torch.cat([self.v, v], 2), torch.cat([self.mask, new], 1)
+        )
 
     def flat(self, prefix: str, index: int) -> dict:
         m = self.mask[index]
-        return {f"{prefix}.k_cache": self.k[index][:, m].detach().clone(),
-                f"{prefix}.v_cache": self.v[index][:, m].detach().clone()}
+        return {
+            f"{prefix}.k_cache": self.k[index][:, m].detach().clone(),
+            f"{prefix}.v_cache": self.v[index][:, m].detach().clone(),
+        }
 
     def load_flat(self, flat: dict, prefix: str) -> "KVState":
         k = flat[f"{prefix}.k_cache"].to(self.k)[None].clone()
@@ -161,22 +176,34 @@ class PolicyState:
 
     def detach(self) -> "PolicyState":
         """The TBPTT boundary: same values, no graph to earlier segments."""
-        return PolicyState([None if s is None else s.detach() for s in self.blocks],
-                           self.history, self.history_valid, self.steps)
+        return PolicyState(
+            [None if s is None else s.detach() for s in self.blocks],
+            self.history,
+            self.history_valid,
+            self.steps,
+        )
 
     def reset(self, mask: torch.Tensor, init: "PolicyState") -> "PolicyState":
         """Reset the sequences where ``mask`` [B] (is_first): mixers to their initial state,
         the history to empty (the next frame fills it), the step count to 0."""
         blocks = [None if s is None else s.reset(mask, o) for s, o in zip(self.blocks, init.blocks)]
-        return PolicyState(blocks, self.history, self.history_valid & ~mask,
-                           torch.where(mask, torch.zeros_like(self.steps), self.steps))
+        return PolicyState(
+            blocks,
+            self.history,
+            self.history_valid & ~mask,
+            torch.where(mask, torch.zeros_like(self.steps), self.steps),
+        )
 
     def keep(self, mask: torch.Tensor, old: "PolicyState") -> "PolicyState":
         """Take ``old`` for the sequences where ``mask`` [B] (padding steps do not advance)."""
         blocks = [None if s is None else s.keep(mask, o) for s, o in zip(self.blocks, old.blocks)]
         hist = None if self.history is None else _where(mask, old.history, self.history)
-        return PolicyState(blocks, hist, torch.where(mask, old.history_valid, self.history_valid),
-                           torch.where(mask, old.steps, self.steps))
+        return PolicyState(
+            blocks,
+            hist,
+            torch.where(mask, old.history_valid, self.history_valid),
+            torch.where(mask, old.steps, self.steps),
+        )
 
     def to_flat_dict(self, index: int = 0) -> dict:
         """The state of sequence ``index`` as {name: tensor} (docs/model.md, "Temporal state")."""
@@ -196,10 +223,14 @@ class PolicyState:
             raise ValueError(f"load_flat_dict needs a batch_size 1 template, got {self.batch_size}")
         expected = set(self.to_flat_dict().keys())
         if set(flat) != expected:
-            raise ValueError(f"state names differ: missing {sorted(expected - set(flat))}, "
-                             f"unexpected {sorted(set(flat) - expected)}")
-        blocks = [None if s is None else s.load_flat(flat, f"head.blocks.{i}.temporal")
-                  for i, s in enumerate(self.blocks)]
+            raise ValueError(
+                f"state names differ: missing {sorted(expected - set(flat))}, "
+                f"unexpected {sorted(set(flat) - expected)}"
+            )
+        blocks = [
+            None if s is None else s.load_flat(flat, f"head.blocks.{i}.temporal")
+            for i, s in enumerate(self.blocks)
+        ]
         hist = None
         valid = self.history_valid
         if self.history is not None:

@@ -28,8 +28,9 @@ from .state import TTTLinearState
 INNER_GRADS = ("autograd", "hand")
 
 
-def ln_output_grad(Z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
-                   target: torch.Tensor, eps: float) -> torch.Tensor:
+def ln_output_grad(
+    Z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, target: torch.Tensor, eps: float
+) -> torch.Tensor:
     """∂ℓ/∂Z for ℓ = ½‖γ⊙LN₀(Z) + β − target‖², LN over the last axis (DESIGN §3.4).
 
     # Shapes: Z, target [..., d]; gamma, beta broadcastable → [..., d].
@@ -39,13 +40,21 @@ def ln_output_grad(Z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
     sigma = torch.sqrt((Z - mu).pow(2).mean(-1, keepdim=True) + eps)
     xhat = (Z - mu) / sigma
     g_xhat = (gamma * xhat + beta - target) * gamma
-    return (d * g_xhat - g_xhat.sum(-1, keepdim=True)
-            - xhat * (g_xhat * xhat).sum(-1, keepdim=True)) / (d * sigma)
+    return (
+        d * g_xhat - g_xhat.sum(-1, keepdim=True) - xhat * (g_xhat * xhat).sum(-1, keepdim=True)
+    ) / (d * sigma)
 
 
-def ttt_linear_hand_grad(W: torch.Tensor, b: torch.Tensor, k: torch.Tensor, target: torch.Tensor,
-                         weight: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
-                         eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+def ttt_linear_hand_grad(
+    W: torch.Tensor,
+    b: torch.Tensor,
+    k: torch.Tensor,
+    target: torch.Tensor,
+    weight: torch.Tensor,
+    gamma: torch.Tensor,
+    beta: torch.Tensor,
+    eps: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Σ_i weight_i ∇ℓ_i with respect to (W, b), by the hand formula.
 
     # Shapes: W [B, nh, d, d], b [B, nh, d], k/target [B, nh, n, d], weight [B, nh, n],
@@ -100,8 +109,12 @@ class TTTBase(nn.Module):
 
     def inner_ln(self, Z: torch.Tensor) -> torch.Tensor:
         """LN_h over [B, nh, n, d] with the per-head ttt_norm."""
-        return layer_norm(Z, self.ttt_norm.weight[None, :, None, :].float(),
-                          self.ttt_norm.bias[None, :, None, :].float(), self.eps)
+        return layer_norm(
+            Z,
+            self.ttt_norm.weight[None, :, None, :].float(),
+            self.ttt_norm.bias[None, :, None, :].float(),
+            self.eps,
+        )
 
     def use_autograd(self) -> bool:
         return self.inner_grad == "autograd" and torch.is_grad_enabled()
@@ -143,8 +156,10 @@ class TTTLinear(TTTBase):
 
     def initial_state(self, batch_size: int) -> TTTLinearState:
         """W0, b0 broadcast to the batch, float32, not detached (W0 gets gradients)."""
-        return TTTLinearState(self.W0.float().expand(batch_size, -1, -1, -1),
-                              self.b0.float().expand(batch_size, -1, -1))
+        return TTTLinearState(
+            self.W0.float().expand(batch_size, -1, -1, -1),
+            self.b0.float().expand(batch_size, -1, -1),
+        )
 
     def grads(self, state: TTTLinearState, k, target, weight) -> tuple:
         """Σ_i weight_i ∇ℓ_i for (W, b), by autograd or by hand."""

@@ -27,8 +27,7 @@ def ttt_mlp_hand_grad(W1, b1, W2, b2, k, target, weight, gamma, beta, eps: float
     g_Z2 = ln_output_grad(Z2, gamma[None, :, None, :], beta[None, :, None, :], target, eps)
     g_Z2 = g_Z2 * weight[..., None]
     g_Z1 = (g_Z2 @ W2.transpose(-1, -2)) * gelu_tanh_grad(Z1)
-    return (k.transpose(-1, -2) @ g_Z1, g_Z1.sum(-2),
-            A.transpose(-1, -2) @ g_Z2, g_Z2.sum(-2))
+    return (k.transpose(-1, -2) @ g_Z1, g_Z1.sum(-2), A.transpose(-1, -2) @ g_Z2, g_Z2.sum(-2))
 
 
 class TTTMLP(TTTBase):
@@ -45,17 +44,24 @@ class TTTMLP(TTTBase):
     def initial_state(self, batch_size: int) -> TTTMLPState:
         """The initial fast weights broadcast to the batch, float32, not detached."""
         B = batch_size
-        return TTTMLPState(self.W1_0.float().expand(B, -1, -1, -1), self.b1_0.float().expand(B, -1, -1),
-                           self.W2_0.float().expand(B, -1, -1, -1), self.b2_0.float().expand(B, -1, -1))
+        return TTTMLPState(
+            self.W1_0.float().expand(B, -1, -1, -1),
+            self.b1_0.float().expand(B, -1, -1),
+            self.W2_0.float().expand(B, -1, -1, -1),
+            self.b2_0.float().expand(B, -1, -1),
+        )
 
     def inner_g(self, state: TTTMLPState, x: torch.Tensor) -> torch.Tensor:
-        return gelu_tanh(x @ state.W1 + state.b1[:, :, None, :]) @ state.W2 + state.b2[:, :, None, :]
+        return (
+            gelu_tanh(x @ state.W1 + state.b1[:, :, None, :]) @ state.W2 + state.b2[:, :, None, :]
+        )
 
     def grads(self, state: TTTMLPState, k, target, weight) -> tuple:
         gamma, beta = self.ttt_norm.weight.float(), self.ttt_norm.bias.float()
         if not self.use_autograd():
-            return ttt_mlp_hand_grad(state.W1, state.b1, state.W2, state.b2, k, target, weight,
-                                     gamma, beta, self.eps)
+            return ttt_mlp_hand_grad(
+                state.W1, state.b1, state.W2, state.b2, k, target, weight, gamma, beta, self.eps
+            )
         leaves = as_grad_leaves([state.W1, state.b1, state.W2, state.b2])
         y = self.inner_ln(self.inner_g(TTTMLPState(*leaves), k))
         return tuple(autograd_grads(inner_loss(y, target, weight), leaves))

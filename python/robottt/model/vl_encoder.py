@@ -32,7 +32,7 @@ def tokenize_batch(instructions: Sequence[str], max_len: int) -> torch.Tensor:
     L = max((len(t) for t in toks), default=0)
     out = torch.full((len(toks), L), PAD_TOKEN, dtype=torch.long)
     for i, t in enumerate(toks):
-        out[i, :len(t)] = torch.tensor(t, dtype=torch.long)
+        out[i, : len(t)] = torch.tensor(t, dtype=torch.long)
     return out
 
 
@@ -71,7 +71,11 @@ class VLEncoder(nn.Module):
         self.patch_embed = nn.Linear(3 * P * P, D)
         self.cam_pos = nn.Parameter(torch.randn(cfg.n_cams, D) * 0.02)
         self.patch_pos = nn.Parameter(torch.randn(cfg.n_patches, D) * 0.02)
-        self.hist_pos = nn.Parameter(torch.randn(cfg.hist_frames + 1, D) * 0.02) if cfg.hist_frames > 0 else None
+        self.hist_pos = (
+            nn.Parameter(torch.randn(cfg.hist_frames + 1, D) * 0.02)
+            if cfg.hist_frames > 0
+            else None
+        )
         self.lang_embed = nn.Embedding(PAD_TOKEN + 1, D)
         nn.init.normal_(self.lang_embed.weight, std=0.02)
         self.lang_pos = nn.Parameter(torch.randn(cfg.max_lang_tokens, D) * 0.02)
@@ -94,8 +98,13 @@ class VLEncoder(nn.Module):
         p = p.reshape(N, -1, p.shape[-1])
         lang = self.lang_embed(lang_tokens) + self.lang_pos[None, :L]
         x = torch.cat([lang, p], 1)
-        key_mask = torch.cat([lang_tokens != PAD_TOKEN,
-                              torch.ones(N, p.shape[1], dtype=torch.bool, device=x.device)], 1)
+        key_mask = torch.cat(
+            [
+                lang_tokens != PAD_TOKEN,
+                torch.ones(N, p.shape[1], dtype=torch.bool, device=x.device),
+            ],
+            1,
+        )
         for layer in self.layers:
             x = layer(x, key_mask)
         return self.norm_out(x), key_mask

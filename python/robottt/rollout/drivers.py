@@ -48,8 +48,11 @@ def checkpoint_info(path) -> dict:
     missing = [k for k in (KEY_CONFIG, KEY_CAMERAS) if k not in meta]
     if missing:
         raise ValueError(f"{str(path)!r}: metadata lacks {missing}; not a RoboTTT checkpoint")
-    return {"config": json.loads(meta[KEY_CONFIG]), "camera_names": json.loads(meta[KEY_CAMERAS]),
-            "instruction": meta.get(KEY_INSTRUCTION)}
+    return {
+        "config": json.loads(meta[KEY_CONFIG]),
+        "camera_names": json.loads(meta[KEY_CAMERAS]),
+        "instruction": meta.get(KEY_INSTRUCTION),
+    }
 
 
 class _NoiseMixin:
@@ -130,8 +133,10 @@ class EngineDriver(_NoiseMixin):
     def step(self, obs: dict) -> np.ndarray:
         chunk = np.asarray(self.policy.step(self._with_noise(obs)), dtype=np.float32)
         if chunk.shape != (self.horizon, self.action_dim):
-            raise ValueError(f"engine returned a chunk of shape {chunk.shape}, expected "
-                             f"({self.horizon}, {self.action_dim})")
+            raise ValueError(
+                f"engine returned a chunk of shape {chunk.shape}, expected "
+                f"({self.horizon}, {self.action_dim})"
+            )
         return chunk
 
     def observe_context(self, obs: dict) -> None:
@@ -152,7 +157,9 @@ def daemon_client_class():
         ) from None
     cls = getattr(module, "RobotClient", None)
     if cls is None:
-        raise DriverUnavailable("robottt-serve client not available yet: robottt.client has no RobotClient")
+        raise DriverUnavailable(
+            "robottt-serve client not available yet: robottt.client has no RobotClient"
+        )
     return cls
 
 
@@ -230,8 +237,14 @@ def resolve_engine(engine: str) -> str:
         return "torch"
 
 
-def make_driver(checkpoint, engine: str = "auto", via_daemon: bool = False, seed: int = 0,
-                threads: int = 1, robot: Optional[str] = "yam-bimanual"):
+def make_driver(
+    checkpoint,
+    engine: str = "auto",
+    via_daemon: bool = False,
+    seed: int = 0,
+    threads: int = 1,
+    robot: Optional[str] = "yam-bimanual",
+):
     """The driver for ``checkpoint``: through the daemon (serving ``robot``, default
     ``yam-bimanual``), the Rust engine or PyTorch."""
     if via_daemon:

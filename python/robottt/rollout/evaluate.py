@@ -25,9 +25,28 @@ from robottt.rollout.runner import EpisodeResult, run_episode
 
 RESULTS_FORMAT = "robottt.rollout/1"
 #: Keys every results dict has (tests check them).
-RESULT_KEYS = ("format", "checkpoint", "mixer", "config", "engine", "via_daemon", "task", "task_kwargs", "execute",
-               "seed", "episodes", "successes", "success_rate", "stages_mean", "length_mean", "latency_ms",
-               "episode_logs", "episode_log_note", "wall_s", "per_episode")
+RESULT_KEYS = (
+    "format",
+    "checkpoint",
+    "mixer",
+    "config",
+    "engine",
+    "via_daemon",
+    "task",
+    "task_kwargs",
+    "execute",
+    "seed",
+    "episodes",
+    "successes",
+    "success_rate",
+    "stages_mean",
+    "length_mean",
+    "latency_ms",
+    "episode_logs",
+    "episode_log_note",
+    "wall_s",
+    "per_episode",
+)
 
 
 def episode_writer() -> tuple:
@@ -35,8 +54,10 @@ def episode_writer() -> tuple:
     try:
         module = importlib.import_module("robottt.episode_log")
     except Exception as e:  # ImportError, or a module that does not match the built engine
-        return None, (f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e}); episodes were kept in memory "
-                      "and not written")
+        return None, (
+            f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e}); episodes were kept in memory "
+            "and not written"
+        )
     fn = getattr(module, "write_episode", None)
     if fn is None:
         return None, "robottt.episode_log has no write_episode; episodes were not written"
@@ -53,10 +74,18 @@ def leak_warning(task: str, task_kwargs: dict, execute: int) -> Optional[str]:
         return None
     from robottt.sim.tasks import ReachCued
 
-    t = ReachCued(**{k: v for k, v in task_kwargs.items() if k in ("n_targets", "cue_steps", "delay_steps", "act_steps")})
+    t = ReachCued(
+        **{
+            k: v
+            for k, v in task_kwargs.items()
+            if k in ("n_targets", "cue_steps", "delay_steps", "act_steps")
+        }
+    )
     if execute > t.delay_steps:
-        return (f"execute={execute} > delay_steps={t.delay_steps}: an open-loop chunk planned during the cue "
-                "reaches the act phase, so it can carry the cue without memory")
+        return (
+            f"execute={execute} > delay_steps={t.delay_steps}: an open-loop chunk planned during the cue "
+            "reaches the act phase, so it can carry the cue without memory"
+        )
     return None
 
 
@@ -73,10 +102,17 @@ def _worker_init(spec: dict, robots=None) -> None:
     torch.set_num_threads(1)
     from robottt.sim import make
 
-    _W["env"] = make(spec["task"], seed=0, cameras=tuple(spec["cameras"]), image_size=spec["image_size"],
-                     **spec["task_kwargs"])
+    _W["env"] = make(
+        spec["task"],
+        seed=0,
+        cameras=tuple(spec["cameras"]),
+        image_size=spec["image_size"],
+        **spec["task_kwargs"],
+    )
     robot = robots.get(timeout=60) if spec["via_daemon"] else None
-    _W["driver"] = make_driver(spec["checkpoint"], engine=spec["engine"], via_daemon=spec["via_daemon"], robot=robot)
+    _W["driver"] = make_driver(
+        spec["checkpoint"], engine=spec["engine"], via_daemon=spec["via_daemon"], robot=robot
+    )
     _W["writer"] = episode_writer()[0] if spec["log_dir"] else None
     _W["spec"] = spec
 
@@ -131,12 +167,18 @@ def _run_jobs(spec: dict, seeds: Sequence[int], workers: int, progress: bool, de
 
 # ---- accounting --------------------------------------------------------------------------
 
+
 def latency_stats(latencies_ms: Sequence[float]) -> dict:
     lat = np.asarray(list(latencies_ms), dtype=float)
     if lat.size == 0:
         return {"p50": None, "p99": None, "mean": None, "max": None, "n": 0}
-    return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-            "mean": float(lat.mean()), "max": float(lat.max()), "n": int(lat.size)}
+    return {
+        "p50": float(np.percentile(lat, 50)),
+        "p99": float(np.percentile(lat, 99)),
+        "mean": float(lat.mean()),
+        "max": float(lat.max()),
+        "n": int(lat.size),
+    }
 
 
 def summarize(results: Sequence[EpisodeResult]) -> dict:
@@ -155,10 +197,22 @@ def summarize(results: Sequence[EpisodeResult]) -> dict:
     }
 
 
-def evaluate(checkpoint, task: str = "reach-cued", episodes: int = 50, seed: int = 100_000, execute: int = 8,
-             engine: str = "auto", via_daemon: bool = False, workers: int = 2, out_dir=None,
-             task_kwargs: Optional[dict] = None, keep_episodes: bool = False, progress: bool = True,
-             desc: Optional[str] = None, robots: Optional[Sequence[str]] = None) -> dict:
+def evaluate(
+    checkpoint,
+    task: str = "reach-cued",
+    episodes: int = 50,
+    seed: int = 100_000,
+    execute: int = 8,
+    engine: str = "auto",
+    via_daemon: bool = False,
+    workers: int = 2,
+    out_dir=None,
+    task_kwargs: Optional[dict] = None,
+    keep_episodes: bool = False,
+    progress: bool = True,
+    desc: Optional[str] = None,
+    robots: Optional[Sequence[str]] = None,
+) -> dict:
     """Evaluate ``checkpoint`` closed loop; returns the results dict (and, with
     ``keep_episodes``, the in-memory episodes under ``"_episodes"``, not written to JSON).
 
@@ -186,9 +240,13 @@ def evaluate(checkpoint, task: str = "reach-cued", episodes: int = 50, seed: int
     if via_daemon:
         workers = min(workers, len(robots))
     # Fail here, not in every worker: build one driver per daemon (and drop it) to check it answers.
-    for robot in (robots[:workers] if via_daemon else [None]):
-        make_driver(checkpoint, engine=engine_name if not via_daemon else "auto", via_daemon=via_daemon,
-                    robot=robot).close()
+    for robot in robots[:workers] if via_daemon else [None]:
+        make_driver(
+            checkpoint,
+            engine=engine_name if not via_daemon else "auto",
+            via_daemon=via_daemon,
+            robot=robot,
+        ).close()
     writer, note = episode_writer()
     log_dir = None
     if out_dir is not None and writer is not None:
@@ -196,14 +254,24 @@ def evaluate(checkpoint, task: str = "reach-cued", episodes: int = 50, seed: int
         log_dir.mkdir(parents=True, exist_ok=True)
     if out_dir is None:
         note = "no output directory given; episodes were not written"
-    spec = {"checkpoint": str(checkpoint), "task": task, "task_kwargs": task_kwargs,
-            "cameras": list(info["camera_names"]), "image_size": int(cfg["image_size"]),
-            "engine": engine_name if not via_daemon else "auto", "via_daemon": via_daemon, "execute": int(execute),
-            "log_dir": None if log_dir is None else str(log_dir), "keep_episodes": keep_episodes,
-            "robots": robots}
+    spec = {
+        "checkpoint": str(checkpoint),
+        "task": task,
+        "task_kwargs": task_kwargs,
+        "cameras": list(info["camera_names"]),
+        "image_size": int(cfg["image_size"]),
+        "engine": engine_name if not via_daemon else "auto",
+        "via_daemon": via_daemon,
+        "execute": int(execute),
+        "log_dir": None if log_dir is None else str(log_dir),
+        "keep_episodes": keep_episodes,
+        "robots": robots,
+    }
     seeds = list(range(seed, seed + episodes))
     t0 = time.perf_counter()
-    runs = _run_jobs(spec, seeds, min(workers, episodes), progress, desc or f"rollout {cfg['mixer']}")
+    runs = _run_jobs(
+        spec, seeds, min(workers, episodes), progress, desc or f"rollout {cfg['mixer']}"
+    )
     wall = time.perf_counter() - t0
     results = [r for r, _ in runs]
     out = {
@@ -224,7 +292,9 @@ def evaluate(checkpoint, task: str = "reach-cued", episodes: int = 50, seed: int
         "per_episode": [r.to_dict() for r in results],
     }
     if via_daemon:
-        out["daemon_stats"] = {r: _daemon_stats(checkpoint, r) for r in robots[: min(workers, episodes)]}
+        out["daemon_stats"] = {
+            r: _daemon_stats(checkpoint, r) for r in robots[: min(workers, episodes)]
+        }
     warn = leak_warning(task, task_kwargs, execute)
     if warn:
         out["warning"] = warn
@@ -237,7 +307,11 @@ def _daemon_stats(checkpoint, robot: str) -> dict:
     """The daemon's counters after the run (policy steps, holds, clamped steps, latency)."""
     drv = make_driver(checkpoint, via_daemon=True, robot=robot)
     try:
-        return {k: v for k, v in drv.client.stats().items() if isinstance(v, (int, float, str, bool)) and k != "message"}
+        return {
+            k: v
+            for k, v in drv.client.stats().items()
+            if isinstance(v, (int, float, str, bool)) and k != "message"
+        }
     finally:
         drv.close()
 
@@ -258,11 +332,18 @@ def format_table(rows: Sequence[dict], label: Callable[[dict], str] = lambda r: 
     lines = [head]
     for r in rows:
         lat = r["latency_ms"]
-        lines.append((label(r), r["engine"], str(r["episodes"]),
-                      f"{100 * r['success_rate']:.0f}% ({r['successes']}/{r['episodes']})",
-                      f"{r['stages_mean']:.2f}", f"{r['length_mean']:.1f}",
-                      "-" if lat["p50"] is None else f"{lat['p50']:.1f}",
-                      "-" if lat["p99"] is None else f"{lat['p99']:.1f}"))
+        lines.append(
+            (
+                label(r),
+                r["engine"],
+                str(r["episodes"]),
+                f"{100 * r['success_rate']:.0f}% ({r['successes']}/{r['episodes']})",
+                f"{r['stages_mean']:.2f}",
+                f"{r['length_mean']:.1f}",
+                "-" if lat["p50"] is None else f"{lat['p50']:.1f}",
+                "-" if lat["p99"] is None else f"{lat['p99']:.1f}",
+            )
+        )
     widths = [max(len(row[i]) for row in lines) for i in range(len(head))]
     fmt = lambda row: "  ".join(c.ljust(w) for c, w in zip(row, widths))  # noqa: E731
     return "\n".join([fmt(lines[0]), "  ".join("-" * w for w in widths), *map(fmt, lines[1:])])

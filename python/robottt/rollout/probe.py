@@ -32,8 +32,16 @@ def _expert_run(env, seed: int, cue: int, n: int):
     return out_obs, np.array(acts)
 
 
-def memory_probe(checkpoint, task_kwargs: dict, t=None, reps: int = 5, engine: str = "auto",
-                 seed: int = 200_000, driver_factory=None, during_cue: bool = False) -> dict:
+def memory_probe(
+    checkpoint,
+    task_kwargs: dict,
+    t=None,
+    reps: int = 5,
+    engine: str = "auto",
+    seed: int = 200_000,
+    driver_factory=None,
+    during_cue: bool = False,
+) -> dict:
     """``{"hits", "n", "accuracy", "chance", "confusion" (true × guess), "rows"}``.
 
     ``driver_factory(env)``: a driver to probe instead of the checkpoint's (tests).
@@ -50,18 +58,29 @@ def memory_probe(checkpoint, task_kwargs: dict, t=None, reps: int = 5, engine: s
     env = make("reach-cued", seed=0, cameras=cameras, image_size=size, **task_kwargs)
     try:
         go = env.task.cue_steps + env.task.delay_steps
-        if t is None:  # the last step before the go lamp, or the go step when the wait is context-only
+        if (
+            t is None
+        ):  # the last step before the go lamp, or the go step when the wait is context-only
             t = go if getattr(env.task, "observe_until_go", False) else go - 1
         lo = 0 if during_cue else env.task.cue_steps
         if not lo <= t <= go:
             raise ValueError(f"t must be in the delay or at the go step [{lo}, {go}], got {t}")
-        drv = make_driver(checkpoint, engine=engine) if driver_factory is None else driver_factory(env)
+        drv = (
+            make_driver(checkpoint, engine=engine)
+            if driver_factory is None
+            else driver_factory(env)
+        )
         horizon = int(drv.horizon)
         rows = [k for k in range(horizon) if t + k >= go]
         if not rows:
-            raise ValueError(f"no row of a chunk planned at t={t} (H={horizon}) reaches the act phase at {go}")
+            raise ValueError(
+                f"no row of a chunk planned at t={t} (H={horizon}) reaches the act phase at {go}"
+            )
         n_cues = env.task.n_pads
-        refs = {c: _expert_run(env, seed - 1, c, t + horizon)[1][[t + k for k in rows]] for c in range(n_cues)}
+        refs = {
+            c: _expert_run(env, seed - 1, c, t + horizon)[1][[t + k for k in rows]]
+            for c in range(n_cues)
+        }
         conf = np.zeros((n_cues, n_cues), dtype=int)
         for cue in range(n_cues):
             for rep in range(reps):
@@ -74,50 +93,88 @@ def memory_probe(checkpoint, task_kwargs: dict, t=None, reps: int = 5, engine: s
                         drv.observe_context(obs_list[step])  # a watched frame (observe_until_go)
                     else:
                         chunk = drv.step(obs_list[step])
-                guess = int(np.argmin([np.abs(chunk[rows] - refs[c]).mean() for c in range(n_cues)]))
+                guess = int(
+                    np.argmin([np.abs(chunk[rows] - refs[c]).mean() for c in range(n_cues)])
+                )
                 conf[cue, guess] += 1
         drv.close()
     finally:
         env.close()
     hits = int(np.trace(conf))
-    return {"hits": hits, "n": int(conf.sum()), "accuracy": hits / conf.sum(), "chance": 1.0 / n_cues,
-            "confusion": conf.tolist(), "rows": rows, "t": t}
+    return {
+        "hits": hits,
+        "n": int(conf.sum()),
+        "accuracy": hits / conf.sum(),
+        "chance": 1.0 / n_cues,
+        "confusion": conf.tolist(),
+        "rows": rows,
+        "t": t,
+    }
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m robottt.rollout.probe", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m robottt.rollout.probe", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("checkpoint")
-    p.add_argument("--t", type=int, default=None,
-                   help="the step whose chunk is probed: in the delay, or the go step (default: the go step "
-                        "with --observe-until-go, else the last delay step)")
-    p.add_argument("--cue-halo", type=float, default=0.0, help="radius (m) of the lit disc around the cued pad")
-    p.add_argument("--during-cue", action="store_true",
-                   help="allow --t in the cue phase (the lit pad visible): is the cue read at all?")
-    p.add_argument("--observe-until-go", action="store_true",
-                   help="the cue and delay frames are context-only (as the demo trains and evaluates)")
+    p.add_argument(
+        "--t",
+        type=int,
+        default=None,
+        help="the step whose chunk is probed: in the delay, or the go step (default: the go step "
+        "with --observe-until-go, else the last delay step)",
+    )
+    p.add_argument(
+        "--cue-halo", type=float, default=0.0, help="radius (m) of the lit disc around the cued pad"
+    )
+    p.add_argument(
+        "--during-cue",
+        action="store_true",
+        help="allow --t in the cue phase (the lit pad visible): is the cue read at all?",
+    )
+    p.add_argument(
+        "--observe-until-go",
+        action="store_true",
+        help="the cue and delay frames are context-only (as the demo trains and evaluates)",
+    )
     p.add_argument("--reps", type=int, default=5, help="noise draws per cue")
     p.add_argument("--n-targets", type=int, default=4)
     p.add_argument("--cue-steps", type=int, default=5)
     p.add_argument("--delay-steps", type=int, default=8)
-    p.add_argument("--layout-seed", type=int, default=None, help="a fixed station: the pad layout of this seed")
-    p.add_argument("--pad-slots", type=lambda v: [int(x) for x in v.split(",")], default=None,
-                   help="a fixed station with the pads at these slots (default 3,0,11,8: the demo's corners)")
+    p.add_argument(
+        "--layout-seed", type=int, default=None, help="a fixed station: the pad layout of this seed"
+    )
+    p.add_argument(
+        "--pad-slots",
+        type=lambda v: [int(x) for x in v.split(",")],
+        default=None,
+        help="a fixed station with the pads at these slots (default 3,0,11,8: the demo's corners)",
+    )
     p.add_argument("--engine", default="auto", choices=["auto", "rust", "torch"])
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    kw = {"n_targets": a.n_targets, "cue_steps": a.cue_steps, "delay_steps": a.delay_steps,
-          "observe_until_go": a.observe_until_go, "cue_halo": a.cue_halo}
+    kw = {
+        "n_targets": a.n_targets,
+        "cue_steps": a.cue_steps,
+        "delay_steps": a.delay_steps,
+        "observe_until_go": a.observe_until_go,
+        "cue_halo": a.cue_halo,
+    }
     if a.layout_seed is not None:
         kw["layout_seed"] = a.layout_seed
     else:
         kw["pad_slots"] = a.pad_slots or [3, 0, 11, 8]
     try:
-        r = memory_probe(a.checkpoint, kw, t=a.t, reps=a.reps, engine=a.engine, during_cue=a.during_cue)
+        r = memory_probe(
+            a.checkpoint, kw, t=a.t, reps=a.reps, engine=a.engine, during_cue=a.during_cue
+        )
     except ValueError as e:
         print(f"robottt.rollout.probe: error: {e}", file=sys.stderr)
         return 2
-    print(f"memory probe at t={r['t']} (rows {r['rows']}): {r['hits']}/{r['n']} = {100 * r['accuracy']:.0f}% "
-          f"(chance {100 * r['chance']:.0f}%); confusion (true x guess) {r['confusion']}")
+    print(
+        f"memory probe at t={r['t']} (rows {r['rows']}): {r['hits']}/{r['n']} = {100 * r['accuracy']:.0f}% "
+        f"(chance {100 * r['chance']:.0f}%); confusion (true x guess) {r['confusion']}"
+    )
     return 0
 
 

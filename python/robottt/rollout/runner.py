@@ -78,11 +78,16 @@ class EpisodeResult:
         d = asdict(self)
         if not with_latencies:
             lat = np.asarray(self.latency_ms, dtype=float)
-            d["latency_ms"] = {"mean": float(lat.mean()) if lat.size else None,
-                               "max": float(lat.max()) if lat.size else None}
+            d["latency_ms"] = {
+                "mean": float(lat.mean()) if lat.size else None,
+                "max": float(lat.max()) if lat.size else None,
+            }
         cue = d["cue"]
-        d["cue"] = cue if cue is None or isinstance(cue, (int, list)) else (
-            [int(c) for c in cue] if hasattr(cue, "__iter__") else int(cue))
+        d["cue"] = (
+            cue
+            if cue is None or isinstance(cue, (int, list))
+            else ([int(c) for c in cue] if hasattr(cue, "__iter__") else int(cue))
+        )
         return d
 
 
@@ -100,7 +105,19 @@ def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counte
     driver.reset()
     horizon = int(driver.horizon)
     executor = ChunkExecutor(execute, horizon)
-    rows = {k: [] for k in ("images", "state", "action", "chunk", "is_first", "context_only", "source", "stage")}
+    rows = {
+        k: []
+        for k in (
+            "images",
+            "state",
+            "action",
+            "chunk",
+            "is_first",
+            "context_only",
+            "source",
+            "stage",
+        )
+    }
     latency = []
     src_policy, src_video = SOURCES.index("policy"), SOURCES.index("human_video")
     while True:
@@ -122,7 +139,9 @@ def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counte
         rows["state"].append(obs["state"])
         applied = np.asarray(info["applied_action"], dtype=np.float32)
         rows["action"].append(np.zeros_like(applied) if context_only else applied)
-        rows["chunk"].append(np.zeros((horizon, applied.shape[0]), np.float32) if chunk is None else chunk)
+        rows["chunk"].append(
+            np.zeros((horizon, applied.shape[0]), np.float32) if chunk is None else chunk
+        )
         rows["is_first"].append(bool(obs["is_first"]))
         rows["context_only"].append(context_only)
         rows["source"].append(src_video if context_only else src_policy)
@@ -151,8 +170,14 @@ def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counte
         action_chunk=np.stack(rows["chunk"]),
     )
     result = EpisodeResult(
-        seed=int(seed), success=bool(info["success"]), stages_completed=int(info["stages_completed"]),
-        n_subgoals=len(layout.subgoals), length=len(episode), failure=str(info.get("failure", "")),
-        cue=layout.cue, replans=executor.replans, latency_ms=[float(x) for x in latency],
+        seed=int(seed),
+        success=bool(info["success"]),
+        stages_completed=int(info["stages_completed"]),
+        n_subgoals=len(layout.subgoals),
+        length=len(episode),
+        failure=str(info.get("failure", "")),
+        cue=layout.cue,
+        replans=executor.replans,
+        latency_ms=[float(x) for x in latency],
     )
     return episode, result

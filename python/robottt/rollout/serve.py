@@ -64,19 +64,30 @@ def serve_binary(build: bool = True, quiet: bool = False) -> Path:
         exe = target / "release" / "robottt-serve"
         cmd = [cargo, "build", "--release", "--bin", "robottt-serve"] + (["-q"] if quiet else [])
         if not quiet:
-            print(f"building robottt-serve: {' '.join(cmd[1:])} (into {target}; minutes the first time, "
-                  "seconds after)", flush=True)
+            print(
+                f"building robottt-serve: {' '.join(cmd[1:])} (into {target}; minutes the first time, "
+                "seconds after)",
+                flush=True,
+            )
         t = time.perf_counter()
         try:
-            proc = subprocess.run(cmd, cwd=root, env={**os.environ, "CARGO_TARGET_DIR": str(target)},
-                                  stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.PIPE if quiet else None, text=True)
+            proc = subprocess.run(
+                cmd,
+                cwd=root,
+                env={**os.environ, "CARGO_TARGET_DIR": str(target)},
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE if quiet else None,
+                text=True,
+            )
         except OSError as e:
             raise DaemonUnavailable(f"could not run cargo ({e})") from None
         if proc.returncode != 0:
             tail = (proc.stderr or "")[-2000:] if quiet else "(cargo's output is above)"
-            raise DaemonUnavailable(f"`cargo build --release --bin robottt-serve` failed "
-                                    f"(exit {proc.returncode}): {tail}")
+            raise DaemonUnavailable(
+                f"`cargo build --release --bin robottt-serve` failed "
+                f"(exit {proc.returncode}): {tail}"
+            )
         if not exe.is_file():
             raise DaemonUnavailable(f"cargo build succeeded but {exe} does not exist")
         if not quiet:
@@ -85,10 +96,15 @@ def serve_binary(build: bool = True, quiet: bool = False) -> Path:
     on_path = shutil.which("robottt-serve")
     if on_path:
         return Path(on_path)
-    why = ("cargo is not installed" if cargo is None else "this is not a source checkout") if build else \
-        "building was not allowed"
-    raise DaemonUnavailable(f"robottt-serve not found ({why}; set ROBOTTT_SERVE to the executable, or put "
-                            "robottt-serve on PATH)")
+    why = (
+        ("cargo is not installed" if cargo is None else "this is not a source checkout")
+        if build
+        else "building was not allowed"
+    )
+    raise DaemonUnavailable(
+        f"robottt-serve not found ({why}; set ROBOTTT_SERVE to the executable, or put "
+        "robottt-serve on PATH)"
+    )
 
 
 def build_in_background(log_path) -> Optional[subprocess.Popen]:
@@ -106,10 +122,15 @@ def build_in_background(log_path) -> Optional[subprocess.Popen]:
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "w") as log:
         try:
-            return subprocess.Popen([cargo, "build", "--release", "--bin", "robottt-serve"], cwd=root,
-                                    env={**os.environ, "CARGO_TARGET_DIR": str(target)},
-                                    stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                    preexec_fn=lambda: os.nice(19))
+            return subprocess.Popen(
+                [cargo, "build", "--release", "--bin", "robottt-serve"],
+                cwd=root,
+                env={**os.environ, "CARGO_TARGET_DIR": str(target)},
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                preexec_fn=lambda: os.nice(19),
+            )
         except OSError:
             return None  # serve_binary will say why when it is called
 
@@ -117,20 +138,43 @@ def build_in_background(log_path) -> Optional[subprocess.Popen]:
 class ServeProcess:
     """One ``robottt-serve --checkpoint CKPT --robot ROBOT`` subprocess; stderr collected."""
 
-    def __init__(self, exe, checkpoint, robot: str, log_dir=None, seed: int = 0,
-                 extra_args: Sequence[str] = SIM_GUARD_ARGS, ready_timeout: float = 120.0):
+    def __init__(
+        self,
+        exe,
+        checkpoint,
+        robot: str,
+        log_dir=None,
+        seed: int = 0,
+        extra_args: Sequence[str] = SIM_GUARD_ARGS,
+        ready_timeout: float = 120.0,
+    ):
         self.robot = robot
         self.lines: list = []
         self.returncode: Optional[int] = None
-        args = [str(exe), "--checkpoint", str(checkpoint), "--robot", robot, "--seed", str(int(seed)),
-                "--stats-every-s", "0", *extra_args]
+        args = [
+            str(exe),
+            "--checkpoint",
+            str(checkpoint),
+            "--robot",
+            robot,
+            "--seed",
+            str(int(seed)),
+            "--stats-every-s",
+            "0",
+            *extra_args,
+        ]
         if log_dir is not None:
             Path(log_dir).mkdir(parents=True, exist_ok=True)
             args += ["--log-dir", str(log_dir)]
         self.args = args
         try:
-            self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                         stderr=subprocess.PIPE, text=True)
+            self.proc = subprocess.Popen(
+                args,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
         except OSError as e:
             raise DaemonUnavailable(f"could not start {exe} ({e})") from None
         atexit.register(self.stop)
@@ -142,11 +186,15 @@ class ServeProcess:
                 self._reader.join(5)
                 self.proc.stderr.close()
                 self.returncode = self.proc.returncode
-                raise DaemonUnavailable(f"robottt-serve exited with status {self.proc.returncode} before it was "
-                                        f"ready: {self.tail()}")
+                raise DaemonUnavailable(
+                    f"robottt-serve exited with status {self.proc.returncode} before it was "
+                    f"ready: {self.tail()}"
+                )
             if time.monotonic() > deadline:
                 self.stop()
-                raise DaemonUnavailable(f"robottt-serve did not say 'ready' within {ready_timeout:.0f} s: {self.tail()}")
+                raise DaemonUnavailable(
+                    f"robottt-serve did not say 'ready' within {ready_timeout:.0f} s: {self.tail()}"
+                )
             time.sleep(0.05)
 
     def _read(self) -> None:
@@ -177,8 +225,15 @@ class ServeProcess:
 
 
 @contextlib.contextmanager
-def serve_many(exe, checkpoint, n: int, log_dir=None, seed: int = 0, prefix: str = "robottt-eval",
-               extra_args: Sequence[str] = SIM_GUARD_ARGS) -> Iterator[list]:
+def serve_many(
+    exe,
+    checkpoint,
+    n: int,
+    log_dir=None,
+    seed: int = 0,
+    prefix: str = "robottt-eval",
+    extra_args: Sequence[str] = SIM_GUARD_ARGS,
+) -> Iterator[list]:
     """``n`` daemons serving ``checkpoint`` under robot names ``<prefix>-<tag>-<i>``; yields
     the list of :class:`ServeProcess` and stops every one of them on exit."""
     tag = uuid.uuid4().hex[:8]
@@ -186,8 +241,16 @@ def serve_many(exe, checkpoint, n: int, log_dir=None, seed: int = 0, prefix: str
     try:
         for i in range(int(n)):
             d = None if log_dir is None else Path(log_dir) / f"daemon{i}"
-            daemons.append(ServeProcess(exe, checkpoint, f"{prefix}-{tag}-{i}", log_dir=d, seed=seed,
-                                        extra_args=extra_args))
+            daemons.append(
+                ServeProcess(
+                    exe,
+                    checkpoint,
+                    f"{prefix}-{tag}-{i}",
+                    log_dir=d,
+                    seed=seed,
+                    extra_args=extra_args,
+                )
+            )
         yield daemons
     finally:
         for d in daemons:

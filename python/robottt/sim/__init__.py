@@ -17,9 +17,17 @@ from robottt.sim.tasks import TASKS
 TASK_NAMES = tuple(TASKS)
 
 
-def make(name: str, seed: int = 0, cameras=("top", "left_wrist", "right_wrist"), image_size: int = 64,
-         video_preroll: bool = False, perturb: bool = False, dagger: bool = False, render: bool = True,
-         **task_kwargs):
+def make(
+    name: str,
+    seed: int = 0,
+    cameras=("top", "left_wrist", "right_wrist"),
+    image_size: int = 64,
+    video_preroll: bool = False,
+    perturb: bool = False,
+    dagger: bool = False,
+    render: bool = True,
+    **task_kwargs,
+):
     """Build a station environment for task ``name`` (``reach-cued``, ``sequence-recall``, ``assemble``).
 
     ``task_kwargs`` go to the task: ``n_targets`` (reach-cued), ``k`` (sequence-recall,
@@ -33,8 +41,16 @@ def make(name: str, seed: int = 0, cameras=("top", "left_wrist", "right_wrist"),
         task = TASKS[name](**task_kwargs)
     except TypeError as e:
         raise ValueError(f"bad arguments for task {name!r}: {e}") from None
-    return StationEnv(task, seed=seed, cameras=cameras, image_size=image_size, video_preroll=video_preroll,
-                      perturb=perturb, dagger=dagger, render=render)
+    return StationEnv(
+        task,
+        seed=seed,
+        cameras=cameras,
+        image_size=image_size,
+        video_preroll=video_preroll,
+        perturb=perturb,
+        dagger=dagger,
+        render=render,
+    )
 
 
 __all__ = ["make", "TASK_NAMES"]

@@ -56,7 +56,9 @@ def _objects_xml(task: T.Task) -> str:
             f'pos="0 0 {T.PAD_HALF_H}" rgba="{" ".join(map(str, T.PAD_DARK))}"/>\n'
         )
     halo = float(getattr(task, "cue_halo", 0.0))
-    for i in range(task.n_pads if halo > 0 else 0):  # below the pad, invisible (alpha 0) unless cued
+    for i in range(
+        task.n_pads if halo > 0 else 0
+    ):  # below the pad, invisible (alpha 0) unless cued
         out.append(
             f'    <geom name="halo{i}" class="prop" type="cylinder" size="{halo} 0.0005" '
             f'pos="0 0 0.0005" rgba="0 0 0 0"/>\n'
@@ -85,7 +87,6 @@ def _objects_xml(task: T.Task) -> str:
     return "".join(out)
 
 
-
 def _preload_torch_llvm() -> None:
     """Loads torch's compiler stack before MuJoCo opens its EGL context.
 
@@ -97,6 +98,7 @@ def _preload_torch_llvm() -> None:
 
     if "torch" in sys.modules and "torch._dynamo" not in sys.modules:
         import torch._dynamo  # noqa: F401
+
 
 class StationEnv:
     """One task on the bimanual YAM station (see the module docstring)."""
@@ -113,27 +115,47 @@ class StationEnv:
         render: bool = True,
     ) -> None:
         cameras = tuple(cameras)
-        if not cameras or any(c not in CAMERAS for c in cameras) or len(set(cameras)) != len(cameras):
+        if (
+            not cameras
+            or any(c not in CAMERAS for c in cameras)
+            or len(set(cameras)) != len(cameras)
+        ):
             raise ValueError(f"cameras must be distinct names from {CAMERAS}, got {cameras}")
         if not 16 <= int(image_size) <= 512:
             raise ValueError(f"image_size must be in [16, 512], got {image_size}")
         self.task = task
         self.cameras = cameras
         self.image_size = int(image_size)
-        self.video_preroll, self.perturb, self.dagger = bool(video_preroll), bool(perturb), bool(dagger)
+        self.video_preroll, self.perturb, self.dagger = (
+            bool(video_preroll),
+            bool(perturb),
+            bool(dagger),
+        )
         self.instruction = task.preroll_instruction if self.video_preroll else task.instruction
-        xml = assets.station_mjcf(offscreen=max(64, self.image_size), world_extra=_objects_xml(task))
+        xml = assets.station_mjcf(
+            offscreen=max(64, self.image_size), world_extra=_objects_xml(task)
+        )
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._qadr = {s: np.array([m.jnt_qposadr[m.joint(f"{s}_{j.name}").id] for j in yam.ARM_JOINTS]) for s in yam.SIDES}
-        self._dadr = {s: np.array([m.jnt_dofadr[m.joint(f"{s}_{j.name}").id] for j in yam.ARM_JOINTS]) for s in yam.SIDES}
+        self._qadr = {
+            s: np.array([m.jnt_qposadr[m.joint(f"{s}_{j.name}").id] for j in yam.ARM_JOINTS])
+            for s in yam.SIDES
+        }
+        self._dadr = {
+            s: np.array([m.jnt_dofadr[m.joint(f"{s}_{j.name}").id] for j in yam.ARM_JOINTS])
+            for s in yam.SIDES
+        }
         self._finger_adr = {s: m.jnt_qposadr[m.joint(f"{s}_finger_left").id] for s in yam.SIDES}
         names = [f"{s}_{j.name}" for s in yam.SIDES for j in yam.ARM_JOINTS + yam.FINGER_JOINTS]
         self._act = {n: m.actuator(n).id for n in names}
         self._site = {s: m.site(f"{s}_ee").id for s in yam.SIDES}
         self._pad_geom = [m.geom(f"pad{i}").id for i in range(task.n_pads)]
-        self._halo_geom = [m.geom(f"halo{i}").id for i in range(task.n_pads)] if getattr(task, "cue_halo", 0) else []
+        self._halo_geom = (
+            [m.geom(f"halo{i}").id for i in range(task.n_pads)]
+            if getattr(task, "cue_halo", 0)
+            else []
+        )
         self._socket_geom = [m.geom(f"socket{i}").id for i in range(task.n_sockets)]
         self._part_geom = [m.geom(f"part{i}").id for i in range(task.n_parts)]
         self._part_qadr = [m.jnt_qposadr[m.joint(f"part{i}").id] for i in range(task.n_parts)]
@@ -146,7 +168,11 @@ class StationEnv:
         if render:
             _preload_torch_llvm()
             self._renderer = mujoco.Renderer(m, self.image_size, self.image_size)
-            for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
+            for f in (
+                mujoco.mjtRndFlag.mjRND_SHADOW,
+                mujoco.mjtRndFlag.mjRND_REFLECTION,
+                mujoco.mjtRndFlag.mjRND_SKYBOX,
+            ):
                 self._renderer.scene.flags[f] = 0
         self._seed = int(seed)
         self._expert = Expert()
@@ -255,7 +281,9 @@ class StationEnv:
         m.geom_rgba[self._go_geom] = T.GO_ON if self.phase == "act" else T.GO_OFF
         if self.phase == "cue" and self._phase_t < len(self.layout.cue_frames):
             for (kind, i), rgba in self.layout.cue_frames[self._phase_t].items():
-                gid = {"pad": self._pad_geom, "part": self._part_geom, "socket": self._socket_geom}[kind][i]
+                gid = {"pad": self._pad_geom, "part": self._part_geom, "socket": self._socket_geom}[
+                    kind
+                ][i]
                 m.geom_rgba[gid] = rgba
                 if kind == "pad" and self._halo_geom:
                     m.geom_rgba[self._halo_geom[i]] = T.HALO_LIT
@@ -316,7 +344,9 @@ class StationEnv:
 
     @property
     def max_steps(self) -> int:
-        extra = (self._preroll_max if self.video_preroll else 0) + (self.task.perturb_steps if self.perturb else 0)
+        extra = (self._preroll_max if self.video_preroll else 0) + (
+            self.task.perturb_steps if self.perturb else 0
+        )
         extra += self.task.perturb_steps if self.dagger else 0  # time lost before a takeover
         return self.task.max_steps + extra
 
@@ -329,9 +359,11 @@ class StationEnv:
     def _advance_phase(self) -> None:
         if self.phase == "preroll":
             done = self.stages_completed >= len(self.layout.subgoals)
-            if (done and self._hand.get("done_t", None) is not None and self.t - self._hand["done_t"] >= 3) or (
-                self._phase_t >= self._preroll_max
-            ):
+            if (
+                done
+                and self._hand.get("done_t", None) is not None
+                and self.t - self._hand["done_t"] >= 3
+            ) or (self._phase_t >= self._preroll_max):
                 # The demonstration is over: the hand leaves and the table is set again.
                 self._preroll_len = self.t
                 self.data.mocap_pos[self._hand_mocap] = HAND_HIDDEN
@@ -384,7 +416,10 @@ class StationEnv:
         if sub is not None and sub.kind == "touch" and sub.pad == pad:
             self.stages_completed += 1
         else:
-            self.failed = self.failed or f"{by} touched pad {pad}, expected {None if sub is None else sub.pad}"
+            self.failed = (
+                self.failed
+                or f"{by} touched pad {pad}, expected {None if sub is None else sub.pad}"
+            )
 
     def _attached_of(self, name: str) -> int:
         return self._hand["attached"] if name == "hand" else self.attached[name]
@@ -432,10 +467,19 @@ class StationEnv:
             if self.task.handover and socket == len(self.layout.sockets) - 1:
                 return  # on the handover spot, for the other arm to take
             self._placed.append(part)
-            if self.perturb and not self._removed and self._remove_at is None and self.phase == "act" and self.task.n_parts >= 2:
+            if (
+                self.perturb
+                and not self._removed
+                and self._remove_at is None
+                and self.phase == "act"
+                and self.task.n_parts >= 2
+            ):
                 self._remove_at = self.t + 6
         else:
-            self.failed = self.failed or f"put part {part} into socket {socket}, expected {None if sub is None else (sub.part, sub.socket)}"
+            self.failed = (
+                self.failed
+                or f"put part {part} into socket {socket}, expected {None if sub is None else (sub.part, sub.socket)}"
+            )
 
     def _carry_parts(self) -> None:
         for name, off in self._attach_offset.items():
@@ -452,12 +496,19 @@ class StationEnv:
         if not self.perturb or self.phase != "act":
             return
         if self.task.n_parts >= 2:
-            if self._remove_at is not None and not self._removed and self.t >= self._remove_at and self._placed:
+            if (
+                self._remove_at is not None
+                and not self._removed
+                and self.t >= self._remove_at
+                and self._placed
+            ):
                 part = self._placed.pop()
                 self._removed = True
                 # Back to the first subgoal of that part (its handover leg, if any).
                 self.stages_completed = min(
-                    i for i, g in enumerate(self.layout.subgoals) if g.kind == "place" and g.part == part
+                    i
+                    for i, g in enumerate(self.layout.subgoals)
+                    if g.kind == "place" and g.part == part
                 )
                 a = self._part_qadr[part]
                 self.data.qpos[a : a + 3] = [*self.layout.parts[part], T.PART_HALF]
@@ -516,7 +567,9 @@ class StationEnv:
     def render(self) -> np.ndarray:
         """uint8 ``[n_cams, H, W, 3]`` from the cameras, in order."""
         if self._renderer is None:
-            return np.zeros((len(self.cameras), self.image_size, self.image_size, 3), dtype=np.uint8)
+            return np.zeros(
+                (len(self.cameras), self.image_size, self.image_size, 3), dtype=np.uint8
+            )
         frames = []
         for cam in self.cameras:
             self._renderer.update_scene(self.data, camera=cam)
@@ -525,7 +578,8 @@ class StationEnv:
 
     def _obs(self, is_first: bool) -> dict:
         context_only = self.phase == "preroll" or (
-            self.phase in ("cue", "delay") and getattr(self.task, "observe_until_go", False))
+            self.phase in ("cue", "delay") and getattr(self.task, "observe_until_go", False)
+        )
         return {
             "images": self.render(),
             "state": np.zeros(yam.STATE_DIM, np.float32) if context_only else self.state(),

@@ -45,7 +45,9 @@ def _at(pos: np.ndarray, target: np.ndarray) -> bool:
     return bool(np.linalg.norm(pos[:2] - target[:2]) < 0.01 and abs(pos[2] - target[2]) < 0.015)
 
 
-def subgoal_target(env, sub, pos: np.ndarray, attached: int, gripper: float) -> tuple[np.ndarray, float, bool]:
+def subgoal_target(
+    env, sub, pos: np.ndarray, attached: int, gripper: float
+) -> tuple[np.ndarray, float, bool]:
     """(goal position, gripper command, at_goal) of an effector working on ``sub``."""
     if sub.kind == "touch":
         xy = env.layout.pads[sub.pad]
@@ -107,10 +109,16 @@ class Expert:
         # A wrong real socket on the arm's own half (never the handover spot, where a part
         # may already lie).
         n = len(env.layout.sockets) - (1 if env.task.handover else 0)
-        own = [i for i in range(n) if i != sub.socket and (env.layout.sockets[i, 0] < 0) == (sub.side == "left")]
+        own = [
+            i
+            for i in range(n)
+            if i != sub.socket and (env.layout.sockets[i, 0] < 0) == (sub.side == "left")
+        ]
         if not own:
             return sub
-        return T.Subgoal("place", sub.side, part=sub.part, socket=own[(sub.socket * 7 + 3) % len(own)])
+        return T.Subgoal(
+            "place", sub.side, part=sub.part, socket=own[(sub.socket * 7 + 3) % len(own)]
+        )
 
     def act(self, env) -> np.ndarray:
         base = env.last_action.copy()
@@ -144,7 +152,11 @@ class Expert:
                 if pos[2] < HOVER_Z - 0.02 and env.phase == "act":
                     # Lift straight up before heading home, clear of the other pads.
                     p_cmd, _ = ik.fk(base[sl])
-                    q = ik.solve(base[sl], np.array([p_cmd[0], p_cmd[1], min(p_cmd[2] + EE_STEP, HOVER_Z)]), iters=6)
+                    q = ik.solve(
+                        base[sl],
+                        np.array([p_cmd[0], p_cmd[1], min(p_cmd[2] + EE_STEP, HOVER_Z)]),
+                        iters=6,
+                    )
                     out[sl] = base[sl] + np.clip(q - base[sl], -JOINT_STEP, JOINT_STEP)
                 else:
                     home = np.array(yam.HOME)

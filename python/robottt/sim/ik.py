@@ -17,14 +17,20 @@ from robottt.sim import yam
 class ArmIK:
     """IK for the arm ``side`` of a station model."""
 
-    def __init__(self, model: mujoco.MjModel, side: str, damping: float = 0.03, rest=yam.HOME) -> None:
+    def __init__(
+        self, model: mujoco.MjModel, side: str, damping: float = 0.03, rest=yam.HOME
+    ) -> None:
         if side not in yam.SIDES:
             raise ValueError(f"side must be one of {yam.SIDES}, got {side!r}")
         self.model = model
         self.data = mujoco.MjData(model)
         self.site = model.site(f"{side}_ee").id
-        self.qadr = np.array([model.jnt_qposadr[model.joint(f"{side}_{j.name}").id] for j in yam.ARM_JOINTS])
-        self.dadr = np.array([model.jnt_dofadr[model.joint(f"{side}_{j.name}").id] for j in yam.ARM_JOINTS])
+        self.qadr = np.array(
+            [model.jnt_qposadr[model.joint(f"{side}_{j.name}").id] for j in yam.ARM_JOINTS]
+        )
+        self.dadr = np.array(
+            [model.jnt_dofadr[model.joint(f"{side}_{j.name}").id] for j in yam.ARM_JOINTS]
+        )
         self.lo = np.array([j.lower for j in yam.ARM_JOINTS])
         self.hi = np.array([j.upper for j in yam.ARM_JOINTS])
         self.damping = damping
@@ -36,10 +42,19 @@ class ArmIK:
         """(ee position, ee rotation matrix) at arm joints ``q``."""
         self.data.qpos[self.qadr] = q
         mujoco.mj_kinematics(self.model, self.data)
-        return self.data.site_xpos[self.site].copy(), self.data.site_xmat[self.site].reshape(3, 3).copy()
+        return self.data.site_xpos[self.site].copy(), self.data.site_xmat[self.site].reshape(
+            3, 3
+        ).copy()
 
-    def solve(self, q0: np.ndarray, target: np.ndarray, point=(0.0, 0.0, -1.0), iters: int = 8,
-              w_rot: float = 0.3, null_gain: float = 0.05) -> np.ndarray:
+    def solve(
+        self,
+        q0: np.ndarray,
+        target: np.ndarray,
+        point=(0.0, 0.0, -1.0),
+        iters: int = 8,
+        w_rot: float = 0.3,
+        null_gain: float = 0.05,
+    ) -> np.ndarray:
         """Joints near ``q0`` putting the ee at ``target`` with the fingers pointing along ``point``.
 
         ``point`` is a world direction for the gripper's finger axis (the ee frame's -z);

@@ -34,7 +34,10 @@ def default_writer() -> Callable:
     """``robottt.episode_log.write_episode``, or a clear error if the module is missing."""
     try:
         module = importlib.import_module("robottt.episode_log")
-    except (ImportError, AttributeError) as e:  # AttributeError: a native module older than the wrapper
+    except (
+        ImportError,
+        AttributeError,
+    ) as e:  # AttributeError: a native module older than the wrapper
         raise RuntimeError(
             "writing MCAP episodes needs robottt.episode_log.write_episode (the Rust MCAP writer in "
             "robot-io, exposed through robottt._engine); it is not available in this build "
@@ -52,8 +55,15 @@ def _variant_flags(variant: str) -> dict:
     return {k: variant == k for k in ("video_preroll", "perturb", "dagger")}
 
 
-def record_episode(task: str, seed: int, variant: str = "plain", cameras: Sequence[str] = ("top",),
-                   image_size: int = 48, env=None, **task_kwargs) -> Episode:
+def record_episode(
+    task: str,
+    seed: int,
+    variant: str = "plain",
+    cameras: Sequence[str] = ("top",),
+    image_size: int = 48,
+    env=None,
+    **task_kwargs,
+) -> Episode:
     """Run the scripted expert (or, for ``dagger``, the wrong policy under the corrector)
     for one episode and return it in memory."""
     from robottt.sim import make
@@ -64,7 +74,19 @@ def record_episode(task: str, seed: int, variant: str = "plain", cameras: Sequen
         env = make(task, seed=seed, cameras=cameras, image_size=image_size, **flags, **task_kwargs)
     obs, info = env.reset(seed=seed)
     wrong = Expert(wrong=True) if flags["dagger"] else None
-    rows = {k: [] for k in ("images", "state", "action", "is_first", "context_only", "supervise", "source", "stage")}
+    rows = {
+        k: []
+        for k in (
+            "images",
+            "state",
+            "action",
+            "is_first",
+            "context_only",
+            "supervise",
+            "source",
+            "stage",
+        )
+    }
     while True:
         action = wrong.act(env) if wrong is not None else env.expert_action()
         stage = info["stage"]
@@ -75,7 +97,9 @@ def record_episode(task: str, seed: int, variant: str = "plain", cameras: Sequen
         context_only = bool(obs["context_only"])
         rows["images"].append(obs["images"])
         rows["state"].append(obs["state"])
-        rows["action"].append(np.zeros_like(info["applied_action"]) if context_only else info["applied_action"])
+        rows["action"].append(
+            np.zeros_like(info["applied_action"]) if context_only else info["applied_action"]
+        )
         rows["is_first"].append(bool(obs["is_first"]))
         rows["context_only"].append(context_only)
         rows["supervise"].append(source in ("expert", "correction") and not context_only)
@@ -113,19 +137,41 @@ def _job(args) -> tuple[int, bool, int, str]:
     task, seed, variant, cameras, image_size, task_kwargs, out, writer = args
     from robottt.sim import make
 
-    key = (task, variant, cameras, image_size,
-           tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in task_kwargs.items())))
+    key = (
+        task,
+        variant,
+        cameras,
+        image_size,
+        tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in task_kwargs.items())),
+    )
     if key not in _ENVS:
-        _ENVS[key] = make(task, seed=seed, cameras=cameras, image_size=image_size, **_variant_flags(variant), **task_kwargs)
+        _ENVS[key] = make(
+            task,
+            seed=seed,
+            cameras=cameras,
+            image_size=image_size,
+            **_variant_flags(variant),
+            **task_kwargs,
+        )
     ep = record_episode(task, seed, variant, env=_ENVS[key])
     path = Path(out) / f"{task}_{variant}_{seed:06d}.mcap"
     writer(str(path), ep)
     return seed, bool(ep.success), len(ep), str(path)
 
 
-def record(task: str, episodes: int, out, seed: int = 0, variant: str = "plain", workers: int = 2,
-           cameras: Sequence[str] = ("top",), image_size: int = 48, writer: Optional[Callable] = None,
-           progress: bool = True, **task_kwargs) -> list[tuple[int, bool, int, str]]:
+def record(
+    task: str,
+    episodes: int,
+    out,
+    seed: int = 0,
+    variant: str = "plain",
+    workers: int = 2,
+    cameras: Sequence[str] = ("top",),
+    image_size: int = 48,
+    writer: Optional[Callable] = None,
+    progress: bool = True,
+    **task_kwargs,
+) -> list[tuple[int, bool, int, str]]:
     """Record ``episodes`` episodes (seeds ``seed .. seed + episodes - 1``) into ``out``.
 
     ``writer(path, episode)`` writes one file; default ``robottt.episode_log.write_episode``.
@@ -151,7 +197,10 @@ def record(task: str, episodes: int, out, seed: int = 0, variant: str = "plain",
         raise ValueError(f"bad arguments for task {task!r}: {e}") from None
     writer = writer or default_writer()
     Path(out).mkdir(parents=True, exist_ok=True)
-    jobs = [(task, seed + i, variant, tuple(cameras), image_size, task_kwargs, str(out), writer) for i in range(episodes)]
+    jobs = [
+        (task, seed + i, variant, tuple(cameras), image_size, task_kwargs, str(out), writer)
+        for i in range(episodes)
+    ]
     results = []
     bar = tqdm(total=episodes, desc=f"record {task} ({variant})", unit="ep", disable=not progress)
     if workers == 1:
@@ -170,18 +219,26 @@ def record(task: str, episodes: int, out, seed: int = 0, variant: str = "plain",
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Record scripted-expert episodes of the YAM station to MCAP.")
+    ap = argparse.ArgumentParser(
+        description="Record scripted-expert episodes of the YAM station to MCAP."
+    )
     ap.add_argument("--task", required=True, choices=["reach-cued", "sequence-recall", "assemble"])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     ap.add_argument("--variant", default="plain", choices=VARIANTS)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--cameras", default="top", help="comma-separated from top,left_wrist,right_wrist")
+    ap.add_argument(
+        "--cameras", default="top", help="comma-separated from top,left_wrist,right_wrist"
+    )
     ap.add_argument("--image-size", type=int, default=48)
     ap.add_argument("--n-targets", type=int, help="reach-cued: number of pads")
     ap.add_argument("--k", type=int, help="sequence-recall: sequence length; assemble: parts")
-    ap.add_argument("--far-prob", type=float, help="assemble: probability that a part's socket is on the far half")
+    ap.add_argument(
+        "--far-prob",
+        type=float,
+        help="assemble: probability that a part's socket is on the far half",
+    )
     a = ap.parse_args(argv)
     kw = {}
     if a.n_targets is not None:
@@ -191,8 +248,17 @@ def main(argv=None) -> int:
     if a.far_prob is not None:
         kw["far_prob"] = a.far_prob
     try:
-        results = record(a.task, a.episodes, a.out, seed=a.seed, variant=a.variant, workers=a.workers,
-                         cameras=tuple(c for c in a.cameras.split(",") if c), image_size=a.image_size, **kw)
+        results = record(
+            a.task,
+            a.episodes,
+            a.out,
+            seed=a.seed,
+            variant=a.variant,
+            workers=a.workers,
+            cameras=tuple(c for c in a.cameras.split(",") if c),
+            image_size=a.image_size,
+            **kw,
+        )
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

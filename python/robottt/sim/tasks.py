@@ -32,7 +32,12 @@ HANDOVER_COLOR = (0.70, 0.72, 0.80, 1.0)
 GO_OFF = (0.25, 0.10, 0.10, 1.0)
 GO_ON = (0.10, 0.90, 0.20, 1.0)
 #: Pair colors of the assemble cue (part and its socket light up together).
-PAIR_COLORS = ((0.95, 0.15, 0.15, 1), (0.15, 0.45, 0.95, 1), (0.15, 0.85, 0.25, 1), (0.95, 0.55, 0.05, 1))
+PAIR_COLORS = (
+    (0.95, 0.15, 0.15, 1),
+    (0.15, 0.45, 0.95, 1),
+    (0.15, 0.85, 0.25, 1),
+    (0.95, 0.55, 0.05, 1),
+)
 
 #: Candidate slots on the left arm's half (world x, y); the right half mirrors x. The
 #: band |y| < 0.12 lies under the arms in their ready pose, hidden from the top camera,
@@ -105,7 +110,9 @@ class Task:
     #: Extra act steps of the perturbation variant (to redo what the perturbation undid).
     perturb_steps = 30
 
-    def sample(self, layout_rng: np.random.Generator, cue_rng: np.random.Generator, cue=None) -> Layout:
+    def sample(
+        self, layout_rng: np.random.Generator, cue_rng: np.random.Generator, cue=None
+    ) -> Layout:
         raise NotImplementedError
 
     @property
@@ -149,13 +156,26 @@ class ReachCued(Task):
     instruction = "touch the pad that lit up"
     preroll_instruction = "touch the pad the hand touched"
 
-    def __init__(self, n_targets: int = 4, cue_steps: int = 10, delay_steps: int = 10, act_steps: int = 45,
-                 layout_seed=None, hold_until_go: bool = True, observe_until_go: bool = False,
-                 pad_slots=None, cue_halo: float = 0.0) -> None:
+    def __init__(
+        self,
+        n_targets: int = 4,
+        cue_steps: int = 10,
+        delay_steps: int = 10,
+        act_steps: int = 45,
+        layout_seed=None,
+        hold_until_go: bool = True,
+        observe_until_go: bool = False,
+        pad_slots=None,
+        cue_halo: float = 0.0,
+    ) -> None:
         n_slots = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y) * 2
         if not 2 <= int(n_targets) <= n_slots:
             raise ValueError(f"n_targets must be in [2, {n_slots}], got {n_targets}")
-        for k, v in (("cue_steps", cue_steps), ("delay_steps", delay_steps), ("act_steps", act_steps)):
+        for k, v in (
+            ("cue_steps", cue_steps),
+            ("delay_steps", delay_steps),
+            ("act_steps", act_steps),
+        ):
             if int(v) < 1:
                 raise ValueError(f"{k} must be >= 1, got {v}")
         if layout_seed is not None and (isinstance(layout_seed, bool) or int(layout_seed) < 0):
@@ -164,18 +184,33 @@ class ReachCued(Task):
             if layout_seed is not None:
                 raise ValueError("give layout_seed or pad_slots, not both")
             slots = list(pad_slots)
-            bad = [v for v in slots if isinstance(v, bool) or not isinstance(v, (int, np.integer))
-                   or not 0 <= int(v) < n_slots]
+            bad = [
+                v
+                for v in slots
+                if isinstance(v, bool)
+                or not isinstance(v, (int, np.integer))
+                or not 0 <= int(v) < n_slots
+            ]
             if bad or len(set(int(v) for v in slots)) != len(slots) or len(slots) != int(n_targets):
-                raise ValueError(f"pad_slots must be {n_targets} distinct slot indices in [0, {n_slots}), "
-                                 f"got {pad_slots!r}")
+                raise ValueError(
+                    f"pad_slots must be {n_targets} distinct slot indices in [0, {n_slots}), "
+                    f"got {pad_slots!r}"
+                )
             pad_slots = tuple(int(v) for v in slots)
         self.pad_slots = pad_slots
-        if isinstance(cue_halo, bool) or not isinstance(cue_halo, (int, float)) or not 0 <= cue_halo <= 0.2:
+        if (
+            isinstance(cue_halo, bool)
+            or not isinstance(cue_halo, (int, float))
+            or not 0 <= cue_halo <= 0.2
+        ):
             raise ValueError(f"cue_halo must be a radius in [0, 0.2] m, got {cue_halo!r}")
         self.cue_halo = float(cue_halo)
         self.n_pads = int(n_targets)
-        self.cue_steps, self.delay_steps, self.act_steps = int(cue_steps), int(delay_steps), int(act_steps)
+        self.cue_steps, self.delay_steps, self.act_steps = (
+            int(cue_steps),
+            int(delay_steps),
+            int(act_steps),
+        )
         self.layout_seed = None if layout_seed is None else int(layout_seed)
         if not isinstance(hold_until_go, bool):
             raise ValueError(f"hold_until_go must be a bool, got {hold_until_go!r}")
@@ -211,10 +246,21 @@ class SequenceRecall(Task):
     instruction = "touch the pads in the order they lit up"
     preroll_instruction = "touch the pads in the order the hand touched them"
 
-    def __init__(self, k: int = 3, n_pads: int = 8, on_steps: int = 5, off_steps: int = 2, delay_steps: int = 10) -> None:
+    def __init__(
+        self,
+        k: int = 3,
+        n_pads: int = 8,
+        on_steps: int = 5,
+        off_steps: int = 2,
+        delay_steps: int = 10,
+    ) -> None:
         if not 1 <= int(k) <= MAX_SEQUENCE:
             raise ValueError(f"k must be in [1, {MAX_SEQUENCE}], got {k}")
-        if int(n_pads) < 2 or int(n_pads) % 2 or int(n_pads) > 2 * len(PAD_SLOTS_X) * len(PAD_SLOTS_Y):
+        if (
+            int(n_pads) < 2
+            or int(n_pads) % 2
+            or int(n_pads) > 2 * len(PAD_SLOTS_X) * len(PAD_SLOTS_Y)
+        ):
             raise ValueError(f"n_pads must be even, in [2, 16], got {n_pads}")
         if int(on_steps) < 1 or int(off_steps) < 0 or int(delay_steps) < 1:
             raise ValueError("on_steps and delay_steps must be >= 1, off_steps >= 0")
@@ -239,7 +285,9 @@ class SequenceRecall(Task):
         else:
             seq = [int(c) for c in cue]
             if len(seq) != self.k or any(not 0 <= c < self.n_pads for c in seq):
-                raise ValueError(f"cue must be {self.k} pad indices in [0, {self.n_pads}), got {cue}")
+                raise ValueError(
+                    f"cue must be {self.k} pad indices in [0, {self.n_pads}), got {cue}"
+                )
             if any(a == b for a, b in zip(seq, seq[1:])):
                 raise ValueError("cue must not repeat a pad twice in a row")
         frames = []
@@ -265,8 +313,14 @@ class Assemble(Task):
     preroll_instruction = "put the parts into the sockets as the hand did"
     handover = True
 
-    def __init__(self, k: int = 2, on_steps: int = 8, off_steps: int = 3, delay_steps: int = 10,
-                 far_prob: float = 0.5) -> None:
+    def __init__(
+        self,
+        k: int = 2,
+        on_steps: int = 8,
+        off_steps: int = 3,
+        delay_steps: int = 10,
+        far_prob: float = 0.5,
+    ) -> None:
         if not 1 <= int(k) <= MAX_PARTS:
             raise ValueError(f"k must be in [1, {MAX_PARTS}], got {k}")
         if int(on_steps) < 1 or int(off_steps) < 0 or int(delay_steps) < 1:
@@ -313,14 +367,18 @@ class Assemble(Task):
         frames = []
         for n, i in enumerate(order):
             color = PAIR_COLORS[n % len(PAIR_COLORS)]
-            frames += [{("part", i): color, ("socket", i): color}] * self.on_steps + [{}] * self.off_steps
+            frames += [{("part", i): color, ("socket", i): color}] * self.on_steps + [
+                {}
+            ] * self.off_steps
         sub = []
         for i in order:
             side_part, side_socket = _side_of(parts[i, 0]), _side_of(sockets[i, 0])
             if side_part != side_socket:
                 sub.append(Subgoal("place", side_part, part=i, socket=self.k))
             sub.append(Subgoal("place", side_socket, part=i, socket=i))
-        return Layout(np.zeros((0, 2)), parts, sockets, sub, frames, cue=order, extra={"far": far.tolist()})
+        return Layout(
+            np.zeros((0, 2)), parts, sockets, sub, frames, cue=order, extra={"far": far.tolist()}
+        )
 
 
 TASKS = {"reach-cued": ReachCued, "sequence-recall": SequenceRecall, "assemble": Assemble}

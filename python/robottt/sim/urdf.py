@@ -29,7 +29,9 @@ class UrdfJoint:
 
 
 def _vec(el, attr: str, default: str) -> np.ndarray:
-    return np.array([float(v) for v in (el.get(attr, default) if el is not None else default).split()])
+    return np.array(
+        [float(v) for v in (el.get(attr, default) if el is not None else default).split()]
+    )
 
 
 def _axis_rotation(axis: np.ndarray, q: float) -> np.ndarray:

@@ -26,8 +26,13 @@ def load_episode(path) -> Episode:
     """Read an MCAP episode with ``robottt.episode_log.read_episode``."""
     try:
         module = importlib.import_module("robottt.episode_log")
-    except (ImportError, AttributeError) as e:  # AttributeError: a native module older than the wrapper
-        raise RuntimeError(f"reading MCAP episodes needs robottt.episode_log (the Rust reader): {e}") from None
+    except (
+        ImportError,
+        AttributeError,
+    ) as e:  # AttributeError: a native module older than the wrapper
+        raise RuntimeError(
+            f"reading MCAP episodes needs robottt.episode_log (the Rust reader): {e}"
+        ) from None
     return module.read_episode(str(path))
 
 
@@ -41,7 +46,12 @@ def frames(episode: Episode, scale: int = 1) -> np.ndarray:
     for i in range(t):
         color = _BORDER.get(SOURCES[int(episode.source[i])])
         if color is not None:
-            tiled[i, :1], tiled[i, -1:], tiled[i, :, :1], tiled[i, :, -1:] = color, color, color, color
+            tiled[i, :1], tiled[i, -1:], tiled[i, :, :1], tiled[i, :, -1:] = (
+                color,
+                color,
+                color,
+                color,
+            )
     if scale > 1:
         tiled = tiled.repeat(scale, axis=1).repeat(scale, axis=2)
     return tiled
@@ -76,7 +86,9 @@ def to_png_strip(episode: Episode, path, n: int = 8) -> Path:
         ax.set_title(f"t={i} s={episode.stage[i]}\n{SOURCES[int(episode.source[i])]}", fontsize=7)
         ax.axis("off")
     outcome = "success" if episode.success else "failure" if episode.success is not None else "?"
-    fig.suptitle(f"{episode.task} seed {episode.seed}: {outcome} — {episode.instruction}", fontsize=8)
+    fig.suptitle(
+        f"{episode.task} seed {episode.seed}: {outcome} — {episode.instruction}", fontsize=8
+    )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100, bbox_inches="tight")

@@ -54,17 +54,99 @@ MOTORS = {
 }
 
 ARM_JOINTS = (
-    Joint("joint1", "base", "link1", (0, 0, 0.0680), (0, 1.5708, 3.1416), (-1, 0, 0), -2.6180, 3.1416, motor="DM4340"),
-    Joint("joint2", "link1", "link2", (-0.0455, -0.0339, -0.0200), (0, 0, -3.1416), (0, 1, 0), 0.0, 3.6652, motor="DM4340"),
-    Joint("joint3", "link2", "link3", (0, -0.0688, 0.2640), (0, 0, -3.1416), (0, 1, 0), 0.0, 3.1416, motor="DM4340"),
-    Joint("joint4", "link3", "link4", (-0.0600, -0.0688, -0.2450), (0, 0, 0), (0, 1, 0), -1.6930, 1.5708, motor="DM4310"),
-    Joint("joint5", "link4", "link5", (-0.0405, 0.0339, -0.0740), (0, 0, 0), (1, 0, 0), -1.5708, 1.5708, motor="DM4310"),
-    Joint("joint6", "link5", "gripper", (0.0405, 0, -0.0356), (0, 0, 0), (0, 0, -1), -2.0944, 2.0944, motor="DM4310"),
+    Joint(
+        "joint1",
+        "base",
+        "link1",
+        (0, 0, 0.0680),
+        (0, 1.5708, 3.1416),
+        (-1, 0, 0),
+        -2.6180,
+        3.1416,
+        motor="DM4340",
+    ),
+    Joint(
+        "joint2",
+        "link1",
+        "link2",
+        (-0.0455, -0.0339, -0.0200),
+        (0, 0, -3.1416),
+        (0, 1, 0),
+        0.0,
+        3.6652,
+        motor="DM4340",
+    ),
+    Joint(
+        "joint3",
+        "link2",
+        "link3",
+        (0, -0.0688, 0.2640),
+        (0, 0, -3.1416),
+        (0, 1, 0),
+        0.0,
+        3.1416,
+        motor="DM4340",
+    ),
+    Joint(
+        "joint4",
+        "link3",
+        "link4",
+        (-0.0600, -0.0688, -0.2450),
+        (0, 0, 0),
+        (0, 1, 0),
+        -1.6930,
+        1.5708,
+        motor="DM4310",
+    ),
+    Joint(
+        "joint5",
+        "link4",
+        "link5",
+        (-0.0405, 0.0339, -0.0740),
+        (0, 0, 0),
+        (1, 0, 0),
+        -1.5708,
+        1.5708,
+        motor="DM4310",
+    ),
+    Joint(
+        "joint6",
+        "link5",
+        "gripper",
+        (0.0405, 0, -0.0356),
+        (0, 0, 0),
+        (0, 0, -1),
+        -2.0944,
+        2.0944,
+        motor="DM4310",
+    ),
 )
 
 FINGER_JOINTS = (
-    Joint("finger_left", "gripper", "tip_left", (-0.0240, 0.0445, -0.0567), (0, 0, 0), (0, 1, 0), -0.0470, 0.0, "prismatic", "finger"),
-    Joint("finger_right", "gripper", "tip_right", (0.0240, -0.0445, -0.0567), (0, 0, 0), (0, -1, 0), -0.0470, 0.0, "prismatic", "finger"),
+    Joint(
+        "finger_left",
+        "gripper",
+        "tip_left",
+        (-0.0240, 0.0445, -0.0567),
+        (0, 0, 0),
+        (0, 1, 0),
+        -0.0470,
+        0.0,
+        "prismatic",
+        "finger",
+    ),
+    Joint(
+        "finger_right",
+        "gripper",
+        "tip_right",
+        (0.0240, -0.0445, -0.0567),
+        (0, 0, 0),
+        (0, -1, 0),
+        -0.0470,
+        0.0,
+        "prismatic",
+        "finger",
+    ),
 )
 
 #: Link masses (kg), FACTS.md.
@@ -138,7 +220,14 @@ def finger_to_gripper(q: float) -> float:
 def rpy_matrix(rpy) -> np.ndarray:
     """URDF rpy → rotation matrix, R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
     r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
     rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])

@@ -10,10 +10,22 @@ import torch
 #: Padding token of the language vocabulary (docs/model.md: 256 bytes + pad).
 LANG_PAD = 256
 
-_TIME_KEYS = ("images", "state", "actions", "is_first", "context_only", "supervise", "valid", "tau", "noise")
+_TIME_KEYS = (
+    "images",
+    "state",
+    "actions",
+    "is_first",
+    "context_only",
+    "supervise",
+    "valid",
+    "tau",
+    "noise",
+)
 
 
-def lang_tokens(instructions: Sequence[str], max_len: int, tokenize: Callable[[str, int], list]) -> torch.Tensor:
+def lang_tokens(
+    instructions: Sequence[str], max_len: int, tokenize: Callable[[str, int], list]
+) -> torch.Tensor:
     """int64 ``[B, L]`` byte tokens, right-padded with :data:`LANG_PAD`; L = longest (≥ 1)."""
     toks = [list(tokenize(s, max_len)) for s in instructions]
     length = max(1, max(len(t) for t in toks))

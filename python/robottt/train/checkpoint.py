@@ -18,7 +18,16 @@ import torch
 CKPT_FORMAT = "robottt.train.ckpt"
 CKPT_VERSION = 1
 
-_REQUIRED = ("model", "optimizer", "step", "config", "normalization", "camera_names", "train_args", "rng")
+_REQUIRED = (
+    "model",
+    "optimizer",
+    "step",
+    "config",
+    "normalization",
+    "camera_names",
+    "train_args",
+    "rng",
+)
 
 
 def save_checkpoint(path: Union[str, Path], payload: Dict[str, Any]) -> None:
@@ -33,7 +42,9 @@ def save_checkpoint(path: Union[str, Path], payload: Dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Union[str, Path], map_location: Union[str, torch.device] = "cpu") -> Dict[str, Any]:
+def load_checkpoint(
+    path: Union[str, Path], map_location: Union[str, torch.device] = "cpu"
+) -> Dict[str, Any]:
     """Load with ``weights_only=True`` and check the format and required keys."""
     path = Path(path)
     if not path.is_file():
@@ -43,7 +54,9 @@ def load_checkpoint(path: Union[str, Path], map_location: Union[str, torch.devic
     except Exception as e:
         raise ValueError(f"checkpoint {str(path)!r} could not be loaded (weights_only): {e}") from e
     if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
-        raise ValueError(f"{str(path)!r} is not a RoboTTT training checkpoint (format {CKPT_FORMAT!r})")
+        raise ValueError(
+            f"{str(path)!r} is not a RoboTTT training checkpoint (format {CKPT_FORMAT!r})"
+        )
     if ckpt.get("version") != CKPT_VERSION:
         raise ValueError(
             f"checkpoint {str(path)!r} has layout version {ckpt.get('version')!r}; this trainer reads {CKPT_VERSION}"

@@ -95,10 +95,15 @@ def all_reduce_grads(module: torch.nn.Module, info: DistInfo) -> None:
     if not info.enabled:
         return
     params = [p for p in module.parameters() if p.requires_grad]
-    has = torch.tensor([p.grad is not None for p in params], dtype=torch.float32, device=info.device)
-    flat = torch.cat([
-        (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).to(torch.float32) for p in params
-    ])
+    has = torch.tensor(
+        [p.grad is not None for p in params], dtype=torch.float32, device=info.device
+    )
+    flat = torch.cat(
+        [
+            (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).to(torch.float32)
+            for p in params
+        ]
+    )
     dist.all_reduce(has, op=dist.ReduceOp.SUM)
     dist.all_reduce(flat, op=dist.ReduceOp.SUM)
     offset = 0

@@ -15,7 +15,9 @@ from typing import Tuple
 import torch
 
 
-def sample_tau(batch_size: int, steps: int, *, shared: bool, generator: torch.Generator) -> torch.Tensor:
+def sample_tau(
+    batch_size: int, steps: int, *, shared: bool, generator: torch.Generator
+) -> torch.Tensor:
     """τ ``[batch_size, steps]`` in [0, 0.999], one per step, or one per row when ``shared``.
 
     The law is the model's (:func:`robottt.model.flow_matching.sample_tau`); this only
@@ -24,16 +26,26 @@ def sample_tau(batch_size: int, steps: int, *, shared: bool, generator: torch.Ge
     from robottt.model.flow_matching import sample_tau as draw
 
     if batch_size < 1 or steps < 1:
-        raise ValueError(f"sample_tau needs batch_size >= 1 and steps >= 1, got {batch_size}, {steps}")
+        raise ValueError(
+            f"sample_tau needs batch_size >= 1 and steps >= 1, got {batch_size}, {steps}"
+        )
     if shared:
         return draw((batch_size, 1), generator=generator).float().expand(batch_size, steps).clone()
     return draw((batch_size, steps), generator=generator).float()
 
 
 def sample_forcing(
-    batch_size: int, steps: int, horizon: int, action_dim: int, *, shared: bool, generator: torch.Generator
+    batch_size: int,
+    steps: int,
+    horizon: int,
+    action_dim: int,
+    *,
+    shared: bool,
+    generator: torch.Generator,
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """(τ ``[B, T]``, noise ε ``[B, T, H, A]`` ~ N(0, I)) for one window."""
     tau = sample_tau(batch_size, steps, shared=shared, generator=generator)
-    noise = torch.randn(batch_size, steps, horizon, action_dim, generator=generator, dtype=torch.float32)
+    noise = torch.randn(
+        batch_size, steps, horizon, action_dim, generator=generator, dtype=torch.float32
+    )
     return tau, noise

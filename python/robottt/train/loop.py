@@ -100,17 +100,34 @@ class TrainConfig:
 
 
 # Recipe arguments that must match when resuming: changing them mid-run changes the run.
-_RESUME_MUST_MATCH = ("config", "mixer", "context", "segment", "batch_size", "shared_tau", "seed", "synthetic")
+_RESUME_MUST_MATCH = (
+    "config",
+    "mixer",
+    "context",
+    "segment",
+    "batch_size",
+    "shared_tau",
+    "seed",
+    "synthetic",
+)
 
 
-def load_episodes(cfg: TrainConfig, image_size: int, n_cams: int, state_dim: int, action_dim: int) -> List[Episode]:
+def load_episodes(
+    cfg: TrainConfig, image_size: int, n_cams: int, state_dim: int, action_dim: int
+) -> List[Episode]:
     """The dataset: a directory of MCAP logs, or a synthetic task shaped for the preset."""
     if cfg.synthetic == "cue-memory":
         from robottt.data.synthetic import cue_memory_dataset
 
         episodes, _ = cue_memory_dataset(
-            cfg.synthetic_episodes, cfg.context, seed=cfg.seed, image_size=image_size,
-            n_cams=n_cams, state_dim=state_dim, action_dim=action_dim, go_steps=cfg.synthetic_go_steps,
+            cfg.synthetic_episodes,
+            cfg.context,
+            seed=cfg.seed,
+            image_size=image_size,
+            n_cams=n_cams,
+            state_dim=state_dim,
+            action_dim=action_dim,
+            go_steps=cfg.synthetic_go_steps,
         )
         return episodes
     from robottt.data.dataset import load_episode_dir
@@ -124,7 +141,9 @@ def data_overrides(episodes: List[Episode]) -> dict:
     _, n_cams, h, w, _ = ep.images.shape
     if h != w:
         raise ValueError(f"the model takes square images; the dataset's are {h}×{w}")
-    return dict(n_cams=int(n_cams), image_size=int(h), state_dim=ep.state_dim, action_dim=ep.action_dim)
+    return dict(
+        n_cams=int(n_cams), image_size=int(h), state_dim=ep.state_dim, action_dim=ep.action_dim
+    )
 
 
 def make_optimizer(policy: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -133,21 +152,41 @@ def make_optimizer(policy: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Ada
     for _, p in sorted(policy.named_parameters(), key=lambda kv: kv[0]):
         if p.requires_grad:
             (decay if p.dim() >= 2 else no_decay).append(p)
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    groups = [
+        {"params": decay, "weight_decay": cfg.weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
     return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=1e-8)
 
 
-def draw_batch(sampler: WindowSampler, batch_size: int, policy_cfg, data_rng: np.random.Generator,
-               forcing_gen: torch.Generator, tokenize, *, shared_tau: bool, rows: slice = slice(None)) -> dict:
+def draw_batch(
+    sampler: WindowSampler,
+    batch_size: int,
+    policy_cfg,
+    data_rng: np.random.Generator,
+    forcing_gen: torch.Generator,
+    tokenize,
+    *,
+    shared_tau: bool,
+    rows: slice = slice(None),
+) -> dict:
     """One step's batch: ``batch_size`` windows with τ and noise drawn (sequence action forcing).
 
     Every rank draws the same global batch and keeps its ``rows``: the data, τ and noise
     of a step do not depend on the number of ranks.
     """
     windows = sampler.sample(batch_size, data_rng)
-    tau, noise = sample_forcing(batch_size, sampler.context, policy_cfg.horizon, policy_cfg.action_dim,
-                                shared=shared_tau, generator=forcing_gen)
-    batch = to_batch(windows, max_lang_tokens=policy_cfg.max_lang_tokens, tokenize=tokenize, rows=rows)
+    tau, noise = sample_forcing(
+        batch_size,
+        sampler.context,
+        policy_cfg.horizon,
+        policy_cfg.action_dim,
+        shared=shared_tau,
+        generator=forcing_gen,
+    )
+    batch = to_batch(
+        windows, max_lang_tokens=policy_cfg.max_lang_tokens, tokenize=tokenize, rows=rows
+    )
     batch["tau"], batch["noise"] = tau[rows], noise[rows]
     return batch
 
@@ -173,26 +212,34 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
     out = Path(cfg.out)
     ckpt_path = out / "ckpt.pt"
     if cfg.batch_size % info.world_size != 0:
-        raise ValueError(f"batch_size {cfg.batch_size} must be divisible by the {info.world_size} ranks")
+        raise ValueError(
+            f"batch_size {cfg.batch_size} must be divisible by the {info.world_size} ranks"
+        )
     resume = load_checkpoint(ckpt_path) if cfg.resume and ckpt_path.exists() else None
     if cfg.resume and resume is None and info.is_main:
         print(f"robottt.train: --resume given but {ckpt_path} does not exist; starting fresh")
     if resume is not None:
         saved = resume["train_args"]
-        diff = [f"{k}: checkpoint {saved.get(k)!r}, now {getattr(cfg, k)!r}"
-                for k in _RESUME_MUST_MATCH if saved.get(k) != getattr(cfg, k)]
+        diff = [
+            f"{k}: checkpoint {saved.get(k)!r}, now {getattr(cfg, k)!r}"
+            for k in _RESUME_MUST_MATCH
+            if saved.get(k) != getattr(cfg, k)
+        ]
         if diff:
             raise ValueError("cannot resume with different recipe arguments: " + "; ".join(diff))
 
     # ---- data and model config
     preset = PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides})
-    episodes = load_episodes(cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim)
+    episodes = load_episodes(
+        cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim
+    )
     if resume is not None:
         policy_cfg = PolicyConfig.from_dict(resume["config"])
         normalization = resume["normalization"]
     else:
-        policy_cfg = PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides,
-                                                        **data_overrides(episodes)})
+        policy_cfg = PolicyConfig.preset(
+            cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides, **data_overrides(episodes)}
+        )
         normalization = normalization_stats(episodes, std_floor=cfg.std_floor)
     mismatch = {k: v for k, v in data_overrides(episodes).items() if getattr(policy_cfg, k) != v}
     if mismatch:
@@ -201,8 +248,9 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
 
     # ---- model, optimizer, RNGs
     torch.manual_seed(cfg.seed)
-    policy = RoboTTTPolicy(policy_cfg, normalization=normalization,
-                           inner_grad="hand" if cfg.compile else "autograd").to(info.device)
+    policy = RoboTTTPolicy(
+        policy_cfg, normalization=normalization, inner_grad="hand" if cfg.compile else "autograd"
+    ).to(info.device)
     if cfg.compile:
         policy.compile_head()
     optimizer = make_optimizer(policy, cfg)
@@ -224,7 +272,9 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if use_amp else None
     local_b = cfg.batch_size // info.world_size
     rows = slice(info.rank * local_b, (info.rank + 1) * local_b)
-    metrics = MetricsLog(out, resume_step=step if resume is not None else None) if info.is_main else None
+    metrics = (
+        MetricsLog(out, resume_step=step if resume is not None else None) if info.is_main else None
+    )
     end = cfg.steps if cfg.stop_after is None else min(cfg.steps, step + cfg.stop_after)
     bar = None
     if cfg.progress and info.is_main:
@@ -242,45 +292,86 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
             "camera_names": list(episodes[0].camera_names),
             "instruction": _common_instruction(episodes),
             "train_args": cfg.to_dict(),
-            "rng": {"data": data_rng.bit_generator.state, "forcing": forcing_gen.get_state(),
-                    "torch": torch.get_rng_state()},
+            "rng": {
+                "data": data_rng.bit_generator.state,
+                "forcing": forcing_gen.get_state(),
+                "torch": torch.get_rng_state(),
+            },
         }
 
     t_start = time.perf_counter()
     t_last, last_loss = t_start, float("nan")
     while step < end:
-        lr = lr_at(step, base_lr=cfg.lr, warmup_steps=cfg.warmup, total_steps=cfg.steps,
-                   min_lr_ratio=cfg.min_lr_ratio)
+        lr = lr_at(
+            step,
+            base_lr=cfg.lr,
+            warmup_steps=cfg.warmup,
+            total_steps=cfg.steps,
+            min_lr_ratio=cfg.min_lr_ratio,
+        )
         for group in optimizer.param_groups:
             group["lr"] = lr
 
-        batch = draw_batch(sampler, cfg.batch_size, policy_cfg, data_rng, forcing_gen, tokenize,
-                           shared_tau=cfg.shared_tau, rows=rows)
+        batch = draw_batch(
+            sampler,
+            cfg.batch_size,
+            policy_cfg,
+            data_rng,
+            forcing_gen,
+            tokenize,
+            shared_tau=cfg.shared_tau,
+            rows=rows,
+        )
         batch = to_device(batch, info.device)
-        n_total = int(dist_util.all_reduce_sum(torch.tensor(float(n_supervised(batch))), info).item())
+        n_total = int(
+            dist_util.all_reduce_sum(torch.tensor(float(n_supervised(batch))), info).item()
+        )
 
         optimizer.zero_grad(set_to_none=True)
-        res = train_window(policy, batch, segment=cfg.segment, n_supervised_total=n_total,
-                           shared_tau=cfg.shared_tau, autocast=autocast)
+        res = train_window(
+            policy,
+            batch,
+            segment=cfg.segment,
+            n_supervised_total=n_total,
+            shared_tau=cfg.shared_tau,
+            autocast=autocast,
+        )
         dist_util.all_reduce_grads(policy, info)
         params = [p for p in policy.parameters() if p.grad is not None]
         if cfg.grad_clip > 0:
             grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
         else:
-            grad_norm = float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params]))) if params else 0.0
+            grad_norm = (
+                float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params])))
+                if params
+                else 0.0
+            )
         if not math.isfinite(grad_norm):
-            raise FloatingPointError(f"step {step}: gradient norm is {grad_norm}; stopping (lower --lr?)")
+            raise FloatingPointError(
+                f"step {step}: gradient norm is {grad_norm}; stopping (lower --lr?)"
+            )
         optimizer.step()
         step += 1
 
-        loss = float(dist_util.all_reduce_sum(torch.tensor(res["loss"], dtype=torch.float64), info).item())
+        loss = float(
+            dist_util.all_reduce_sum(torch.tensor(res["loss"], dtype=torch.float64), info).item()
+        )
         last_loss = loss
         now = time.perf_counter()
         sps = 1.0 / max(1e-9, now - t_last)
         t_last = now
         if info.is_main:
-            metrics.write({"step": step, "loss": loss, "lr": lr, "grad_norm": grad_norm, "n_supervised": n_total,
-                           "steps_per_s": sps, "elapsed_s": now - t_start})
+            metrics.write(
+                {
+                    "step": step,
+                    "loss": loss,
+                    "lr": lr,
+                    "grad_norm": grad_norm,
+                    "n_supervised": n_total,
+                    "steps_per_s": sps,
+                    "elapsed_s": now - t_start,
+                }
+            )
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", steps_s=f"{sps:.2f}")
@@ -289,13 +380,22 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
     if bar is not None:
         bar.close()
 
-    summary = {"step": step, "final_loss": last_loss, "seconds": time.perf_counter() - t_start,
-               "ckpt": str(ckpt_path), "out": str(out)}
+    summary = {
+        "step": step,
+        "final_loss": last_loss,
+        "seconds": time.perf_counter() - t_start,
+        "ckpt": str(ckpt_path),
+        "out": str(out),
+    }
     if info.is_main:
         save_checkpoint(ckpt_path, payload(step))
         records = read_jsonl(out / "metrics.jsonl")
         if records:
-            plot_loss(records, out / "loss.png", title=f"{policy_cfg.name} {policy_cfg.mixer} T={cfg.context} S={cfg.segment}")
+            plot_loss(
+                records,
+                out / "loss.png",
+                title=f"{policy_cfg.name} {policy_cfg.mixer} T={cfg.context} S={cfg.segment}",
+            )
         if cfg.export:
             from robottt.export import export_checkpoint
 

@@ -23,7 +23,11 @@ class MetricsLog:
         self.out.mkdir(parents=True, exist_ok=True)
         self.jsonl = self.out / "metrics.jsonl"
         self.csv = self.out / "metrics.csv"
-        kept = [r for r in read_jsonl(self.jsonl) if r["step"] <= resume_step] if resume_step is not None else []
+        kept = (
+            [r for r in read_jsonl(self.jsonl) if r["step"] <= resume_step]
+            if resume_step is not None
+            else []
+        )
         with open(self.jsonl, "w") as f:
             for r in kept:
                 f.write(json.dumps(r) + "\n")
@@ -65,7 +69,10 @@ def plot_loss(records: List[Dict], path: Union[str, Path], title: str = "") -> N
     ax.plot(steps, losses, lw=1, color="tab:blue", label="train loss")
     if len(losses) >= 10:
         k = max(1, len(losses) // 20)
-        smooth = [sum(losses[max(0, i - k + 1) : i + 1]) / len(losses[max(0, i - k + 1) : i + 1]) for i in range(len(losses))]
+        smooth = [
+            sum(losses[max(0, i - k + 1) : i + 1]) / len(losses[max(0, i - k + 1) : i + 1])
+            for i in range(len(losses))
+        ]
         ax.plot(steps, smooth, lw=2, color="tab:orange", label=f"mean of {k}")
     if losses and min(losses) > 0:
         ax.set_yscale("log")

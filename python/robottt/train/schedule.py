@@ -5,7 +5,9 @@ from __future__ import annotations
 import math
 
 
-def lr_at(step: int, *, base_lr: float, warmup_steps: int, total_steps: int, min_lr_ratio: float = 0.1) -> float:
+def lr_at(
+    step: int, *, base_lr: float, warmup_steps: int, total_steps: int, min_lr_ratio: float = 0.1
+) -> float:
     """Learning rate for optimizer step ``step`` (0-based).
 
     Warmup: ``base_lr · (step + 1) / warmup_steps`` for ``step < warmup_steps`` (so the first
