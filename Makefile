@@ -17,7 +17,8 @@ $(VENV)/.deps-stamp: pyproject.toml Makefile
 	  "iceoryx2==0.10.0" "websockets>=13" "msgpack>=1.0"
 	touch $@
 
-$(VENV)/.engine-stamp: $(VENV)/.deps-stamp $(shell find crates src -name '*.rs' -o -name Cargo.toml 2>/dev/null) Cargo.toml Cargo.lock
+# The wheel's sources: every crate but the daemon's (the bindings do not link it).
+$(VENV)/.engine-stamp: $(VENV)/.deps-stamp $(shell find crates src -path crates/robottt-serve -prune -o \( -name '*.rs' -o -name Cargo.toml \) -print 2>/dev/null) Cargo.toml Cargo.lock
 	VIRTUAL_ENV=$(CURDIR)/$(VENV) PATH=$(CURDIR)/$(VENV)/bin:$$PATH maturin develop --release -q
 	touch $@
 

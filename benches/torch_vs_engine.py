@@ -4,7 +4,7 @@ thread, faer Par::Seq), interleaved step by step so both see the same machine lo
 
     .venv/bin/python benches/torch_vs_engine.py [--preset small] [--mixer ttt_mlp] [--steps 60]
 
-Prints the median and p90 of each and the ratio torch / engine (DESIGN §3.5b: `small`).
+Prints the median and p90 of each and the ratio torch / engine (docs/design.md §3.5b: `small`).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ out, a 16 x 14 float32 chunk back, one request at a time, from a Python client.
     .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--spin-us 0,200] [--rust-n 20000]
         [--no-rust-client] [--json out.json]
 
-The same command also runs ``cargo bench --bench transport`` (the Rust client,
+The same command also runs ``cargo bench -p robottt-serve --bench transport`` (the Rust client,
 robot-io's ``Sender``/``Receiver``) with the same spin budgets, right after the Python
 client's and the websocket peer's runs, and puts its figures in the same table.
 
@@ -76,7 +76,9 @@ def serve_binary() -> Path:
     if cargo is None:
         raise SystemExit("cargo not found: build robottt-serve or set ROBOTTT_SERVE")
     subprocess.run(
-        [cargo, "build", "-q", "--release", "--bin", "robottt-serve"], cwd=ROOT, check=True
+        [cargo, "build", "-q", "--release", "-p", "robottt-serve", "--bin", "robottt-serve"],
+        cwd=ROOT,
+        check=True,
     )
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
     return target / "release" / "robottt-serve"
@@ -89,7 +91,7 @@ RUST_LINE = re.compile(
 
 
 def parse_rust_lines(text: str) -> dict:
-    """``{"DAEMON:CLIENT": percentiles}`` from benches/transport.rs's result lines."""
+    """``{"DAEMON:CLIENT": percentiles}`` from crates/robottt-serve/benches/transport.rs's result lines."""
     out = {}
     for m in RUST_LINE.finditer(text):
         d, c, n = int(m[1]), int(m[2]), int(m[3])
@@ -106,19 +108,31 @@ def parse_rust_lines(text: str) -> dict:
 
 
 def bench_rust_client(n: int, spins: list) -> dict:
-    """benches/transport.rs (the Rust client) for each spin budget, run from here so that
+    """crates/robottt-serve/benches/transport.rs (the Rust client) for each spin budget, run from here so that
     the three clients are measured in one command on the same machine state."""
     cargo = shutil.which("cargo")
     if cargo is None:
         raise SystemExit("cargo not found: run with --no-rust-client, or install Rust")
-    cmd = [cargo, "bench", "-q", "--bench", "transport", "--", str(n), "--spin-us", ",".join(spins)]
+    cmd = [
+        cargo,
+        "bench",
+        "-q",
+        "-p",
+        "robottt-serve",
+        "--bench",
+        "transport",
+        "--",
+        str(n),
+        "--spin-us",
+        ",".join(spins),
+    ]
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
     runs = parse_rust_lines(r.stdout)
     if len(runs) != len(spins):
         raise SystemExit(
-            f"expected {len(spins)} result lines from benches/transport.rs, got:\n{r.stdout}"
+            f"expected {len(spins)} result lines from crates/robottt-serve/benches/transport.rs, got:\n{r.stdout}"
         )
     return runs
 
@@ -265,7 +279,7 @@ def main(argv=None) -> int:
     p.add_argument(
         "--no-rust-client",
         action="store_true",
-        help="skip the Rust client (benches/transport.rs, built with cargo bench)",
+        help="skip the Rust client (crates/robottt-serve/benches/transport.rs, built with cargo bench)",
     )
     p.add_argument("--json", type=Path, help="also write the figures here")
     a = p.parse_args(argv)

@@ -1,4 +1,4 @@
-//! The checkpoint format (DESIGN §5): one `.safetensors` file, tensors under their
+//! The checkpoint format (docs/design.md §5): one `.safetensors` file, tensors under their
 //! PyTorch state_dict names, float32; `__metadata__` with `robottt.format_version`
 //! (`"1"`), `robottt.config` (JSON of [`PolicyConfig`]), `robottt.normalization`
 //! (JSON `{"state": {"mean", "std"}, "action": {"mean", "std"}}`),

@@ -36,7 +36,7 @@ default_fn! {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum StateAdvance {
-    /// The K-th evaluation's (DESIGN §3.4).
+    /// The K-th evaluation's (docs/design.md §3.4).
     #[default]
     Last,
     /// The first evaluation's (τ = 0, the chunk input is the noise alone): the state
@@ -155,7 +155,7 @@ impl Default for PolicyConfig {
 }
 
 impl PolicyConfig {
-    /// A named size of DESIGN §3.5b (`tiny`, `small`, `base`) with `mixer`.
+    /// A named size of docs/design.md §3.5b (`tiny`, `small`, `base`) with `mixer`.
     pub fn preset(name: &str, mixer: MixerKind) -> Option<Self> {
         let base = Self {
             mixer,

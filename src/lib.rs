@@ -1,6 +1,6 @@
 //! RoboTTT engine facade: a Test-Time-Training robot policy assembled from ttt-core
 //! (temporal mixers, fast-weight state), flow-head (DiT action head, Euler sampler) and
-//! the VL encoder, loaded from the trainer's `model.safetensors` (DESIGN §5, §6).
+//! the VL encoder, loaded from the trainer's `model.safetensors` (docs/design.md §5, §6).
 //!
 //! ```no_run
 //! use robottt::{Observation, Policy, TensorRef};

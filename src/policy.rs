@@ -1,5 +1,5 @@
 //! `Policy`: the VL encoder, the flow head and the temporal state, put together
-//! (DESIGN §3.1, §3.4, §6; mirrors python's `RoboTTTPolicy` inference path).
+//! (docs/design.md §3.1, §3.4, §6; mirrors python's `RoboTTTPolicy` inference path).
 //!
 //! A control step ([`Policy::step`]): reset on `is_first`; encode the current frame (and
 //! `hist_frames` previous ones) with the instruction; compute every block's

@@ -1,4 +1,4 @@
-//! The vision-language encoder `vl.*` (DESIGN §3.2, docs/model.md "Vision-language
+//! The vision-language encoder `vl.*` (docs/design.md §3.2, docs/model.md "Vision-language
 //! encoder"): pixels `u8/127.5 − 1` cut into P×P patches (row-major per camera, each
 //! flattened in (row, column, channel) order) and embedded linearly, plus camera, patch
 //! and history position embeddings; the instruction's UTF-8 bytes embedded with learned

@@ -1,5 +1,5 @@
 #![allow(clippy::unwrap_used)]
-//! Checkpoint loading errors (DESIGN §5): each broken file gives its own error, all
+//! Checkpoint loading errors (docs/design.md §5): each broken file gives its own error, all
 //! mismatches in one message; and the engine API on a good file (step, context-only
 //! steps, reset, snapshot/restore, observation errors).
 

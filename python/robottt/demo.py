@@ -72,7 +72,7 @@ class DemoConfig:
     # The tiny preset narrowed for this CPU budget (docs/demo.md, "Runs"): d_model 64 with
     # 2 heads, 1 VL layer and 2 registers make a step about 2.5x cheaper than tiny's; the
     # gate starts at tanh(0.5) instead of tanh(0.1), so the memory branch speaks from the
-    # start (DESIGN §3.3 allows any init; training.md: 0.1 did not learn the cue-memory task
+    # start (docs/design.md §3.3 allows any init; training.md: 0.1 did not learn the cue-memory task
     # in 300 steps, 0.5 did). state_advance "first": the state is carried by the τ = 0
     # evaluation, so it never holds the noised ground-truth chunk (docs/model.md: with
     # "last" the loss falls by copying the previous step's x_τ, without any memory of the

@@ -1,4 +1,4 @@
-"""Export a training checkpoint to the engine's ``model.safetensors`` (DESIGN §5, docs/checkpoint.md).
+"""Export a training checkpoint to the engine's ``model.safetensors`` (docs/design.md §5, docs/checkpoint.md).
 
     python -m robottt.export runs/NAME/ckpt.pt runs/NAME/model.safetensors
 

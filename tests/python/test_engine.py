@@ -1,4 +1,4 @@
-"""robottt._engine.Policy: the Python API of the Rust engine (DESIGN §6), its error
+"""robottt._engine.Policy: the Python API of the Rust engine (docs/design.md §6), its error
 classes, and that ``import robottt`` needs neither torch nor the trainer."""
 
 import json

@@ -1,4 +1,4 @@
-"""The bridge: the Rust engine computes the PyTorch policy's function (DESIGN §5).
+"""The bridge: the Rust engine computes the PyTorch policy's function (docs/design.md §5).
 
 For every temporal mixer, a randomly initialised PyTorch policy (every parameter redrawn,
 the tanh gates opened to α ≈ 0.5, so that a missed term shows) is exported with the

@@ -98,7 +98,11 @@ def serve_bin() -> Path:
     cargo = shutil.which("cargo")
     if cargo is None:
         pytest.skip("cargo is not installed: cannot build robottt-serve")
-    subprocess.run([cargo, "build", "-q", "--bin", "robottt-serve"], cwd=ROOT, check=True)
+    subprocess.run(
+        [cargo, "build", "-q", "-p", "robottt-serve", "--bin", "robottt-serve"],
+        cwd=ROOT,
+        check=True,
+    )
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
     exe = target / "debug" / "robottt-serve"
     assert exe.is_file(), f"cargo build did not produce {exe}"

@@ -62,7 +62,7 @@ def test_urdf_names_limits_and_masses():
         for j in yam.ARM_JOINTS + yam.FINGER_JOINTS:
             uj = urdf.joints[f"{side}_{j.name}"]
             assert (uj.lower, uj.upper) == (j.lower, j.upper)
-    # DESIGN.md §7 limits in degrees.
+    # docs/design.md §7 limits in degrees.
     lo, hi = yam.joint_limits()
     np.testing.assert_allclose(np.degrees(lo[:6]), [-150, 0, 0, -97, -90, -120], atol=0.05)
     np.testing.assert_allclose(np.degrees(hi[:6]), [180, 210, 180, 90, 90, 120], atol=0.05)

@@ -1,4 +1,4 @@
-"""Export to model.safetensors (DESIGN §5) and the validating loader."""
+"""Export to model.safetensors (docs/design.md §5) and the validating loader."""
 
 import json
 

@@ -1,4 +1,4 @@
-"""benches/transport.py reads the Rust client's figures from benches/transport.rs's output."""
+"""benches/transport.py reads the Rust client's figures from the Rust bench's output."""
 
 import importlib.util
 from pathlib import Path
@@ -18,7 +18,7 @@ def load_bench():
 
 
 def test_parses_the_rust_clients_lines_as_printed_by_transport_rs():
-    src = (ROOT / "benches" / "transport.rs").read_text()
+    src = (ROOT / "crates" / "robottt-serve" / "benches" / "transport.rs").read_text()
     # The format string of transport.rs, so a change to it breaks this test.
     assert (
         '"iceoryx2 round trip, Rust client, spin daemon {spin_us} us client {client_spin_us} us, n={}: '

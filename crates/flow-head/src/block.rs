@@ -1,4 +1,4 @@
-//! One DiT block of the head, `head.blocks.{i}` (DESIGN §3.3):
+//! One DiT block of the head, `head.blocks.{i}` (docs/design.md §3.3):
 //!
 //! ```text
 //! h += SelfAttn(AdaLN_sa(h))

@@ -1,4 +1,4 @@
-//! The action head `head.*` (DESIGN §3.3, docs/model.md "Action head"): token embedding,
+//! The action head `head.*` (docs/design.md §3.3, docs/model.md "Action head"): token embedding,
 //! the DiT blocks, the final AdaLN and `action_out`, for one evaluation at noise level τ.
 //!
 //! Token order of an evaluation: `[state, registers 0..R−1, actions 0..H−1]`,

@@ -1,4 +1,4 @@
-//! Flow-matching action head of RoboTTT (DESIGN §3.3, §3.6; docs/model.md "Action head").
+//! Flow-matching action head of RoboTTT (docs/design.md §3.3, §3.6; docs/model.md "Action head").
 //!
 //! A DiT over the tokens `[state, registers, actions]` of one evaluation at noise level
 //! τ: per block AdaLN(τ)-modulated self-attention, cross-attention to the VL tokens (keys

@@ -1,9 +1,9 @@
-//! The Euler sampler of flow matching (DESIGN §3.6; convention as GR00T: τ = 0 is noise,
+//! The Euler sampler of flow matching (docs/design.md §3.6; convention as GR00T: τ = 0 is noise,
 //! τ = 1 is data): `x_0 = ε`, then for `k = 0 … K−1` at `τ = k/K`, `x ← x + v(x, τ)/K`.
 //!
 //! Every evaluation of a step runs the temporal branches from the same state `W_t`, each
 //! into the same per-block [`Pending`] (overwritten); after the loop the pendings hold
-//! the *last* evaluation's update, which the caller commits (DESIGN §3.4). With a
+//! the *last* evaluation's update, which the caller commits (docs/design.md §3.4). With a
 //! `spare` set of pendings the first evaluation (τ = 0) writes into `pendings` and the
 //! others into `spare`, so `pendings` hold the first one's update (`state_advance =
 //! "first"`, docs/model.md).

@@ -1,4 +1,4 @@
-//! The iceoryx2 payload types shared by `robottt-serve` and its clients (DESIGN §6,
+//! The iceoryx2 payload types shared by `robottt-serve` and its clients (docs/design.md §6,
 //! docs/wire-format.md). Every type is `#[repr(C)]` with explicit padding and a fixed
 //! `type_name`, so another process — Rust, or Python through `ctypes` — sees the same
 //! layout and passes iceoryx2's type check.

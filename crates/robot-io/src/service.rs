@@ -1,4 +1,4 @@
-//! Thin iceoryx2 wrappers for the daemon's services (DESIGN §6): a publish-subscribe
+//! Thin iceoryx2 wrappers for the daemon's services (docs/design.md §6): a publish-subscribe
 //! service plus an event service of the same name, so a reader sleeps until the writer
 //! notifies it (no busy polling). Service names: `robottt/<robot>/observation`,
 //! `robottt/<robot>/action`, `robottt/<robot>/control`.

@@ -1,4 +1,4 @@
-//! The tanh gate of the temporal branch (DESIGN §3.3): `h ← h + tanh(α) ⊙ branch`,
+//! The tanh gate of the temporal branch (docs/design.md §3.3): `h ← h + tanh(α) ⊙ branch`,
 //! `α ∈ R^D` (`head.blocks.{i}.gate_alpha`), initialised small (0.1) or 0 (silent).
 
 use crate::error::{Error, Result};

@@ -1,5 +1,5 @@
 //! Numeric core of RoboTTT: float32 primitives on faer, gated TTT layers, fast-weight
-//! state and the baseline temporal mixers (../shared/DESIGN.md §3.4–3.5, docs/model.md).
+//! state and the baseline temporal mixers (docs/design.md §3.4–3.5, docs/model.md).
 //!
 //! Conventions: token sequences are row-major [`Matrix`] `[n, width]`; weights keep their
 //! PyTorch layout and are fetched by state_dict name through [`Weights`].

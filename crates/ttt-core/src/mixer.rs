@@ -1,4 +1,4 @@
-//! The temporal mixers behind one trait (DESIGN §3.5): `ttt_mlp`, `ttt_linear`, `gdn`,
+//! The temporal mixers behind one trait (docs/design.md §3.5): `ttt_mlp`, `ttt_linear`, `gdn`,
 //! `kv_attention`, `none`, with the config read from the trainer's `robottt.config` JSON.
 
 use std::fmt;
@@ -173,7 +173,7 @@ impl MixerConfig {
         Ok(self.d_model / self.n_heads)
     }
 
-    /// The inner learning rate after defaults (DESIGN §3.4).
+    /// The inner learning rate after defaults (docs/design.md §3.4).
     pub fn base_lr(&self) -> f32 {
         self.ttt_base_lr.unwrap_or(match self.mixer {
             MixerKind::TttLinear => 1.0,

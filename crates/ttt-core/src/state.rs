@@ -1,5 +1,5 @@
 //! Temporal state of the mixers (fast weights, the GDN matrix, the KV cache), kept apart
-//! from the weights (DESIGN §3.4 "Fast-weight state", docs/model.md "Temporal state").
+//! from the weights (docs/design.md §3.4 "Fast-weight state", docs/model.md "Temporal state").
 //!
 //! A step is evaluated from `W_t` without touching it: `mixer.forward(x, &state, &mut
 //! pending)` writes the evaluation's `W'` (or `S'`, or the step's keys/values) into a

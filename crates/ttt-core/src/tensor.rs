@@ -3,7 +3,7 @@
 //! Convention: a token sequence is a [`Matrix`] of shape `[n, width]`, one token per row,
 //! rows contiguous (the layout of a PyTorch tensor). Products go through faer views
 //! ([`Matrix::as_ref`]) with [`faer::Par::Seq`]: the matrices here are small, and
-//! sequential beats rayon at these sizes (../shared/FACTS.md).
+//! sequential beats rayon at these sizes (64³: 3.6 µs against 27 µs, docs/experiments/early-findings.md).
 
 use std::fmt::Debug;
 

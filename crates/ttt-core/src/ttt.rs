@@ -1,4 +1,4 @@
-//! Parts shared by the two TTT layers (DESIGN §3.4, docs/model.md "TTT"): the slow
+//! Parts shared by the two TTT layers (docs/design.md §3.4, docs/model.md "TTT"): the slow
 //! projections, the per-token inner learning rate, the inner LayerNorm's forward and
 //! hand backward, and the output path `o_proj(post_norm(z) ⊙ silu(g_proj(x)))`.
 
@@ -25,7 +25,7 @@ pub struct InnerNorm<'a, T> {
 
 impl<T: Real> InnerNorm<'_, T> {
     /// Turns each row `z_i = g(x_K,i)` into `g_Z,i = (η_i/n) ∂ℓ_i/∂Z_i` in place, with
-    /// `ℓ_i = ½‖LN(z_i) − target_i‖²` (DESIGN §3.4 hand gradient):
+    /// `ℓ_i = ½‖LN(z_i) − target_i‖²` (docs/design.md §3.4 hand gradient):
     /// `g_x̂ = (y − target) ⊙ γ`, `g_Z = (1/(d σ)) (d g_x̂ − Σ g_x̂ − x̂ Σ g_x̂ x̂)`.
     /// `scale[i] = η_i / n` multiplies row i.
     ///

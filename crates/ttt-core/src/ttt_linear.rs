@@ -1,4 +1,4 @@
-//! TTT-Linear (Sun et al. 2024, "Learning to (Learn at Test Time)"), DESIGN §3.4:
+//! TTT-Linear (Sun et al. 2024, "Learning to (Learn at Test Time)"), docs/design.md §3.4:
 //! inner model `f(x; W, b) = x + LN(xW + b)`, one gradient step per control step on all
 //! of the step's tokens at `W_t`, then read-out of every token with `W'`.
 //!
@@ -39,7 +39,7 @@ fn pre_ln_into<T: Real>(x: MatRef<'_, T>, w: MatRef<'_, T>, b: &[T], z: &mut Mat
 }
 
 /// One head's update: `W' = W − x_Kᵀ G`, `b' = b − Σ_i G_i` with `G_i = scale_i g_Z,i`
-/// (`scale_i = η_i / n`), gradients at `W` (DESIGN §3.4 hand gradient).
+/// (`scale_i = η_i / n`), gradients at `W` (docs/design.md §3.4 hand gradient).
 ///
 /// # Shapes: xk, xv [n, d], scale [n], w [d, d], b [d] → w_new [d, d], b_new [d]
 #[allow(clippy::too_many_arguments)]

@@ -1,4 +1,4 @@
-//! TTT-MLP (Sun et al. 2024), DESIGN §3.4: inner model
+//! TTT-MLP (Sun et al. 2024), docs/design.md §3.4: inner model
 //! `f(x) = x + LN(gelu_tanh(x W1 + b1) W2 + b2)`, hidden 4d, one gradient step per control
 //! step on all of the step's tokens at `W_t`, read-out of every token with `W'`.
 //!

@@ -1,4 +1,4 @@
-"""A dataset directory of MCAP episode logs, read through the Rust reader (DESIGN §6)."""
+"""A dataset directory of MCAP episode logs, read through the Rust reader (docs/design.md §6)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Training samples from episodes: the sample builders of DESIGN §4 and the window sampler.
+"""Training samples from episodes: the sample builders of docs/design.md §4 and the window sampler.
 
 Everything here is numpy (no torch), so it can be used and tested without the trainer.
 
@@ -6,7 +6,7 @@ A *sample* is an :class:`Episode` whose per-step flags say what the trainer does
 each step; a *window* is ``T`` consecutive steps of a sample with the action-chunk
 targets, padded past the sample's end with ``valid = False``.
 
-Flags, per step (DESIGN §3.5, §4):
+Flags, per step (docs/design.md §3.5, §4):
 
 ============  ============  =========  =====================================================
 context_only  supervise     state      meaning
@@ -68,7 +68,7 @@ def _check_compatible(a: Episode, b: Episode, what: str) -> None:
 
 
 def video_imitation_sample(video: Episode, robot: Episode) -> Episode:
-    """In-context video imitation (DESIGN §4): a human video prepended to a robot episode.
+    """In-context video imitation (docs/design.md §4): a human video prepended to a robot episode.
 
     Every video step becomes context-only (no state, no action, loss off, source
     ``human_video``); the robot steps keep their own flags. ``is_first`` is set only at the
@@ -106,7 +106,7 @@ def video_imitation_sample(video: Episode, robot: Episode) -> Episode:
 
 
 def dagger_sample(rollout: Episode, supervise_sources: Sequence[str] = ("correction",)) -> Episode:
-    """DAgger distillation (DESIGN §4): a correction rollout as one sample.
+    """DAgger distillation (docs/design.md §4): a correction rollout as one sample.
 
     Steps whose ``source`` is in ``supervise_sources`` (default: the corrector's) are
     targets (``supervise = True``); every other robot step, notably the policy's own

@@ -12,7 +12,7 @@ from typing import Optional
 
 MIXERS = ("ttt_mlp", "ttt_linear", "gdn", "kv_attention", "none")
 
-# DESIGN.md §3.5b; every other field keeps its default.
+# docs/design.md §3.5b; every other field keeps its default.
 PRESETS = {
     "tiny": dict(
         d_model=128,
@@ -78,7 +78,7 @@ class PolicyConfig:
     gdn_a_init: list = field(default_factory=lambda: [0.01, 0.11])
     ln_eps: float = 1e-6
     # Which denoising evaluation's update becomes the next step's state (docs/model.md,
-    # "When the state advances"): "last" (DESIGN §3.4: the K-th evaluation's) or "first"
+    # "When the state advances"): "last" (docs/design.md §3.4: the K-th evaluation's) or "first"
     # (the τ = 0 evaluation's, whose chunk input is the noise alone, so the state carries
     # what the policy observed and none of the chunk it is denoising; training then runs
     # one extra τ = 0 evaluation per step to carry the state).
@@ -181,7 +181,7 @@ class PolicyConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "PolicyConfig":
-        """A named size (DESIGN §3.5b) with any field overridden."""
+        """A named size (docs/design.md §3.5b) with any field overridden."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset name {name!r}; expected one of {tuple(PRESETS)}")
         known = {f.name for f in fields(cls)}

@@ -1,4 +1,4 @@
-"""Flow-matching action head (DESIGN §3.3): a DiT over [state, registers, actions] with
+"""Flow-matching action head (docs/design.md §3.3): a DiT over [state, registers, actions] with
 a gated temporal branch in every block; mirrors crates/flow-head.
 
 One evaluation at noise level τ, with c = time_mlp(sinus(τ)) and, per block,

@@ -1,4 +1,4 @@
-"""Flow matching for action chunks (DESIGN §3.6), as pure functions.
+"""Flow matching for action chunks (docs/design.md §3.6), as pure functions.
 
 Convention (as GR00T): τ = 0 is noise, τ = 1 is data.
     x_τ = (1 − τ)·ε + τ·a,   ε ~ N(0, I),   target velocity u = a − ε

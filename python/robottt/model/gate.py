@@ -1,4 +1,4 @@
-"""The tanh gate of the temporal branch (DESIGN §3.3): h ← h + tanh(α) ⊙ Temporal(LN(h)).
+"""The tanh gate of the temporal branch (docs/design.md §3.3): h ← h + tanh(α) ⊙ Temporal(LN(h)).
 
 α ∈ R^d_model per block, initialized to ``gate_init`` (0.1 → tanh(α) ≈ 0.1; 0 starts the
 branch silent, for fine-tuning a pretrained head).

@@ -1,4 +1,4 @@
-"""Gated DeltaNet temporal mixer (DESIGN §3.5; Yang et al. 2024, "Gated Delta Networks"),
+"""Gated DeltaNet temporal mixer (docs/design.md §3.5; Yang et al. 2024, "Gated Delta Networks"),
 the tokens of one step applied in order to a per-head matrix S [d, d] (key × value):
 
     α_i = exp(−exp(A_log) · softplus(a_proj x_i + dt_bias)),   β_i = sigmoid(b_proj x_i)
@@ -6,7 +6,8 @@ the tokens of one step applied in order to a per-head matrix S [d, d] (key × va
     out = o_proj(RMSNorm_h(o) ⊙ silu(g_proj(x)))
 
 with q, k L2-normalized per head. The decay init ``gdn_a_init`` is slow by default
-(A ~ U(0.01, 0.11)); see FACTS.md for why. S runs in float32. The step's tokens are
+(A ~ U(0.01, 0.11)): with Mamba's fast init (A ~ U(1, 16)) a cue held over 32+ steps
+was not learned (docs/experiments/early-findings.md). S runs in float32. The step's tokens are
 applied in closed form (``gated_delta_chunk``), equal to the token loop up to rounding.
 """
 

@@ -1,4 +1,4 @@
-"""KV-attention temporal mixer (DESIGN §3.5), the growing-cost baseline: the step's n
+"""KV-attention temporal mixer (docs/design.md §3.5), the growing-cost baseline: the step's n
 tokens attend (no mask inside the step, no positional encoding) to the cached keys and
 values of all earlier steps since the last reset and to their own. The state after an
 evaluation is the cache with this evaluation's keys/values appended, so taking the

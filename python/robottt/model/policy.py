@@ -6,7 +6,7 @@ comes from the step before) and returns the masked flow-matching loss and the st
 carry into the next segment (``state.detach()`` at a TBPTT boundary).
 
 Inference: ``reset()``, then ``step(obs)`` per control step: K Euler evaluations, each
-updating from the same W_t; the last evaluation's state becomes W_{t+1} (DESIGN §3.4).
+updating from the same W_t; the last evaluation's state becomes W_{t+1} (docs/design.md §3.4).
 """
 
 from __future__ import annotations
@@ -303,7 +303,7 @@ class RoboTTTPolicy(nn.Module):
         )
         # The two evaluations of a step run as one pass over a doubled batch [2B]: rows B..2B
         # are the τ = 0 evaluation. Every op is per sequence (the inner losses are summed over
-        # the batch, DESIGN §3.4), so this is the same computation with half the op count.
+        # the batch, docs/design.md §3.4), so this is the same computation with half the op count.
         if advance_first:
             noise0 = batch.get("noise0")
             if noise0 is None:

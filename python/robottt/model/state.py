@@ -3,7 +3,7 @@
 Mirrors crates/ttt-core/src/state.rs. Every tensor is batched (first axis B) and float32
 (the image history uint8). States are values: a mixer evaluation returns a new state and
 never mutates its input, so the K denoising evaluations of a step can all start from
-the same W_t (DESIGN §3.4).
+the same W_t (docs/design.md §3.4).
 
 Export (docs/model.md, "Temporal state"): ``PolicyState.to_flat_dict(index)`` gives the
 state of one sequence as ``{name: tensor}``, e.g. ``head.blocks.0.temporal.W1``.

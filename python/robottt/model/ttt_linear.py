@@ -1,4 +1,4 @@
-"""TTT-Linear temporal mixer (DESIGN §3.4; Sun et al. 2024, "Learning to (Learn at Test
+"""TTT-Linear temporal mixer (docs/design.md §3.4; Sun et al. 2024, "Learning to (Learn at Test
 Time): RNNs with Expressive Hidden States"), one mini-batch = the n tokens of one step.
 
 Per head h, with x_K, x_V, x_Q the head's columns of the projections:
@@ -10,7 +10,7 @@ Per head h, with x_K, x_V, x_Q the head's columns of the projections:
 
 The gradient of ℓ is taken by autograd with ``create_graph=True`` (so W0 and the
 projections are meta-learned through gradients of gradients) or by the hand formula of
-DESIGN §3.4 (``ttt_linear_hand_grad``), which the Rust engine implements and which the
+docs/design.md §3.4 (``ttt_linear_hand_grad``), which the Rust engine implements and which the
 tests check against autograd. Without grad mode (inference) the hand formula is used.
 The inner computation runs in float32, also under bf16 autocast.
 """
@@ -31,7 +31,7 @@ INNER_GRADS = ("autograd", "hand")
 def ln_output_grad(
     Z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, target: torch.Tensor, eps: float
 ) -> torch.Tensor:
-    """∂ℓ/∂Z for ℓ = ½‖γ⊙LN₀(Z) + β − target‖², LN over the last axis (DESIGN §3.4).
+    """∂ℓ/∂Z for ℓ = ½‖γ⊙LN₀(Z) + β − target‖², LN over the last axis (docs/design.md §3.4).
 
     # Shapes: Z, target [..., d]; gamma, beta broadcastable → [..., d].
     """

@@ -1,4 +1,4 @@
-"""TTT-MLP temporal mixer (DESIGN §3.4): the inner model is a two-layer MLP per head,
+"""TTT-MLP temporal mixer (docs/design.md §3.4): the inner model is a two-layer MLP per head,
     g(x) = gelu_tanh(x W1 + b1) W2 + b2,   f(x) = x + LN_h(g(x)),   hidden 4d,
 updated once per step exactly as TTT-Linear (ttt_linear.py): the hand gradient
 backpropagates ∂ℓ/∂Z2 through W2 and gelu_tanh'(Z1).

@@ -1,4 +1,4 @@
-"""Vision-language encoder (DESIGN §3.2, docs/model.md "Vision-language encoder").
+"""Vision-language encoder (docs/design.md §3.2, docs/model.md "Vision-language encoder").
 
 Pixels x = u8/127.5 − 1 cut into P×P patches (row-major per camera, each flattened in
 (row, column, channel) order), a linear patch embedding plus camera, patch and history

@@ -5,7 +5,7 @@ A driver is what the rollout loop talks to: ``reset()`` at an episode start,
 step, ``observe_context(obs)`` for a context-only frame. The observation is the station's
 dict (``images``, ``state``, ``instruction``, ``is_first``, ``context_only``).
 
-- ``rust``: ``robottt._engine.Policy.load(path)`` (DESIGN §6), the default where built;
+- ``rust``: ``robottt._engine.Policy.load(path)`` (docs/design.md §6), the default where built;
 - ``torch``: ``robottt.export.load_safetensors(path)`` and ``RoboTTTPolicy.step``; the
   same checkpoint, useful for parity debugging against the engine;
 - ``daemon``: ``robottt.client.RobotClient`` talking to ``robottt-serve`` over iceoryx2.

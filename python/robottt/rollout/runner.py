@@ -4,7 +4,7 @@ Chunk execution (as ACT / π0 / GR00T deployments do): the policy plans a chunk 
 actions, the first ``execute`` of them are sent one per control step, then it re-plans.
 The policy is still *stepped at every control step*, also between re-plans, and the
 chunks produced in between are logged but not executed: a RoboTTT policy's memory
-advances once per step (DESIGN §3.4, §3.5), exactly as in training, where step t's
+advances once per step (docs/design.md §3.4, §3.5), exactly as in training, where step t's
 state has seen every frame up to t. Skipping steps would feed it a sequence it never
 saw in training.
 

@@ -1,7 +1,7 @@
 """Start and stop ``robottt-serve`` for a closed-loop evaluation through the daemon.
 
 :func:`serve_binary` finds the daemon: ``$ROBOTTT_SERVE`` if set; in a source checkout
-(``Cargo.toml`` next to ``python/``) ``cargo build --release --bin robottt-serve`` into
+(``Cargo.toml`` next to ``python/``) ``cargo build --release -p robottt-serve`` into
 ``$CARGO_TARGET_DIR`` (default ``<repo>/target``, as the Makefile) — idempotent, a no-op
 of a second or two once built, cargo's own progress on the terminal; else
 ``robottt-serve`` on ``PATH``. Anything missing or failing raises :class:`DaemonUnavailable`
@@ -62,7 +62,9 @@ def serve_binary(build: bool = True, quiet: bool = False) -> Path:
     if root is not None and cargo is not None and build:
         target = Path(os.environ.get("CARGO_TARGET_DIR", root / "target"))
         exe = target / "release" / "robottt-serve"
-        cmd = [cargo, "build", "--release", "--bin", "robottt-serve"] + (["-q"] if quiet else [])
+        cmd = [cargo, "build", "--release", "-p", "robottt-serve", "--bin", "robottt-serve"] + (
+            ["-q"] if quiet else []
+        )
         if not quiet:
             print(
                 f"building robottt-serve: {' '.join(cmd[1:])} (into {target}; minutes the first time, "
@@ -85,8 +87,7 @@ def serve_binary(build: bool = True, quiet: bool = False) -> Path:
         if proc.returncode != 0:
             tail = (proc.stderr or "")[-2000:] if quiet else "(cargo's output is above)"
             raise DaemonUnavailable(
-                f"`cargo build --release --bin robottt-serve` failed "
-                f"(exit {proc.returncode}): {tail}"
+                f"`cargo build --release -p robottt-serve` failed (exit {proc.returncode}): {tail}"
             )
         if not exe.is_file():
             raise DaemonUnavailable(f"cargo build succeeded but {exe} does not exist")
@@ -123,7 +124,7 @@ def build_in_background(log_path) -> Optional[subprocess.Popen]:
     with open(log_path, "w") as log:
         try:
             return subprocess.Popen(
-                [cargo, "build", "--release", "--bin", "robottt-serve"],
+                [cargo, "build", "--release", "-p", "robottt-serve", "--bin", "robottt-serve"],
                 cwd=root,
                 env={**os.environ, "CARGO_TARGET_DIR": str(target)},
                 stdin=subprocess.DEVNULL,

@@ -1,4 +1,4 @@
-"""MuJoCo bimanual YAM station (DESIGN.md §7): tasks that need memory, scripted experts.
+"""MuJoCo bimanual YAM station (docs/design.md §7): tasks that need memory, scripted experts.
 
 >>> env = make("reach-cued", n_targets=4, seed=0, cameras=("top",), image_size=48)
 >>> obs, info = env.reset()

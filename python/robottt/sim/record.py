@@ -2,7 +2,7 @@
 
 ``python -m robottt.sim.record --task reach-cued --episodes 200 --out data/ --workers 2``
 writes one episode log per file (``<task>_<seed>.mcap``) through
-``robottt.episode_log.write_episode(path, episode)`` (the Rust MCAP writer, DESIGN.md §6),
+``robottt.episode_log.write_episode(path, episode)`` (the Rust MCAP writer, docs/design.md §6),
 with a progress bar; episode ``i`` uses seed ``--seed + i``, so runs are reproducible
 and can be split across machines.
 

@@ -3,7 +3,7 @@
 Both model files are generated from these numbers by :mod:`robottt.sim.assets`: the MJCF
 the simulator loads and ``assets/yam_bimanual.urdf`` the Rust engine reads (limits, FK,
 action safety). Joint origins, axes, limits, masses and actuator gains follow the public
-I2RT YAM description v1.2.4 (rounded to 0.1 mm / 1e-4 rad, see FACTS.md); the geometry
+I2RT YAM description v1.2.4 (rounded to 0.1 mm / 1e-4 rad); the geometry
 is our own (primitive capsules and boxes, no meshes).
 
 Conventions: joint origins are parent-frame ``xyz`` (m) and URDF ``rpy`` (rad, R = Rz·Ry·Rx);
@@ -149,7 +149,7 @@ FINGER_JOINTS = (
     ),
 )
 
-#: Link masses (kg), FACTS.md.
+#: Link masses (kg), I2RT YAM description v1.2.4.
 MASSES = {
     "base": 0.874,
     "link1": 0.101,
@@ -172,7 +172,7 @@ FINGER_LENGTH = 0.045
 #: 5 mm above their lower ends.
 EE_XYZ = (0.0, 0.0, -0.0567 - FINGER_LENGTH + 0.005)
 
-#: Ready pose (rad) of joints 1–6, DESIGN.md §7.
+#: Ready pose (rad) of joints 1–6, docs/design.md §7.
 HOME = (0.0, 1.047, 1.047, 0.0, 0.0, 0.0)
 
 #: The station: base placement (xyz in the world, yaw about z) of each arm. The arms

@@ -1,4 +1,4 @@
-"""The training recipe of DESIGN §4: sequence training over T-step windows, sequence action
+"""The training recipe of docs/design.md §4: sequence training over T-step windows, sequence action
 forcing, TBPTT with segments of S steps, AdamW with warmup + cosine, DDP under torchrun,
 checkpoint/resume, and the safetensors export (``robottt.export``).
 

@@ -16,7 +16,7 @@ def parse_args(argv: Optional[List[str]] = None):
 
     d = TrainConfig(out="-", synthetic="cue-memory")  # defaults, for the help text
     p = argparse.ArgumentParser(
-        prog="python -m robottt.train", description="Train a RoboTTT policy (DESIGN §4)."
+        prog="python -m robottt.train", description="Train a RoboTTT policy (docs/design.md §4)."
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument(

@@ -1,4 +1,4 @@
-"""Sequence action forcing (DESIGN §3.6, §4): a flow-matching time τ and noise per step.
+"""Sequence action forcing (docs/design.md §3.6, §4): a flow-matching time τ and noise per step.
 
 Convention (as GR00T): τ = 0 is noise, τ = 1 is data; ``x_τ = (1 − τ)·ε + τ·a``. Training τ
 is ``0.999·(1 − s)`` with ``s ~ Beta(1.5, 1)``, so τ leans towards the noisy end.

@@ -1,4 +1,4 @@
-"""The training loop (DESIGN §4), top to bottom: data → model → optimizer → windows → checkpoint.
+"""The training loop (docs/design.md §4), top to bottom: data → model → optimizer → windows → checkpoint.
 
 One optimizer step per window batch: sample B windows of T steps, draw τ and noise per
 step (sequence action forcing), run TBPTT over segments of S steps with gradient
@@ -268,7 +268,7 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
     policy.train()
 
     use_amp = cfg.amp and info.device.type == "cuda"
-    # bf16 autocast on GPU; the policy keeps its fast-weight state in float32 (DESIGN §4).
+    # bf16 autocast on GPU; the policy keeps its fast-weight state in float32 (docs/design.md §4).
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if use_amp else None
     local_b = cfg.batch_size // info.world_size
     rows = slice(info.rank * local_b, (info.rank + 1) * local_b)

@@ -1,4 +1,4 @@
-"""One training window with truncated backpropagation through time (DESIGN §4).
+"""One training window with truncated backpropagation through time (docs/design.md §4).
 
 The window of T steps is cut into segments of S steps. The policy state runs through the
 whole window; at each segment boundary it is detached, so backward of a segment stops

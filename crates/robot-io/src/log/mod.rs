@@ -1,5 +1,5 @@
 //! The MCAP episode log: one file per episode, the one format shared by the simulator,
-//! the daemon and the trainer (DESIGN §6, docs/episode-log.md).
+//! the daemon and the trainer (docs/design.md §6, docs/episode-log.md).
 //!
 //! - [`EpisodeWriter`] writes an episode step by step (zstd chunks of about 256 KiB,
 //!   flushed at least once a second of episode time, so a crash loses at most ~1 s).

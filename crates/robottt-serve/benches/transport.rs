@@ -1,20 +1,21 @@
 //! Transport floor: observation → action round trip through `robottt-serve --policy null`
-//! from a Rust client (robot-io's `Sender`/`Receiver`), 3 cameras 224 × 224 rgb8 + 14-D
+//! from robot-io's Rust client (`RobotClient`), 3 cameras 224 × 224 rgb8 + 14-D
 //! state out, a 16 × 14 chunk back (benches/transport.py measures the Python client and
 //! the websocket peer). `cargo bench --bench transport [-- N] [--spin-us 0,200]`.
 //!
 //! Each `--spin-us` value (default `0,200`) is one run: the daemon started with that
 //! `--spin-us`, the client polling for the answer for as long before it sleeps on the
-//! event (robot-io's `Receiver::wait_spinning`); 0 is the plain blocking wait.
+//! event (`RobotClient::with_spin_ns`); 0 is the plain blocking wait.
 //! `DAEMON:CLIENT` (e.g. `200:0`) gives the two sides different budgets.
 #![allow(clippy::print_stdout, clippy::unwrap_used, clippy::print_stderr)]
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
+use robot_io::client::RobotClient;
+use robot_io::clock::{Clock, SystemMonotonic};
 use robot_io::payload::{ObservationHeader, ObservationSpec, STATUS_OK};
-use robot_io::service::{ActionReceiver, ObservationSender, ServiceNames, create_node};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -85,10 +86,9 @@ fn run(n: usize, (spin_us, client_spin_us): (u64, u64)) {
         height: 224,
         width: 224,
     };
-    let node = create_node().unwrap();
-    let names = ServiceNames::new(&robot);
-    let tx = ObservationSender::open(&node, &names.observation, spec.payload_len()).unwrap();
-    let rx = ActionReceiver::open(&node, &names.action).unwrap();
+    let mut client = RobotClient::connect(&robot, spec.payload_len())
+        .unwrap()
+        .with_spin_ns(client_spin_us * 1_000);
     let images: Vec<u8> = (0..spec.payload_len()).map(|i| (i % 251) as u8).collect();
     let state: Vec<f32> = (0..14).map(|i| 0.1 + 0.02 * i as f32).collect();
     let cpu0 = self_cpu_s() + process_cpu_s(child.id());
@@ -96,26 +96,11 @@ fn run(n: usize, (spin_us, client_spin_us): (u64, u64)) {
     let warmup = n / 10;
     let mut rtt = Vec::with_capacity(n);
     for seq in 1..=(n + warmup) as u64 {
-        let stamp = robot_io::clock::Clock::now_ns(&Mono);
-        let h = ObservationHeader::new(seq, stamp, &state, &spec).unwrap();
+        let h = ObservationHeader::new(0, SystemMonotonic.now_ns(), &state, &spec).unwrap();
         let t0 = Instant::now();
-        tx.send(&h, &images).unwrap();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        loop {
-            // `None` after a wake-up whose sample was already taken: wait again.
-            let Some(s) = rx
-                .wait_spinning(&Mono, client_spin_us * 1_000, Duration::from_millis(500))
-                .unwrap()
-            else {
-                assert!(Instant::now() < deadline, "no answer to observation {seq}");
-                continue;
-            };
-            if s.user_header().observation_seq == seq {
-                assert_eq!(s.user_header().status, STATUS_OK);
-                assert_eq!(s.payload().len(), 16 * 14);
-                break;
-            }
-        }
+        let a = client.send(h, &images).unwrap();
+        assert_eq!(a.status(), STATUS_OK);
+        assert_eq!(a.chunk.len(), 16 * 14);
         if seq as usize > warmup {
             rtt.push(t0.elapsed().as_nanos() as u64);
         }
@@ -136,20 +121,6 @@ fn run(n: usize, (spin_us, client_spin_us): (u64, u64)) {
         total.as_secs_f64(),
         cpu_s
     );
-}
-
-/// CLOCK_MONOTONIC, as the daemon reads it.
-struct Mono;
-
-impl robot_io::clock::Clock for Mono {
-    fn now_ns(&self) -> u64 {
-        let mut ts = libc::timespec {
-            tv_sec: 0,
-            tv_nsec: 0,
-        };
-        unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-        ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-    }
 }
 
 /// CPU time (user + system) of this process so far, s.

@@ -8,6 +8,8 @@ use robot_io::log::EpisodeReader;
 use robot_io::payload::ObservationSpec;
 use robottt::{Frame, Observation, Policy, TensorRef};
 
+use crate::error::{Error, Result};
+
 /// The shapes the daemon serves.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Shape {
@@ -47,8 +49,8 @@ pub enum Engine {
 
 impl Engine {
     /// Loads a checkpoint; `instruction` overrides the checkpoint's.
-    pub fn load(path: &Path, instruction: Option<String>, seed: u64) -> Result<Self, String> {
-        let mut policy = Policy::load(path).map_err(|e| e.to_string())?;
+    pub fn load(path: &Path, instruction: Option<String>, seed: u64) -> Result<Self> {
+        let mut policy = Policy::load(path)?;
         policy.set_seed(seed);
         let instruction = instruction
             .or_else(|| policy.metadata().instruction.clone())
@@ -114,7 +116,7 @@ impl Engine {
         state: &[f32],
         is_first: bool,
         out: &mut [f32],
-    ) -> Result<(), String> {
+    ) -> Result<()> {
         match self {
             Engine::Policy {
                 policy,
@@ -135,7 +137,7 @@ impl Engine {
                     is_first,
                     noise: None,
                 };
-                policy.step_into(&obs, out).map_err(|e| e.to_string())
+                Ok(policy.step_into(&obs, out)?)
             }
             Engine::Null { shape, context_len } => {
                 if is_first {
@@ -156,7 +158,7 @@ impl Engine {
     }
 
     /// A context-only step (images only): the state advances, no action.
-    pub fn observe_context(&mut self, images: &[u8], is_first: bool) -> Result<(), String> {
+    pub fn observe_context(&mut self, images: &[u8], is_first: bool) -> Result<()> {
         match self {
             Engine::Policy {
                 policy,
@@ -175,7 +177,7 @@ impl Engine {
                         instruction,
                         is_first,
                     })
-                    .map_err(|e| e.to_string())
+                    .map_err(Error::from)
             }
             Engine::Null { context_len, .. } => {
                 if is_first {
@@ -199,7 +201,7 @@ impl Engine {
     /// seed when `None`; that seed stays the episode's (its `is_first` steps reseed with
     /// it) until the next reset. With the reseeding at every `is_first` step, an episode
     /// is reproducible from the checkpoint, the seed and its observations.
-    pub fn reset(&mut self, seed_for_episode: Option<u64>) -> Result<(), String> {
+    pub fn reset(&mut self, seed_for_episode: Option<u64>) -> Result<()> {
         match self {
             Engine::Policy {
                 policy,
@@ -207,7 +209,7 @@ impl Engine {
                 episode_seed,
                 ..
             } => {
-                policy.reset().map_err(|e| e.to_string())?;
+                policy.reset()?;
                 *episode_seed = seed_for_episode.unwrap_or(*seed);
                 policy.set_seed(*episode_seed);
                 Ok(())
@@ -229,10 +231,13 @@ impl Engine {
 
     /// Feeds every complete step of an MCAP episode log through `observe_context` (no
     /// reset: the context extends the current episode). Returns the steps fed.
-    pub fn load_context(&mut self, path: &Path) -> Result<u64, String> {
+    pub fn load_context(&mut self, path: &Path) -> Result<u64> {
         let shape = self.shape();
-        let mut reader =
-            EpisodeReader::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let context = |reason: String| Error::Context {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let mut reader = EpisodeReader::open(path).map_err(|e| context(e.to_string()))?;
         let m = reader.meta().clone();
         let got = (m.camera_names.len(), m.image_height, m.image_width);
         let want = (
@@ -241,16 +246,15 @@ impl Engine {
             shape.spec.width,
         );
         if got != want {
-            return Err(format!(
-                "{}: {} camera(s) of {}x{}, the policy takes {} of {}x{}",
-                path.display(),
+            return Err(context(format!(
+                "{} camera(s) of {}x{}, the policy takes {} of {}x{}",
                 got.0,
                 got.2,
                 got.1,
                 want.0,
                 want.2,
                 want.1
-            ));
+            )));
         }
         let mut fed = 0u64;
         loop {
@@ -258,29 +262,33 @@ impl Engine {
                 Ok(Some(s)) => s,
                 Ok(None) => break,
                 Err(e) => {
-                    return Err(format!("{} after {fed} steps fed: {e}", path.display()));
+                    return Err(context(format!("after {fed} steps fed: {e}")));
                 }
             };
             self.observe_context(&step.images, false)
-                .map_err(|e| format!("step {} of {}: {e}", step.index, path.display()))?;
+                .map_err(|e| context(format!("step {}: {e}", step.index)))?;
             fed += 1;
         }
         Ok(fed)
     }
 
     /// The temporal state as bytes (`Policy::state`).
-    pub fn snapshot(&self) -> Result<Vec<u8>, String> {
+    pub fn snapshot(&self) -> Result<Vec<u8>> {
         match self {
             Engine::Policy { policy, .. } => Ok(policy.state()),
-            Engine::Null { .. } => Err("the null policy has no state to snapshot".into()),
+            Engine::Null { .. } => Err(Error::Control(
+                "the null policy has no state to snapshot".into(),
+            )),
         }
     }
 
     /// Restores a [`Engine::snapshot`].
-    pub fn restore(&mut self, bytes: &[u8]) -> Result<(), String> {
+    pub fn restore(&mut self, bytes: &[u8]) -> Result<()> {
         match self {
-            Engine::Policy { policy, .. } => policy.restore(bytes).map_err(|e| e.to_string()),
-            Engine::Null { .. } => Err("the null policy has no state to restore".into()),
+            Engine::Policy { policy, .. } => Ok(policy.restore(bytes)?),
+            Engine::Null { .. } => Err(Error::Control(
+                "the null policy has no state to restore".into(),
+            )),
         }
     }
 }

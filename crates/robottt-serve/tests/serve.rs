@@ -19,13 +19,12 @@ use robot_io::payload::{
     STATUS_HOLD, STATUS_OK,
 };
 use robot_io::robot::{ActionDim, ActionLayout, RobotModel};
-use robot_io::service::{
-    ActionReceiver, ControlClient, ObservationSender, ServiceNames, create_node,
-};
+use robot_io::client::RobotClient;
+use robot_io::clock::{Clock, SystemMonotonic};
 use robottt::{Observation, Policy, PolicyConfig, TensorRef};
 
 const EXE: &str = env!("CARGO_BIN_EXE_robottt-serve");
-const URDF: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/yam_bimanual.urdf");
+const URDF: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../assets/yam_bimanual.urdf");
 
 fn unique(tag: &str) -> String {
     let nanos = std::time::SystemTime::now()
@@ -39,25 +38,6 @@ fn tmpdir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(unique(tag));
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-/// CLOCK_MONOTONIC, as the daemon reads it (Instant's clock on Linux).
-fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
-/// [`monotonic_ns`] as a robot-io clock, for the client's spin.
-struct Mono;
-
-impl robot_io::clock::Clock for Mono {
-    fn now_ns(&self) -> u64 {
-        monotonic_ns()
-    }
 }
 
 struct Daemon {
@@ -118,76 +98,15 @@ impl Drop for Daemon {
     }
 }
 
-struct Client {
-    obs: ObservationSender,
-    act: ActionReceiver,
-    ctl: ControlClient,
-    seq: u64,
-    /// Poll for an answer this long before sleeping on the event (0: sleep at once).
-    spin_ns: u64,
-}
-
-struct Answer {
-    status: u32,
-    reason: u32,
-    chunk: Vec<f32>,
-}
-
-impl Client {
-    fn new(robot: &str, max_payload: usize) -> Client {
-        let node = create_node().unwrap();
-        let names = ServiceNames::new(robot);
-        let c = Client {
-            obs: ObservationSender::open(&node, &names.observation, max_payload).unwrap(),
-            act: ActionReceiver::open(&node, &names.action).unwrap(),
-            ctl: ControlClient::open(&node, &names.control).unwrap(),
-            seq: 0,
-            spin_ns: 0,
-        };
-        // The node must outlive the ports: keep it alive with the process.
-        std::mem::forget(node);
-        c
-    }
-
-    fn send(&mut self, mut h: ObservationHeader, images: &[u8]) -> Answer {
-        self.seq += 1;
-        h.seq = self.seq;
-        self.obs.send(&h, images).unwrap();
-        let t0 = Instant::now();
-        while t0.elapsed() < Duration::from_secs(20) {
-            let got = self
-                .act
-                .wait_spinning(&Mono, self.spin_ns, Duration::from_millis(500))
-                .unwrap();
-            if let Some(s) = got {
-                let a = *s.user_header();
-                assert_eq!(a.validate(s.payload().len()), Ok(()));
-                if a.observation_seq == h.seq {
-                    return Answer {
-                        status: a.status,
-                        reason: a.reason,
-                        chunk: s.payload().to_vec(),
-                    };
-                }
-            }
-        }
-        panic!("no answer to observation {}", h.seq);
-    }
-
-    fn control(&self, command: Command, path: &str) -> robot_io::payload::ControlResponse {
-        self.request(&ControlRequest::new(command, path).unwrap())
-    }
-
-    fn request(&self, req: &ControlRequest) -> robot_io::payload::ControlResponse {
-        self.ctl
-            .request(req, Duration::from_secs(20))
-            .unwrap()
-            .expect("no control response")
-    }
+/// robot-io's client with the tests' patience (a loaded CI machine).
+fn client(robot: &str, max_payload: usize) -> RobotClient {
+    RobotClient::connect(robot, max_payload)
+        .unwrap()
+        .with_timeout(Duration::from_secs(20))
 }
 
 fn header(state: &[f32], spec: &ObservationSpec) -> ObservationHeader {
-    let mut h = ObservationHeader::new(0, monotonic_ns(), state, spec).unwrap();
+    let mut h = ObservationHeader::new(0, SystemMonotonic.now_ns(), state, spec).unwrap();
     h.episode_id = 1;
     h
 }
@@ -240,8 +159,7 @@ fn null_policy_case(daemon_args: &[&str], client_spin_ns: u64) {
         .chain(daemon_args.iter().copied())
         .collect::<Vec<_>>(),
     );
-    let mut c = Client::new(&robot, spec.payload_len() + 64);
-    c.spin_ns = client_spin_ns;
+    let mut c = client(&robot, spec.payload_len() + 64).with_spin_ns(client_spin_ns);
     let images = vec![7u8; spec.payload_len()];
     let lay = layout();
     // A state inside the limits: the hold-position chunk is the state, four times.
@@ -250,18 +168,18 @@ fn null_policy_case(daemon_args: &[&str], client_spin_ns: u64) {
         .collect();
     let mut h = header(&state, &spec);
     h.flags = FLAG_IS_FIRST;
-    let a = c.send(h, &images);
-    assert_eq!((a.status, a.reason), (STATUS_OK, 0));
+    let a = c.send(h, &images).unwrap();
+    assert_eq!((a.status(), a.reason()), (STATUS_OK, 0));
     assert_eq!(a.chunk, state.repeat(4));
 
-    let bad = |c: &mut Client, f: &dyn Fn(&mut ObservationHeader), payload: &[u8]| {
+    let bad = |c: &mut RobotClient, f: &dyn Fn(&mut ObservationHeader), payload: &[u8]| {
         let mut h = header(&state, &spec);
         f(&mut h);
-        let a = c.send(h, payload);
-        assert_eq!(a.status, STATUS_HOLD);
+        let a = c.send(h, payload).unwrap();
+        assert_eq!(a.status(), STATUS_HOLD);
         // The hold target: the last applied command over the whole chunk.
         assert_eq!(a.chunk, state.repeat(4));
-        Reason::from_code(a.reason).unwrap()
+        Reason::from_code(a.reason()).unwrap()
     };
     assert_eq!(
         bad(&mut c, &|h| h.state[3] = f32::NAN, &images),
@@ -296,8 +214,8 @@ fn null_policy_case(daemon_args: &[&str], client_spin_ns: u64) {
     // Far out of limits: the guard holds each step within the velocity limit (0.1 rad,
     // 0.1 gripper units per step by default) from the last applied command.
     let far = vec![100.0f32; 14];
-    let a = c.send(header(&far, &spec), &images);
-    assert_eq!(a.status, STATUS_OK);
+    let a = c.send(header(&far, &spec), &images).unwrap();
+    assert_eq!(a.status(), STATUS_OK);
     let guard = ActionGuard::new(lay.clone(), vec![0.1; 14]).unwrap();
     let mut want = far.repeat(4);
     guard.apply_chunk(&mut want, Some(&state)).unwrap();
@@ -306,14 +224,14 @@ fn null_policy_case(daemon_args: &[&str], client_spin_ns: u64) {
         assert!((f64::from(*v) - f64::from(state[i])).abs() <= 0.1 + 1e-6);
     }
 
-    let stats = c.control(Command::Stats, "");
+    let stats = c.control(Command::Stats, "").unwrap();
     assert_eq!(stats.status, 0);
     assert_eq!((stats.steps, stats.holds), (10, 8));
     let json: serde_json::Value = serde_json::from_str(stats.message().unwrap()).unwrap();
     assert_eq!(json["kind"], "null");
     assert_eq!(json["ok"], 2);
     assert_eq!(json["clamped"], 1);
-    let snap = c.control(Command::Snapshot, "/nonexistent/x.bin");
+    let snap = c.control(Command::Snapshot, "/nonexistent/x.bin").unwrap();
     assert_eq!(snap.status, 1);
     assert!(snap.message().unwrap().contains("null policy"));
 
@@ -377,7 +295,7 @@ fn a_checkpoint_is_served_like_the_in_process_engine() {
         height: 16,
         width: 16,
     };
-    let mut c = Client::new(&robot, spec.payload_len());
+    let mut c = client(&robot, spec.payload_len());
     let mut previous: Option<Vec<f32>> = None;
     for t in 0..40u64 {
         let state: Vec<f32> = (0..14).map(|i| ((t + i) % 5) as f32 * 0.1).collect();
@@ -388,8 +306,8 @@ fn a_checkpoint_is_served_like_the_in_process_engine() {
         if t == 0 {
             h.flags = FLAG_IS_FIRST;
         }
-        let a = c.send(h, &images);
-        assert_eq!(a.status, STATUS_OK, "step {t}: reason {}", a.reason);
+        let a = c.send(h, &images).unwrap();
+        assert_eq!(a.status(), STATUS_OK, "step {t}: reason {}", a.reason());
         let raw = policy
             .step(&Observation {
                 images: TensorRef::new(&images, &[2, 16, 16, 3]),
@@ -406,9 +324,9 @@ fn a_checkpoint_is_served_like_the_in_process_engine() {
         assert_eq!(a.chunk, want, "step {t}");
         previous = Some(want[..14].to_vec());
     }
-    let stats = c.control(Command::Stats, "");
+    let stats = c.control(Command::Stats, "").unwrap();
     assert_eq!(stats.context_len, 40);
-    let reset = c.control(Command::Reset, "");
+    let reset = c.control(Command::Reset, "").unwrap();
     assert_eq!((reset.status, reset.context_len), (0, 0));
     assert_eq!(d.terminate(), 0);
     let _ = std::fs::remove_dir_all(&dir);
@@ -454,10 +372,10 @@ fn a_reset_seed_is_the_episodes_noise_seed() {
             "100",
         ],
     );
-    let mut c = Client::new(&robot, spec.payload_len());
+    let mut c = client(&robot, spec.payload_len());
     // The same observations in every episode, the first one marked is_first (which
     // reseeds too: with the episode's seed, not with --seed).
-    let episode = |c: &mut Client| -> Vec<Vec<f32>> {
+    let episode = |c: &mut RobotClient| -> Vec<Vec<f32>> {
         (0..6u64)
             .map(|t| {
                 let state: Vec<f32> = (0..14).map(|i| ((t + i) % 5) as f32 * 0.1).collect();
@@ -468,14 +386,14 @@ fn a_reset_seed_is_the_episodes_noise_seed() {
                 if t == 0 {
                     h.flags = FLAG_IS_FIRST;
                 }
-                let a = c.send(h, &images);
-                assert_eq!(a.status, STATUS_OK, "step {t}: reason {}", a.reason);
+                let a = c.send(h, &images).unwrap();
+                assert_eq!(a.status(), STATUS_OK, "step {t}: reason {}", a.reason());
                 a.chunk
             })
             .collect()
     };
-    let reset = |c: &mut Client, seed: Option<u64>| {
-        let r = c.request(&ControlRequest::reset(seed));
+    let reset = |c: &mut RobotClient, seed: Option<u64>| {
+        let r = c.request(&ControlRequest::reset(seed)).unwrap();
         assert_eq!((r.status, r.context_len), (0, 0), "{:?}", r.message());
     };
     let from_start = episode(&mut c); // no reset yet: --seed
@@ -504,19 +422,19 @@ fn a_reset_seed_is_the_episodes_noise_seed() {
     // Bad requests are refused with a message; the daemon keeps serving.
     let mut bad = ControlRequest::reset(Some(5));
     bad.flags |= 1 << 5;
-    let r = c.request(&bad);
+    let r = c.request(&bad).unwrap();
     assert_eq!(r.status, 1);
     assert!(r.message().unwrap().contains("flag"), "{:?}", r.message());
     let mut bad = ControlRequest::new(Command::Stats, "").unwrap();
     bad.flags = robot_io::payload::CONTROL_FLAG_SEED;
-    let r = c.request(&bad);
+    let r = c.request(&bad).unwrap();
     assert_eq!(r.status, 1);
     assert!(
         r.message().unwrap().contains("reset only"),
         "{:?}",
         r.message()
     );
-    assert_eq!(c.control(Command::Stats, "").status, 0);
+    assert_eq!(c.control(Command::Stats, "").unwrap().status, 0);
     assert_eq!(d.terminate(), 0);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use clap::Parser;
 use serde::Deserialize;
 
+use crate::error::{Error, Result};
+
 /// Default robot name (service names `robottt/<robot>/...`).
 pub const DEFAULT_ROBOT: &str = "yam-bimanual";
 /// Default largest joint move per control step, rad.
@@ -30,7 +32,7 @@ pub const MAX_SPIN_US: u64 = 100_000;
 /// The URDF shipped with the repository.
 pub const SHIPPED_URDF: &str = "assets/yam_bimanual.urdf";
 
-/// robottt-serve: serves a RoboTTT policy over iceoryx2 shared memory (DESIGN §6).
+/// robottt-serve: serves a RoboTTT policy over iceoryx2 shared memory (docs/design.md §6).
 ///
 /// Subscribes to robottt/<robot>/observation, publishes one action chunk per observation
 /// on robottt/<robot>/action, answers robottt/<robot>/control (reset, load context,
@@ -182,25 +184,25 @@ pub struct ServeConfig {
     pub spin_ns: u64,
 }
 
-fn positive(what: &str, v: f64) -> Result<f64, String> {
+fn positive(what: &str, v: f64) -> Result<f64> {
     if v.is_nan() || v <= 0.0 {
-        return Err(format!("{what} must be a positive number, got {v}"));
+        return Err(Error::Config(format!("{what} must be a positive number, got {v}")));
     }
     Ok(v)
 }
 
-fn nonzero(what: &str, v: u32) -> Result<u32, String> {
+fn nonzero(what: &str, v: u32) -> Result<u32> {
     if v == 0 {
-        return Err(format!("{what} must be at least 1"));
+        return Err(Error::Config(format!("{what} must be at least 1")));
     }
     Ok(v)
 }
 
 /// Reads and parses a TOML config file.
-pub fn read_file(path: &Path) -> Result<FileConfig, String> {
+pub fn read_file(path: &Path) -> Result<FileConfig> {
     let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("cannot read config file {}: {e}", path.display()))?;
-    toml::from_str(&text).map_err(|e| format!("config file {}: {e}", path.display()))
+        .map_err(|e| Error::file("read config file", path, e))?;
+    toml::from_str(&text).map_err(|e| Error::Config(format!("config file {}: {e}", path.display())))
 }
 
 /// The shipped URDF: `assets/yam_bimanual.urdf` under the working directory, else the
@@ -210,13 +212,13 @@ fn default_urdf() -> PathBuf {
     if local.is_file() {
         return local;
     }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(SHIPPED_URDF)
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(SHIPPED_URDF)
 }
 
 impl ServeConfig {
     /// Merges the command line over the file (read if `cli.config` is set) and checks
     /// every value.
-    pub fn from_cli(cli: &Cli) -> Result<Self, String> {
+    pub fn from_cli(cli: &Cli) -> Result<Self> {
         let file = match &cli.config {
             Some(p) => read_file(p)?,
             None => FileConfig::default(),
@@ -225,7 +227,7 @@ impl ServeConfig {
     }
 
     /// Merges `cli` over `file` (no file access) and checks every value.
-    pub fn merge(cli: &Cli, file: &FileConfig) -> Result<Self, String> {
+    pub fn merge(cli: &Cli, file: &FileConfig) -> Result<Self> {
         macro_rules! pick {
             ($f:ident) => {
                 cli.$f.clone().or_else(|| file.$f.clone())
@@ -235,12 +237,12 @@ impl ServeConfig {
         let checkpoint = pick!(checkpoint);
         let policy = match kind.as_str() {
             "checkpoint" => PolicyChoice::Checkpoint(checkpoint.ok_or(
-                "no policy: give --checkpoint model.safetensors (or --policy null for the \
-                 hold-position policy)",
+                Error::Config("no policy: give --checkpoint model.safetensors (or --policy null for the \
+                 hold-position policy)".into()),
             )?),
             "null" => {
                 if checkpoint.is_some() {
-                    return Err("--policy null takes no --checkpoint".into());
+                    return Err(Error::Config("--policy null takes no --checkpoint".into()));
                 }
                 PolicyChoice::Null {
                     n_cams: nonzero("null_cameras", pick!(null_cameras).unwrap_or(3))?,
@@ -250,9 +252,9 @@ impl ServeConfig {
                 }
             }
             other => {
-                return Err(format!(
+                return Err(Error::Config(format!(
                     "--policy must be `checkpoint` or `null`, got {other:?}"
-                ));
+                )));
             }
         };
         let robot = pick!(robot).unwrap_or_else(|| DEFAULT_ROBOT.into());
@@ -261,9 +263,9 @@ impl ServeConfig {
                 .bytes()
                 .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
         if !robot_ok {
-            return Err(format!(
+            return Err(Error::Config(format!(
                 "robot name {robot:?} must be non-empty ASCII letters, digits, '-' or '_'"
-            ));
+            )));
         }
         let max_velocity = positive(
             "max_velocity",
@@ -276,23 +278,23 @@ impl ServeConfig {
         let stale_ms = pick!(stale_ms).unwrap_or(DEFAULT_STALE_MS);
         let stats = pick!(stats_every_s).unwrap_or(DEFAULT_STATS_EVERY_S);
         if !stats.is_finite() || stats < 0.0 {
-            return Err(format!(
+            return Err(Error::Config(format!(
                 "stats_every_s must be a finite number >= 0, got {stats}"
-            ));
+            )));
         }
         let fps = positive("fps", pick!(fps).unwrap_or(DEFAULT_FPS))?;
         if !fps.is_finite() {
-            return Err("fps must be finite".into());
+            return Err(Error::Config("fps must be finite".into()));
         }
         let log_queue = pick!(log_queue).unwrap_or(DEFAULT_LOG_QUEUE);
         if log_queue == 0 {
-            return Err("log_queue must be at least 1".into());
+            return Err(Error::Config("log_queue must be at least 1".into()));
         }
         let spin_us = pick!(spin_us).unwrap_or(DEFAULT_SPIN_US);
         if spin_us > MAX_SPIN_US {
-            return Err(format!(
+            return Err(Error::Config(format!(
                 "spin_us must be at most {MAX_SPIN_US} (µs), got {spin_us}"
-            ));
+            )));
         }
         Ok(Self {
             policy,
@@ -352,7 +354,7 @@ mod tests {
     #[test]
     fn bad_values_are_named() {
         let none = FileConfig::default();
-        let err = |args: &[&str]| ServeConfig::merge(&cli(args), &none).unwrap_err();
+        let err = |args: &[&str]| ServeConfig::merge(&cli(args), &none).unwrap_err().to_string();
         assert!(err(&[]).contains("--checkpoint"));
         assert!(err(&["--policy", "nul"]).contains("`null`"));
         assert!(err(&["--policy", "null", "--max-velocity=-1"]).contains("max_velocity"));

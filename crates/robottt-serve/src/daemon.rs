@@ -1,5 +1,5 @@
 //! The daemon's state and what it does with one observation or one control request,
-//! apart from the transport (so it is tested without shared memory; [`super::run`]
+//! apart from the transport (so it is tested without shared memory; [`crate::run`]
 //! wires it to iceoryx2).
 //!
 //! Per observation: validate (header bounds, sizes against the policy, finite state,
@@ -18,9 +18,10 @@ use robot_io::payload::{
     Reason, STATUS_HOLD, STATUS_OK,
 };
 
-use super::engine::{Engine, Shape};
-use super::logger::{Logger, StepLog};
-use super::stats::Counters;
+use crate::engine::{Engine, Shape};
+use crate::error::{Error, Result};
+use crate::logger::{Logger, StepLog};
+use crate::stats::Counters;
 
 /// `ControlResponse::status` of a command that failed (see its message).
 pub const CONTROL_FAILED: u32 = 1;
@@ -30,7 +31,7 @@ pub const MAX_SNAPSHOT_BYTES: u64 = 4 << 30;
 
 /// How an answer is published: header and chunk (`horizon × action_dim` values, or
 /// empty for a hold without a target).
-pub type Publish<'a> = dyn FnMut(&ActionHeader, &[f32]) -> Result<(), String> + 'a;
+pub type Publish<'a> = dyn FnMut(&ActionHeader, &[f32]) -> Result<()> + 'a;
 
 /// The serving state.
 pub struct Daemon<C: Clock> {
@@ -60,21 +61,21 @@ impl<C: Clock> Daemon<C> {
         clock: C,
         stale_ns: Option<u64>,
         logger: Option<Logger>,
-    ) -> Result<Self, String> {
+    ) -> Result<Self> {
         let shape = engine.shape();
         if shape.action_dim != guard.layout().len() {
-            return Err(format!(
+            return Err(Error::Mismatch(format!(
                 "the policy's action_dim is {}, the robot's action layout has {} dimensions",
                 shape.action_dim,
                 guard.layout().len()
-            ));
+            )));
         }
         if shape.camera_names.len() != shape.spec.n_cams as usize {
-            return Err(format!(
+            return Err(Error::Mismatch(format!(
                 "{} camera names for {} cameras",
                 shape.camera_names.len(),
                 shape.spec.n_cams
-            ));
+            )));
         }
         let n = shape.horizon * shape.action_dim;
         Ok(Self {
@@ -360,28 +361,30 @@ impl<C: Clock> Daemon<C> {
     /// Reset: the policy back to W0 with `seed` (`None`: the daemon's `--seed`) as the
     /// episode's noise seed, a new episode (and log file), the sequence order and the
     /// guard's previous command forgotten.
-    pub fn reset(&mut self, seed: Option<u64>) -> Result<(), String> {
+    pub fn reset(&mut self, seed: Option<u64>) -> Result<()> {
         self.engine.reset(seed)?;
         self.new_episode();
         self.last_seq = None;
         Ok(())
     }
 
-    fn control(&mut self, req: &ControlRequest) -> Result<String, String> {
+    fn control(&mut self, req: &ControlRequest) -> Result<String> {
         let command = req
             .command()
-            .ok_or_else(|| format!("unknown command code {}", req.command))?;
+            .ok_or_else(|| Error::Control(format!("unknown command code {}", req.command)))?;
         let path = || {
             req.path()
                 .filter(|p| !p.is_empty())
                 .map(Path::new)
-                .ok_or_else(|| "the request has no valid UTF-8 path".to_string())
+                .ok_or_else(|| Error::Control("the request has no valid UTF-8 path".into()))
         };
         let seed = req
             .seed()
-            .map_err(|bits| format!("unknown control flag bits {bits:#x}"))?;
+            .map_err(|bits| Error::Control(format!("unknown control flag bits {bits:#x}")))?;
         if seed.is_some() && command != Command::Reset {
-            return Err(format!("a seed is for reset only, not {command:?}"));
+            return Err(Error::Control(format!(
+                "a seed is for reset only, not {command:?}"
+            )));
         }
         match command {
             Command::Reset => {
@@ -432,7 +435,7 @@ impl<C: Clock> Daemon<C> {
         match result {
             Ok(m) => r.set_message(&m),
             Err(e) => {
-                r.set_message(&e);
+                r.set_message(&e.to_string());
                 self.last_error = Some(format!("control: {e}"));
             }
         }
@@ -472,7 +475,7 @@ impl<C: Clock> Daemon<C> {
     }
 
     /// Finishes the log (outcome unknown) and stops its thread.
-    pub fn shutdown(mut self) -> Result<(), String> {
+    pub fn shutdown(mut self) -> Result<()> {
         match self.logger.take() {
             Some(l) => l.shutdown(),
             None => Ok(()),
@@ -482,7 +485,7 @@ impl<C: Clock> Daemon<C> {
 
 /// Writes `bytes` to `path` through a temporary file and a rename, so a crash never
 /// leaves half a snapshot under the name.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
     let tmp = std::path::PathBuf::from(tmp);
@@ -494,22 +497,23 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
     };
     write().map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
-        format!("cannot write {}: {e}", path.display())
+        Error::file("write", path, e)
     })
 }
 
 /// Reads a file of at most `max` bytes.
-pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>, String> {
+pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>> {
     let len = std::fs::metadata(path)
-        .map_err(|e| format!("cannot read {}: {e}", path.display()))?
+        .map_err(|e| Error::file("read", path, e))?
         .len();
     if len > max {
-        return Err(format!(
-            "{} is {len} bytes, over the limit of {max}",
-            path.display()
+        return Err(Error::file(
+            "read",
+            path,
+            format!("it is {len} bytes, over the limit of {max}"),
         ));
     }
-    std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))
+    std::fs::read(path).map_err(|e| Error::file("read", path, e))
 }
 
 #[cfg(test)]
@@ -519,7 +523,7 @@ mod tests {
     use robot_io::payload::{FLAG_CONTEXT_ONLY, FLAG_IS_FIRST};
     use robot_io::robot::{ActionLayout, RobotModel};
 
-    const URDF: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/yam_bimanual.urdf");
+    const URDF: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../assets/yam_bimanual.urdf");
 
     fn daemon(stale_ns: Option<u64>) -> Daemon<ManualClock> {
         let layout =
@@ -659,7 +663,10 @@ mod tests {
     #[test]
     fn a_failing_publisher_is_counted_not_fatal() {
         let mut d = daemon(None);
-        let mut publish = |_: &ActionHeader, _: &[f32]| Err("no shared memory".to_string());
+        let mut publish = |_: &ActionHeader, _: &[f32]| Err(Error::Ipc {
+            what: "publishing",
+            reason: "no shared memory".into(),
+        });
         d.handle_observation(&obs(1, 0, FLAG_IS_FIRST), &[0u8; 12], 0, &mut publish);
         assert_eq!(d.counters().publish_errors, 1);
         assert!(d.take_error().unwrap().contains("no shared memory"));

@@ -1,4 +1,4 @@
-//! The episode log on its own thread (DESIGN §6): the serving loop hands each step to a
+//! The episode log on its own thread (docs/design.md §6): the serving loop hands each step to a
 //! bounded queue (`sync_channel`) with `try_send` and never waits on it. When the queue
 //! is full, or the disk fails, log records are dropped and counted — actions never are.
 //!
@@ -13,6 +13,7 @@ use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
+use crate::error::{Error, Result};
 use robot_io::log::{EpisodeMeta, EpisodeWriter, ImageRef, Outcome, Source, StepFlags, StepRecord};
 
 /// One step, owned, on its way to the writer.
@@ -101,9 +102,9 @@ impl LogTarget {
 
 impl Logger {
     /// Starts the log thread with a queue of `capacity` records. Creates `target.dir`.
-    pub fn start(target: LogTarget, capacity: usize) -> Result<Self, String> {
+    pub fn start(target: LogTarget, capacity: usize) -> Result<Self> {
         std::fs::create_dir_all(&target.dir)
-            .map_err(|e| format!("cannot create log dir {}: {e}", target.dir.display()))?;
+            .map_err(|e| Error::file("create log dir", &target.dir, e))?;
         let (tx, rx) = sync_channel::<Msg>(capacity.max(1));
         let (recycle_tx, recycle) = sync_channel::<Vec<u8>>(capacity.max(1) + 2);
         let counters = Arc::new(LogCounters::default());
@@ -111,7 +112,7 @@ impl Logger {
         let thread = std::thread::Builder::new()
             .name("robottt-log".into())
             .spawn(move || run(target, rx, recycle_tx, c))
-            .map_err(|e| format!("cannot start the log thread: {e}"))?;
+            .map_err(|e| Error::LogThread(format!("cannot start it: {e}")))?;
         Ok(Self {
             tx,
             recycle,
@@ -150,14 +151,15 @@ impl Logger {
 
     /// Writes what is queued, finishes the open file (outcome unknown) and joins the
     /// thread.
-    pub fn shutdown(mut self) -> Result<(), String> {
+    pub fn shutdown(mut self) -> Result<()> {
         self.stop()
     }
 
-    fn stop(&mut self) -> Result<(), String> {
+    fn stop(&mut self) -> Result<()> {
         let _ = self.tx.send(Msg::Shutdown);
         match self.thread.take() {
-            Some(t) => t.join().map_err(|_| "the log thread panicked".to_string()),
+            Some(t) => t.join()
+                .map_err(|_| Error::LogThread("it panicked".into())),
             None => Ok(()),
         }
     }
@@ -192,7 +194,7 @@ fn finish(open: &mut Option<Open>, counters: &LogCounters) {
     }
 }
 
-fn write(w: &mut EpisodeWriter, s: &StepLog, meta: &EpisodeMeta) -> Result<(), String> {
+fn write(w: &mut EpisodeWriter, s: &StepLog, meta: &EpisodeMeta) -> robot_io::Result<()> {
     let (h, wd) = (meta.image_height, meta.image_width);
     let frame = h as usize * wd as usize * 3;
     let images: Vec<ImageRef<'_>> = s
@@ -219,7 +221,6 @@ fn write(w: &mut EpisodeWriter, s: &StepLog, meta: &EpisodeMeta) -> Result<(), S
         stage: 0,
         latency_ns: s.latency_ns,
     })
-    .map_err(|e| e.to_string())
 }
 
 fn open_file(target: &LogTarget, episode: u64, seed: Option<u64>, counters: &LogCounters) -> Open {

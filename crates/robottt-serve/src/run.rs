@@ -24,22 +24,23 @@ use robot_io::service::{
     create_node, spin_poll,
 };
 
-use super::clock::SystemMonotonic;
-use super::config::{PolicyChoice, ServeConfig};
-use super::daemon::Daemon;
-use super::engine::{Engine, Shape};
-use super::logger::{LogTarget, Logger, run_name};
-use super::stats::fmt_ns;
+use robot_io::clock::SystemMonotonic;
+use crate::config::{PolicyChoice, ServeConfig};
+use crate::daemon::Daemon;
+use crate::engine::{Engine, Shape};
+use crate::error::{Error, Result};
+use crate::logger::{LogTarget, Logger, run_name};
+use crate::stats::fmt_ns;
 
 /// Loads the policy (or the null policy), the URDF limits and the log thread.
-pub fn build<C: Clock>(cfg: &ServeConfig, clock: C) -> Result<Daemon<C>, String> {
+pub fn build<C: Clock>(cfg: &ServeConfig, clock: C) -> Result<Daemon<C>> {
     let model = RobotModel::from_urdf_file(&cfg.urdf)
-        .map_err(|e| format!("robot model {}: {e}", cfg.urdf.display()))?;
+        .map_err(|e| Error::Config(format!("robot model {}: {e}", cfg.urdf.display())))?;
     let layout = ActionLayout::yam_bimanual(&model).map_err(|e| {
-        format!(
+        Error::Config(format!(
             "bimanual YAM action layout from {}: {e}",
             cfg.urdf.display()
-        )
+        ))
     })?;
     let engine = match &cfg.policy {
         PolicyChoice::Checkpoint(p) => Engine::load(p, cfg.instruction.clone(), cfg.seed)?,
@@ -68,7 +69,7 @@ pub fn build<C: Clock>(cfg: &ServeConfig, clock: C) -> Result<Daemon<C>, String>
             robot_io::robot::ActionDim::Gripper(_) => cfg.max_gripper_step,
         })
         .collect();
-    let guard = ActionGuard::new(layout, max_step).map_err(|e| e.to_string())?;
+    let guard = ActionGuard::new(layout, max_step)?;
     let shape = engine.shape();
     let logger = match &cfg.log_dir {
         Some(dir) => Some(Logger::start(
@@ -122,28 +123,31 @@ pub fn stats_line<C: Clock>(d: &mut Daemon<C>) -> String {
     )
 }
 
-fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> String + '_ {
-    move |e| format!("{what}: {e:?}")
+fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> Error {
+    move |e| Error::Ipc {
+        what,
+        reason: format!("{e:?}"),
+    }
 }
 
 /// Serves until SIGINT/SIGTERM; `report` receives every line for stderr.
-pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<(), String> {
+pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<()> {
     let clock = SystemMonotonic;
     let mut daemon = build(cfg, clock)?;
-    let cleaned = cleanup_stale_nodes().map_err(|e| e.to_string())?;
+    let cleaned = cleanup_stale_nodes()?;
     if cleaned > 0 {
         report(&format!(
             "removed the iceoryx2 resources of {cleaned} dead node(s)"
         ));
     }
-    let node = create_node().map_err(|e| e.to_string())?;
+    let node = create_node()?;
     let names = ServiceNames::new(&cfg.robot);
     let shape = daemon.shape().clone();
     let observations =
-        ObservationReceiver::open(&node, &names.observation).map_err(|e| e.to_string())?;
+        ObservationReceiver::open(&node, &names.observation)?;
     let actions = ActionSender::open(&node, &names.action, shape.horizon * shape.action_dim)
-        .map_err(|e| e.to_string())?;
-    let control = ControlServer::open(&node, &names.control).map_err(|e| e.to_string())?;
+        ?;
+    let control = ControlServer::open(&node, &names.control)?;
     let waitset = WaitSetBuilder::new()
         .create::<ipc::Service>()
         .map_err(ipc("creating the WaitSet"))?;
@@ -180,7 +184,7 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<(), Stri
         actions
             .send(h, chunk)
             .map(|_| ())
-            .map_err(|e| e.to_string())
+            .map_err(Error::from)
     };
     loop {
         // Spin (bounded, and never past the next stats line), then sleep in the WaitSet.

@@ -1,15 +1,12 @@
 //! `robottt-serve`: serves a RoboTTT policy over iceoryx2 shared memory and logs every
-//! step to MCAP (DESIGN §6, docs/serve.md). `robottt-serve --help` lists the options.
-#![allow(clippy::print_stdout, clippy::print_stderr)]
-
-#[path = "../serve/mod.rs"]
-mod serve;
+//! step to MCAP (docs/serve.md). The daemon is the `robottt_serve` library; this is its
+//! command line. `robottt-serve --help` lists the options.
+#![allow(clippy::print_stderr)]
 
 use std::process::ExitCode;
 
 use clap::Parser;
-
-use serve::config::{Cli, ServeConfig};
+use robottt_serve::config::{Cli, ServeConfig};
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -21,7 +18,7 @@ fn main() -> ExitCode {
         }
     };
     let mut report = |line: &str| eprintln!("robottt-serve: {line}");
-    match serve::run::serve(&cfg, &mut report) {
+    match robottt_serve::run::serve(&cfg, &mut report) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("robottt-serve: error: {e}");
