@@ -186,7 +186,9 @@ pub struct ServeConfig {
 
 fn positive(what: &str, v: f64) -> Result<f64> {
     if v.is_nan() || v <= 0.0 {
-        return Err(Error::Config(format!("{what} must be a positive number, got {v}")));
+        return Err(Error::Config(format!(
+            "{what} must be a positive number, got {v}"
+        )));
     }
     Ok(v)
 }
@@ -200,8 +202,8 @@ fn nonzero(what: &str, v: u32) -> Result<u32> {
 
 /// Reads and parses a TOML config file.
 pub fn read_file(path: &Path) -> Result<FileConfig> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| Error::file("read config file", path, e))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| Error::file("read config file", path, e))?;
     toml::from_str(&text).map_err(|e| Error::Config(format!("config file {}: {e}", path.display())))
 }
 
@@ -212,7 +214,9 @@ fn default_urdf() -> PathBuf {
     if local.is_file() {
         return local;
     }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(SHIPPED_URDF)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(SHIPPED_URDF)
 }
 
 impl ServeConfig {
@@ -236,10 +240,13 @@ impl ServeConfig {
         let kind = pick!(policy).unwrap_or_else(|| "checkpoint".into());
         let checkpoint = pick!(checkpoint);
         let policy = match kind.as_str() {
-            "checkpoint" => PolicyChoice::Checkpoint(checkpoint.ok_or(
-                Error::Config("no policy: give --checkpoint model.safetensors (or --policy null for the \
-                 hold-position policy)".into()),
-            )?),
+            "checkpoint" => PolicyChoice::Checkpoint(
+                checkpoint.ok_or(Error::Config(
+                    "no policy: give --checkpoint model.safetensors (or --policy null for the \
+                 hold-position policy)"
+                        .into(),
+                ))?,
+            ),
             "null" => {
                 if checkpoint.is_some() {
                     return Err(Error::Config("--policy null takes no --checkpoint".into()));
@@ -354,7 +361,11 @@ mod tests {
     #[test]
     fn bad_values_are_named() {
         let none = FileConfig::default();
-        let err = |args: &[&str]| ServeConfig::merge(&cli(args), &none).unwrap_err().to_string();
+        let err = |args: &[&str]| {
+            ServeConfig::merge(&cli(args), &none)
+                .unwrap_err()
+                .to_string()
+        };
         assert!(err(&[]).contains("--checkpoint"));
         assert!(err(&["--policy", "nul"]).contains("`null`"));
         assert!(err(&["--policy", "null", "--max-velocity=-1"]).contains("max_velocity"));

@@ -523,7 +523,10 @@ mod tests {
     use robot_io::payload::{FLAG_CONTEXT_ONLY, FLAG_IS_FIRST};
     use robot_io::robot::{ActionLayout, RobotModel};
 
-    const URDF: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../assets/yam_bimanual.urdf");
+    const URDF: &str = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../assets/yam_bimanual.urdf"
+    );
 
     fn daemon(stale_ns: Option<u64>) -> Daemon<ManualClock> {
         let layout =
@@ -663,10 +666,12 @@ mod tests {
     #[test]
     fn a_failing_publisher_is_counted_not_fatal() {
         let mut d = daemon(None);
-        let mut publish = |_: &ActionHeader, _: &[f32]| Err(Error::Ipc {
-            what: "publishing",
-            reason: "no shared memory".into(),
-        });
+        let mut publish = |_: &ActionHeader, _: &[f32]| {
+            Err(Error::Ipc {
+                what: "publishing",
+                reason: "no shared memory".into(),
+            })
+        };
         d.handle_observation(&obs(1, 0, FLAG_IS_FIRST), &[0u8; 12], 0, &mut publish);
         assert_eq!(d.counters().publish_errors, 1);
         assert!(d.take_error().unwrap().contains("no shared memory"));

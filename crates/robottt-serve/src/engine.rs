@@ -248,12 +248,7 @@ impl Engine {
         if got != want {
             return Err(context(format!(
                 "{} camera(s) of {}x{}, the policy takes {} of {}x{}",
-                got.0,
-                got.2,
-                got.1,
-                want.0,
-                want.2,
-                want.1
+                got.0, got.2, got.1, want.0, want.2, want.1
             )));
         }
         let mut fed = 0u64;

@@ -158,8 +158,7 @@ impl Logger {
     fn stop(&mut self) -> Result<()> {
         let _ = self.tx.send(Msg::Shutdown);
         match self.thread.take() {
-            Some(t) => t.join()
-                .map_err(|_| Error::LogThread("it panicked".into())),
+            Some(t) => t.join().map_err(|_| Error::LogThread("it panicked".into())),
             None => Ok(()),
         }
     }

@@ -24,13 +24,13 @@ use robot_io::service::{
     create_node, spin_poll,
 };
 
-use robot_io::clock::SystemMonotonic;
 use crate::config::{PolicyChoice, ServeConfig};
 use crate::daemon::Daemon;
 use crate::engine::{Engine, Shape};
 use crate::error::{Error, Result};
 use crate::logger::{LogTarget, Logger, run_name};
 use crate::stats::fmt_ns;
+use robot_io::clock::SystemMonotonic;
 
 /// Loads the policy (or the null policy), the URDF limits and the log thread.
 pub fn build<C: Clock>(cfg: &ServeConfig, clock: C) -> Result<Daemon<C>> {
@@ -143,10 +143,8 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<()> {
     let node = create_node()?;
     let names = ServiceNames::new(&cfg.robot);
     let shape = daemon.shape().clone();
-    let observations =
-        ObservationReceiver::open(&node, &names.observation)?;
-    let actions = ActionSender::open(&node, &names.action, shape.horizon * shape.action_dim)
-        ?;
+    let observations = ObservationReceiver::open(&node, &names.observation)?;
+    let actions = ActionSender::open(&node, &names.action, shape.horizon * shape.action_dim)?;
     let control = ControlServer::open(&node, &names.control)?;
     let waitset = WaitSetBuilder::new()
         .create::<ipc::Service>()
@@ -181,10 +179,7 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<()> {
     ));
 
     let mut publish = |h: &robot_io::payload::ActionHeader, chunk: &[f32]| {
-        actions
-            .send(h, chunk)
-            .map(|_| ())
-            .map_err(Error::from)
+        actions.send(h, chunk).map(|_| ()).map_err(Error::from)
     };
     loop {
         // Spin (bounded, and never past the next stats line), then sleep in the WaitSet.

@@ -12,6 +12,8 @@ use std::process::{Child, Command as Process, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use robot_io::client::RobotClient;
+use robot_io::clock::{Clock, SystemMonotonic};
 use robot_io::guard::ActionGuard;
 use robot_io::log::read_episode;
 use robot_io::payload::{
@@ -19,12 +21,13 @@ use robot_io::payload::{
     STATUS_HOLD, STATUS_OK,
 };
 use robot_io::robot::{ActionDim, ActionLayout, RobotModel};
-use robot_io::client::RobotClient;
-use robot_io::clock::{Clock, SystemMonotonic};
 use robottt::{Observation, Policy, PolicyConfig, TensorRef};
 
 const EXE: &str = env!("CARGO_BIN_EXE_robottt-serve");
-const URDF: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../assets/yam_bimanual.urdf");
+const URDF: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../assets/yam_bimanual.urdf"
+);
 
 fn unique(tag: &str) -> String {
     let nanos = std::time::SystemTime::now()
