@@ -14,7 +14,7 @@ $(VENV)/.deps-stamp: pyproject.toml Makefile
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q "numpy>=1.24" "torch>=2.2" "safetensors>=0.4" "tqdm>=4.60" "matplotlib>=3.7" \
 	  "mcap>=1.1" "mujoco>=3.1" "gymnasium>=0.29" "imageio>=2.30" "pytest>=8" "maturin>=1.9,<2" \
-	  "iceoryx2==0.10.0" "websockets>=13" "msgpack>=1.0"
+	  "iceoryx2==0.10.0" "websockets>=13" "msgpack>=1.0" "ruff==0.17.7" "mypy>=1.10"
 	touch $@
 
 # The wheel's sources: every crate but the daemon's (the bindings do not link it).
@@ -24,10 +24,15 @@ $(VENV)/.engine-stamp: $(VENV)/.deps-stamp $(shell find crates src -path crates/
 
 setup: $(VENV)/.engine-stamp
 
-lint: $(VENV)/.deps-stamp
+# Rust and Python held to one standard: formatters, linters with warnings as errors, and
+# the native module's stubs checked against the built module.
+lint: setup
 	cargo fmt --all --check
 	cargo clippy --all-targets -q -- -D warnings
 	PYO3_PYTHON=$(CURDIR)/$(PY) cargo clippy -p py-robottt --all-targets -q -- -D warnings
+	$(VENV)/bin/ruff format --check -q .
+	$(VENV)/bin/ruff check -q .
+	MYPYPATH=python $(PY) -m mypy.stubtest robottt._engine
 
 test-rust:
 	cargo test -q

@@ -180,6 +180,8 @@ fn cpu_name() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
+// One scenario read top to bottom (tests and benches are exempt from the length bound).
+#[allow(clippy::too_many_lines)]
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick")

@@ -131,7 +131,8 @@ def load_points(results_dir: Path, quick: bool, since: Optional[float] = None) -
     if not wanted and points:
         kinds = sorted({"quick" if p.get("quick") else "full" for p in points})
         notes.append(
-            f"no {'quick' if quick else 'full'} points in {results_dir}; using the {'/'.join(kinds)} ones found"
+            f"no {'quick' if quick else 'full'} points in {results_dir}; "
+            f"using the {'/'.join(kinds)} ones found"
         )
         wanted = points
     if not wanted:
@@ -263,7 +264,8 @@ def evaluate_targets(rows: list, mixers: dict, torch_res: Optional[dict]) -> lis
     t.append(
         dict(
             target=f"p99/p50 ≤ {TARGET['tail']} at every point",
-            measured=f"worst {worst['p99_over_p50']:.2f} ({worst['mixer']} {context_label(worst['context'])}); "
+            measured=f"worst {worst['p99_over_p50']:.2f} "
+            f"({worst['mixer']} {context_label(worst['context'])}); "
             f"{n_bad} of {len(rows)} points above",
             met=n_bad == 0,
         )
@@ -339,11 +341,10 @@ def run_torch(
     """Eager and compiled PyTorch against the engine at each context (see the module doc)."""
     import numpy as np
     import torch
-    from tqdm import tqdm
-
     from robottt import _engine
     from robottt.export import save_policy
     from robottt.model import PolicyConfig, RoboTTTPolicy
+    from tqdm import tqdm
 
     torch.set_num_threads(threads)
     try:
@@ -360,6 +361,7 @@ def run_torch(
         f"the engine really runs the context ({how}), its state_tensors() are loaded into PyTorch "
         f"and checked by one step with the same noise, then {steps} steps are timed interleaved"
     )
+    built = time.gmtime(os.path.getmtime(_engine.__file__))
     out = {
         "method": method,
         "build": build,
@@ -371,7 +373,7 @@ def run_torch(
         "compile_error": None,
         "load_before": os.getloadavg(),
         "results": {},
-        "engine_module": f"{_engine.__file__}, built {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(os.path.getmtime(_engine.__file__)))}",
+        "engine_module": f"{_engine.__file__}, built {time.strftime('%Y-%m-%d %H:%M UTC', built)}",
     }
     warmup = 3
     t_start = time.perf_counter()
@@ -400,7 +402,7 @@ def run_torch(
             for _ in range(64)
         ]
 
-        def obs(t: int, context_only: bool = False) -> dict:
+        def obs(t: int, context_only: bool = False, pool: list = pool) -> dict:
             o = dict(pool[t % len(pool)], is_first=t == 0)
             if context_only:
                 del o["state"], o["noise"]
@@ -424,14 +426,15 @@ def run_torch(
             except Exception as e:  # noqa: BLE001 - any compile failure is reported, not fatal
                 out["compile_error"] = compile_failure(e)
 
-        def step_or_drop(k: str, p, o: dict):
-            """A step of implementation k; a compiled policy that fails later is dropped, reported."""
+        def step_or_drop(k: str, p, o: dict, impls: dict = impls):
+            """A step of implementation k; a compiled policy that fails later is dropped,
+            reported."""
             if k != "compiled":
                 return p.step(o)
             try:
                 return p.step(o)
-            except Exception as e:  # noqa: BLE001
-                out["compile_error"] = compile_failure(e)
+            except Exception as exc:  # noqa: BLE001
+                out["compile_error"] = compile_failure(exc)
                 impls.pop("compiled", None)
                 return None
 
@@ -523,9 +526,8 @@ def torch_flop_counts(pairs: list, instruction: str) -> dict:
     """
     import numpy as np
     import torch
-    from torch.utils.flop_counter import FlopCounterMode
-
     from robottt.model import PolicyConfig, RoboTTTPolicy
+    from torch.utils.flop_counter import FlopCounterMode
 
     out = {}
     for mixer in dict.fromkeys(m for m, _ in pairs):
@@ -579,7 +581,8 @@ def markdown(
             f"measured f32 GEMM peak {machine.get('gemm_peak_gflops', float('nan')):.1f} GFLOP/s "
             f"({machine.get('gemm', '?')}, same run"
             + (
-                f"; faer {machine['gemm_faer_gflops']:.1f}, engine kernel {machine['gemm_engine_gflops']:.1f}"
+                f"; faer {machine['gemm_faer_gflops']:.1f}, "
+                f"engine kernel {machine['gemm_engine_gflops']:.1f}"
                 if "gemm_faer_gflops" in machine and "gemm_engine_gflops" in machine
                 else ""
             )
@@ -605,7 +608,8 @@ def markdown(
     ]
     L += [
         "",
-        "p50, p99: nearest-rank percentiles of the steps measured after really running `context` steps. "
+        "p50, p99: nearest-rank percentiles of the steps measured after really running "
+        "`context` steps. "
         "GFLOP/step: the bench's count from the config; GFLOP/s = that / p50"
         + (
             "; torch-counted: torch's FlopCounterMode on the eager step, a check."
@@ -672,10 +676,12 @@ def markdown(
     else:
         L.append(
             f"Method: {torch_res['method']}. torch {torch_res['torch_version']}, "
-            f"{torch_res['threads']} thread(s); load average {torch_res['load_before'][0]:.2f} before, "
+            f"{torch_res['threads']} thread(s); "
+            f"load average {torch_res['load_before'][0]:.2f} before, "
             f"{torch_res['load_after'][0]:.2f} after ({torch_res['wall_s']:.0f} s). "
             "The engine is timed through its Python binding (`robottt._engine.Policy.step`, "
-            f"{torch_res.get('engine_module', '?')}: rebuild it with `maturin develop --release` to time "
+            f"{torch_res.get('engine_module', '?')}: "
+            "rebuild it with `maturin develop --release` to time "
             "the same code as the cargo bench)."
         )
         if not torch_res.get("compile"):
@@ -703,8 +709,10 @@ def markdown(
                 L.append(
                     f"| {m} | {context_label(int(c))} | {fmt(r['eager_p50_ms'])} | "
                     f"{fmt(r['compiled_p50_ms'], none='n/a')} | {fmt(r['engine_p50_ms'])} | "
-                    f"{ratio_cell(r['eager_over_engine'])} | {ratio_cell(r['compiled_over_engine'])} | "
-                    f"{fmt(b, '.2f', 'not measured')} | {'ok' if r['check_ok'] else '**FAILED**'} ({errs}) |"
+                    f"{ratio_cell(r['eager_over_engine'])} | "
+                    f"{ratio_cell(r['compiled_over_engine'])} | "
+                    f"{fmt(b, '.2f', 'not measured')} | "
+                    f"{'ok' if r['check_ok'] else '**FAILED**'} ({errs}) |"
                 )
     L += ["", "## Targets (issue 8)", "", "| target | measured | |", "|---|---|---|"]
     for t in targets:

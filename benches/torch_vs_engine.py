@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from robottt import _engine
 from robottt.export import save_policy
 from robottt.model import PolicyConfig, RoboTTTPolicy

@@ -1,7 +1,8 @@
 """Seconds per training step (forward + backward of one window batch) of the demo's recipe,
 eager against ``--compile``, on one torch thread.
 
-    .venv/bin/python benches/train_step.py [--mixers ttt_mlp none] [--steps 10] [--batch 8] [--context 32] [--pad 3]
+    .venv/bin/python benches/train_step.py [--mixers ttt_mlp none] [--steps 10] [--batch 8]
+        [--context 32] [--pad 3]
 
 Variants, each in a fresh policy with the same weights and batch:
   eager, two passes   the trainer before ``--compile``: autograd inner gradient, the loss and
@@ -19,7 +20,6 @@ import statistics
 import time
 
 import torch
-
 from robottt.demo import DemoConfig
 from robottt.model import PolicyConfig, RoboTTTPolicy
 
@@ -55,7 +55,7 @@ def time_variant(cfg: PolicyConfig, batch: dict, variant: str, steps: int, warmu
     if variant == "compiled":
         policy.compile_head()
     times = []
-    for i in range(warmup + steps):
+    for _ in range(warmup + steps):
         t0 = time.perf_counter()
         loss, _, _ = policy(batch)
         loss.backward()
@@ -90,11 +90,12 @@ def main() -> None:
     B = args.batch or demo.batch_size
     T = args.context or demo.context
     print(
-        f"demo recipe: {demo.config} + {demo.config_overrides}, B = {B}, T = {T} ({args.pad} of them "
-        f"padding), one torch thread"
+        f"demo recipe: {demo.config} + {demo.config_overrides}, B = {B}, T = {T} "
+        f"({args.pad} of them padding), one torch thread"
     )
     print(
-        f"{'mixer':8s}  {'variant':18s}  {'median s':>8s}  {'min s':>6s}  {'warm-up s':>9s}  {'speed-up':>8s}  loss"
+        f"{'mixer':8s}  {'variant':18s}  {'median s':>8s}  {'min s':>6s}  "
+        f"{'warm-up s':>9s}  {'speed-up':>8s}  loss"
     )
     for mixer in args.mixers:
         cfg = PolicyConfig.preset(
@@ -106,7 +107,8 @@ def main() -> None:
             r = time_variant(cfg, batch, variant, args.steps, args.warmup)
             base = base or r["median_s"]
             print(
-                f"{mixer:8s}  {variant:18s}  {r['median_s']:8.3f}  {r['min_s']:6.3f}  {r['warmup_s']:9.1f}  "
+                f"{mixer:8s}  {variant:18s}  {r['median_s']:8.3f}  {r['min_s']:6.3f}  "
+                f"{r['warmup_s']:9.1f}  "
                 f"{base / r['median_s']:7.2f}x  {r['loss']:.6f}",
                 flush=True,
             )

@@ -10,8 +10,8 @@ out, a 16 x 14 float32 chunk back, one request at a time, from a Python client.
 - ``websocket``: ``benches/ws_peer.py`` (websockets + msgpack with numpy arrays, as the
   openpi policy server) on 127.0.0.1, driven by its synchronous websockets client.
 
-    .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--spin-us 0,200] [--rust-n 20000]
-        [--no-rust-client] [--json out.json]
+    .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--spin-us 0,200]
+        [--rust-n 20000] [--no-rust-client] [--json out.json]
 
 The same command also runs ``cargo bench -p robottt-serve --bench transport`` (the Rust client,
 robot-io's ``Sender``/``Receiver``) with the same spin budgets, right after the Python
@@ -85,13 +85,15 @@ def serve_binary() -> Path:
 
 
 RUST_LINE = re.compile(
-    r"iceoryx2 round trip, Rust client, spin daemon (\d+) us client (\d+) us, n=(\d+): p50 ([\d.]+) us, "
-    r"p90 ([\d.]+) us, p99 ([\d.]+) us, max ([\d.]+) us \(([\d.]+) s, ([\d.]+) s CPU\)"
+    r"iceoryx2 round trip, Rust client, spin daemon (\d+) us client (\d+) us, n=(\d+): "
+    r"p50 ([\d.]+) us, p90 ([\d.]+) us, p99 ([\d.]+) us, "
+    r"max ([\d.]+) us \(([\d.]+) s, ([\d.]+) s CPU\)"
 )
 
 
 def parse_rust_lines(text: str) -> dict:
-    """``{"DAEMON:CLIENT": percentiles}`` from crates/robottt-serve/benches/transport.rs's result lines."""
+    """``{"DAEMON:CLIENT": percentiles}`` from crates/robottt-serve/benches/transport.rs's
+    result lines."""
     out = {}
     for m in RUST_LINE.finditer(text):
         d, c, n = int(m[1]), int(m[2]), int(m[3])
@@ -108,8 +110,9 @@ def parse_rust_lines(text: str) -> dict:
 
 
 def bench_rust_client(n: int, spins: list) -> dict:
-    """crates/robottt-serve/benches/transport.rs (the Rust client) for each spin budget, run from here so that
-    the three clients are measured in one command on the same machine state."""
+    """crates/robottt-serve/benches/transport.rs (the Rust client) for each spin budget, run
+    from here so that the three clients are measured in one command on the same machine
+    state."""
     cargo = shutil.which("cargo")
     if cargo is None:
         raise SystemExit("cargo not found: run with --no-rust-client, or install Rust")
@@ -132,7 +135,8 @@ def bench_rust_client(n: int, spins: list) -> dict:
     runs = parse_rust_lines(r.stdout)
     if len(runs) != len(spins):
         raise SystemExit(
-            f"expected {len(spins)} result lines from crates/robottt-serve/benches/transport.rs, got:\n{r.stdout}"
+            f"expected {len(spins)} result lines from crates/robottt-serve/benches/transport.rs, "
+            f"got:\n{r.stdout}"
         )
     return runs
 
@@ -279,7 +283,8 @@ def main(argv=None) -> int:
     p.add_argument(
         "--no-rust-client",
         action="store_true",
-        help="skip the Rust client (crates/robottt-serve/benches/transport.rs, built with cargo bench)",
+        help="skip the Rust client (crates/robottt-serve/benches/transport.rs, "
+        "built with cargo bench)",
     )
     p.add_argument("--json", type=Path, help="also write the figures here")
     a = p.parse_args(argv)
@@ -301,14 +306,16 @@ def main(argv=None) -> int:
         ]
     rows.append(("websocket+msgpack (openpi-style, loopback)", ws))
     print(
-        f"transport round trip, 3 x {SIDE}x{SIDE} rgb8 + {STATE_DIM}-D state -> {HORIZON}x{ACTION_DIM} f32, "
+        f"transport round trip, 3 x {SIDE}x{SIDE} rgb8 + {STATE_DIM}-D state -> "
+        f"{HORIZON}x{ACTION_DIM} f32, "
         f"null policy, n={a.n}, load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
     )
     print(f"{'':46s} {'p50':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s} {'cpu/rtt':>9s}  (us)")
     for name, r in rows:
         cpu = f"{r['cpu_us_per_rtt']:9.1f}" if "cpu_us_per_rtt" in r else f"{'':9s}"
         print(
-            f"{name:46s} {r['p50_us']:9.1f} {r['p90_us']:9.1f} {r['p99_us']:9.1f} {r['max_us']:9.1f} {cpu}"
+            f"{name:46s} {r['p50_us']:9.1f} {r['p90_us']:9.1f} {r['p99_us']:9.1f} "
+            f"{r['max_us']:9.1f} {cpu}"
         )
     ratio = {}
     for s, (ice, _) in runs.items():

@@ -12,13 +12,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 import robottt
 
 
 def random_checkpoint(path: Path) -> None:
     import torch
-
     from robottt.export import save_policy
     from robottt.model import PolicyConfig, RoboTTTPolicy
 

@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 
 use flow_head::sampler::sample;
 use flow_head::{EvalScratch, FlowHead, NoiseRng, TimeCond, euler_taus};
+use ttt_core::bytes::ByteReader;
 use ttt_core::{
     AttentionScratch, FastWeightState, KvCache, Matrix, Pending, SafetensorsFile, WeightSource,
     Weights,
@@ -573,35 +574,25 @@ impl Policy {
     /// Restores a [`Policy::state`] snapshot; refuses (leaving the state unchanged) one of
     /// another shape (other mixer, layer count, head sizes, history size) or a corrupt one.
     pub fn restore(&mut self, bytes: &[u8]) -> Result<()> {
-        let mut pos = 0usize;
-        let mut take = |n: usize, what: &str| -> Result<&[u8]> {
-            let end = pos
-                .checked_add(n)
-                .filter(|&e| e <= bytes.len())
-                .ok_or_else(|| {
-                    Error::State(format!(
-                        "snapshot truncated reading {what} at byte {pos} (length {})",
-                        bytes.len()
-                    ))
-                })?;
-            let s = &bytes[pos..end];
-            pos = end;
-            Ok(s)
+        let state_err = |e: ttt_core::Error| match e {
+            ttt_core::Error::State(s) => Error::State(s),
+            other => Error::Core(other),
         };
-        if take(8, "magic")? != STATE_MAGIC {
+        let mut r = ByteReader::new(bytes);
+        if r.take(8, "magic").map_err(state_err)? != STATE_MAGIC {
             return Err(Error::State(
                 "not a policy state snapshot (bad magic)".into(),
             ));
         }
-        let version = u32::from_le_bytes(arr(take(4, "version")?));
+        let version = r.u32("version").map_err(state_err)?;
         if version != STATE_VERSION {
             return Err(Error::State(format!(
                 "snapshot version {version}, this engine reads {STATE_VERSION}"
             )));
         }
-        let steps = u64::from_le_bytes(arr(take(8, "steps")?));
-        let valid = take(1, "history flag")?[0] != 0;
-        let hist_len = u64::from_le_bytes(arr(take(8, "history length")?));
+        let steps = r.u64("steps").map_err(state_err)?;
+        let valid = r.u8("history flag").map_err(state_err)? != 0;
+        let hist_len = r.u64("history length").map_err(state_err)?;
         if hist_len != self.rt.history.len() as u64 {
             return Err(Error::State(format!(
                 "snapshot history holds {hist_len} bytes, this policy's {} (hist_frames {} × {} bytes)",
@@ -610,18 +601,12 @@ impl Policy {
                 self.meta.config.frame_len()
             )));
         }
-        let hist = take(hist_len as usize, "history")?.to_vec();
-        let fast_len = u64::from_le_bytes(arr(take(8, "fast-weight length")?));
-        let fast = take(
-            usize::try_from(fast_len).unwrap_or(usize::MAX),
-            "fast weights",
-        )?;
-        if pos != bytes.len() {
-            return Err(Error::State(format!(
-                "snapshot has {} trailing byte(s)",
-                bytes.len() - pos
-            )));
-        }
+        let hist = r
+            .take(hist_len as usize, "history")
+            .map_err(state_err)?
+            .to_vec();
+        let fast = r.len_prefixed("fast weights").map_err(state_err)?;
+        r.finish().map_err(state_err)?;
         self.rt.fast.restore(fast).map_err(|e| match e {
             ttt_core::Error::State(s) => Error::State(s),
             other => Error::Core(other),
@@ -634,12 +619,6 @@ impl Policy {
         }
         Ok(())
     }
-}
-
-fn arr<const N: usize>(s: &[u8]) -> [u8; N] {
-    let mut a = [0u8; N];
-    a.copy_from_slice(&s[..N]);
-    a
 }
 
 fn checkpoint_error(origin: &Path, problems: Vec<String>) -> Error {

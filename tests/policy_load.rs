@@ -175,6 +175,8 @@ fn obs<'a>(cfg: &PolicyConfig, img: &'a [u8], q: &'a [f32], first: bool) -> Obse
 }
 
 #[test]
+// One scenario read top to bottom (tests and benches are exempt from the length bound).
+#[allow(clippy::too_many_lines)]
 fn steps_snapshots_and_observation_errors() {
     let dir = TempDir::new("api");
     for mixer in [

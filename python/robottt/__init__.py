@@ -12,7 +12,23 @@ without the native module being built and without torch. The trainer (``robottt.
 
 __version__ = "0.1.0"
 
-_ENGINE_NAMES = ("Policy", "EngineError", "CheckpointError", "ObservationError", "StateError")
+# The native module's one exception tree (crates/py-robottt/src/errors.rs): EngineError at
+# the root, the episode-log errors under EpisodeLogError.
+_ENGINE_NAMES = (
+    "Policy",
+    "EngineError",
+    "CheckpointError",
+    "ObservationError",
+    "StateError",
+    "EpisodeLogError",
+    "NotAnEpisodeLogError",
+    "UnsupportedLogVersionError",
+    "CorruptLogError",
+    "LogLimitError",
+    "LogInputError",
+    "LogIoError",
+    "WriterClosedError",
+)
 
 __all__ = ["__version__", *_ENGINE_NAMES]
 
@@ -23,7 +39,8 @@ def __getattr__(name):
             from . import _engine
         except ImportError as e:  # the native module was not built (see `make setup`)
             raise AttributeError(
-                f"robottt.{name} needs the native engine robottt._engine, which failed to import: {e}"
+                f"robottt.{name} needs the native engine robottt._engine, "
+                f"which failed to import: {e}"
             ) from e
         return getattr(_engine, name)
     raise AttributeError(f"module 'robottt' has no attribute {name!r}")

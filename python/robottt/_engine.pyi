@@ -1,9 +1,33 @@
-"""Type stubs of the native module ``robottt._engine`` (crates/py-robottt)."""
+"""Type stubs of the native module ``robottt._engine`` (crates/py-robottt), checked
+against the built module by ``mypy.stubtest`` in ``make lint``."""
 
-from typing import Any, Dict, List, Optional, TypedDict
+from os import PathLike
+from typing import Any, Dict, List, Optional, TypedDict, Union
 
 import numpy as np
 import numpy.typing as npt
+from typing_extensions import final
+
+__all__ = [
+    "__version__",
+    "EngineError",
+    "CheckpointError",
+    "ObservationError",
+    "StateError",
+    "EpisodeLogError",
+    "NotAnEpisodeLogError",
+    "UnsupportedLogVersionError",
+    "CorruptLogError",
+    "LogLimitError",
+    "LogInputError",
+    "LogIoError",
+    "WriterClosedError",
+    "Policy",
+    "EpisodeLogWriter",
+    "read_episode_raw",
+    "recover_episode",
+    "wire_format",
+]
 
 __version__: str
 
@@ -19,6 +43,32 @@ class ObservationError(EngineError):
 class StateError(EngineError):
     """A state snapshot does not fit this policy or is corrupt."""
 
+class EpisodeLogError(EngineError):
+    """An episode log could not be written or read."""
+
+class NotAnEpisodeLogError(EpisodeLogError):
+    """The file is not a RoboTTT episode log."""
+
+class UnsupportedLogVersionError(EpisodeLogError):
+    """The log's format_version is not supported."""
+
+class CorruptLogError(EpisodeLogError):
+    """The log is damaged (beyond a clean truncation)."""
+
+class LogLimitError(EpisodeLogError):
+    """A length in the log is over its bound."""
+
+class LogInputError(EpisodeLogError):
+    """A step does not match the episode metadata."""
+
+class LogIoError(EpisodeLogError):
+    """The file system refused a read or write."""
+
+class WriterClosedError(EpisodeLogError):
+    """The episode writer was already finished."""
+
+_Path = Union[str, PathLike[str]]
+
 class _Observation(TypedDict, total=False):
     images: npt.NDArray[np.uint8]  # [n_cams, H, W, 3], required
     state: npt.ArrayLike  # float32 [state_dim], physical units; required by step()
@@ -26,6 +76,7 @@ class _Observation(TypedDict, total=False):
     is_first: bool
     noise: Optional[npt.ArrayLike]  # float32 [horizon, action_dim], normalized units
 
+@final
 class Policy:
     """A loaded RoboTTT policy (Rust engine); mirrors ``robottt.model.RoboTTTPolicy``."""
 
@@ -63,3 +114,52 @@ class Policy:
     @property
     def instruction(self) -> Optional[str]:
         """The instruction recorded in the checkpoint, if any."""
+
+@final
+class EpisodeLogWriter:
+    """Streaming writer of one episode log (docs/episode-log.md): ``write_step`` per
+    control step, then ``finish``."""
+
+    def __new__(
+        cls,
+        path: _Path,
+        meta_json: str,
+        chunk_size: Optional[int] = None,
+        flush_every_steps: Optional[int] = None,
+    ) -> "EpisodeLogWriter": ...
+    def write_step(
+        self,
+        stamp_ns: int,
+        state: npt.NDArray[np.float32],
+        images: npt.NDArray[np.uint8],
+        is_first: bool,
+        context_only: bool,
+        supervise: bool,
+        source: int,
+        stage: int,
+        action_chunk: Optional[npt.NDArray[np.float32]] = None,
+        action_applied: Optional[npt.NDArray[np.float32]] = None,
+        latency_ns: Optional[int] = None,
+    ) -> None:
+        """One step: ``images`` uint8 [n_cams, H, W, 3], ``state`` float32 [S]; raises
+        LogInputError when it does not fit the metadata."""
+    def finish(self, success: Optional[bool] = None, stages_completed: int = 0) -> int:
+        """Writes the outcome and closes the file; returns the steps written."""
+    @property
+    def steps_written(self) -> int:
+        """Steps written so far."""
+    @property
+    def path(self) -> str:
+        """The file being written."""
+
+def read_episode_raw(path: _Path) -> Dict[str, Any]:
+    """Every complete step of a log as flat arrays (``robottt.episode_log`` builds the
+    Episode from them)."""
+
+def recover_episode(input: _Path, output: _Path) -> Dict[str, Any]:
+    """Rewrites a cut-off or damaged log whole: ``{steps, problem, had_outcome}``."""
+
+def wire_format() -> Dict[str, Any]:
+    """The wire format of ``robottt-serve`` (docs/wire-format.md) from the Rust side:
+    ``{"constants", "reasons": {code: name}, "commands": {name: code}, "layouts": {struct:
+    {"size", "align", "offsets": {field: byte offset}}}}``."""

@@ -60,46 +60,43 @@ __all__ = [
     "RobotClient",
 ]
 
-STATE_CAPACITY = 32
-TEXT_CAPACITY = 256
-MAX_CAMERAS = 8
-MAX_IMAGE_SIDE = 1024
-MAX_HORIZON = 256
-MAX_ACTION_DIM = 64
+# The wire format's constants, reason names and command codes come from the Rust side
+# (robot_io::payload through robottt._engine.wire_format), so they cannot drift.
+try:
+    from robottt import _engine
+except ImportError as exc:  # pragma: no cover - only without the native module
+    raise ImportError(
+        "robottt.client needs the native module robottt._engine for the wire format: "
+        "build it with `make setup` (maturin develop) or `pip install py-robottt`"
+    ) from exc
 
-FLAG_IS_FIRST = 1 << 0
-FLAG_CONTEXT_ONLY = 1 << 1
+_WIRE = _engine.wire_format()
+_C = _WIRE["constants"]
 
-#: ``ControlRequest.flags`` bit: ``seed`` holds the episode's noise seed (reset only).
-CONTROL_FLAG_SEED = 1 << 0
+STATE_CAPACITY = _C["STATE_CAPACITY"]
+TEXT_CAPACITY = _C["TEXT_CAPACITY"]
+MAX_CAMERAS = _C["MAX_CAMERAS"]
+MAX_IMAGE_SIDE = _C["MAX_IMAGE_SIDE"]
+MAX_HORIZON = _C["MAX_HORIZON"]
+MAX_ACTION_DIM = _C["MAX_ACTION_DIM"]
 
-STATUS_OK = 0
-STATUS_HOLD = 1
+FLAG_IS_FIRST = _C["FLAG_IS_FIRST"]
+FLAG_CONTEXT_ONLY = _C["FLAG_CONTEXT_ONLY"]
 
-#: Default busy-poll before sleeping on the action event, µs (docs/serve.md "Spin, then
-#: sleep"): the daemon's answer to the null policy comes in about 20 µs, a small policy's
-#: in a few hundred; a slower one costs this much CPU per step for nothing.
+CONTROL_FLAG_SEED = _C["CONTROL_FLAG_SEED"]
+
+STATUS_OK = _C["STATUS_OK"]
+STATUS_HOLD = _C["STATUS_HOLD"]
+
 DEFAULT_SPIN_US = 200
 
-CMD_RESET, CMD_LOAD_CONTEXT, CMD_SNAPSHOT, CMD_RESTORE, CMD_STATS = 1, 2, 3, 4, 5
+_CMD = _WIRE["commands"]
+CMD_RESET, CMD_LOAD_CONTEXT, CMD_SNAPSHOT, CMD_RESTORE, CMD_STATS = (
+    _CMD[k] for k in ("Reset", "LoadContext", "Snapshot", "Restore", "Stats")
+)
 
-#: Reason codes of a hold (robot-io ``Reason``), code -> name.
-REASONS = {
-    0: "ok",
-    1: "stale",
-    2: "state_dim_over_capacity",
-    3: "state_dim_mismatch",
-    4: "image_shape_out_of_bounds",
-    5: "image_shape_mismatch",
-    6: "payload_length_mismatch",
-    7: "non_finite_state",
-    8: "unknown_flags",
-    9: "out_of_order",
-    10: "policy_error",
-    11: "not_ready",
-    12: "action_shape_invalid",
-    13: "unknown_status",
-}
+#: Reason code -> name (``state_dim_mismatch``), as robot_io::payload::Reason::name.
+REASONS = dict(sorted(_WIRE["reasons"].items()))
 
 
 class ObservationHeader(ctypes.Structure):
@@ -179,6 +176,23 @@ class ControlResponse(ctypes.Structure):
         return "robottt::ControlResponse"
 
 
+def _check_layouts(classes: tuple) -> None:
+    """The ctypes structures against the Rust types' sizes and field offsets: a struct
+    that drifted from the wire format fails at import, not on the wire."""
+    for cls in classes:
+        want = _WIRE["layouts"][cls.__name__]
+        got = {name: getattr(cls, name).offset for name, _ in cls._fields_}
+        if ctypes.sizeof(cls) != want["size"] or got != want["offsets"]:
+            raise ImportError(
+                f"robottt.client.{cls.__name__} does not match the engine's wire format: "
+                f"size {ctypes.sizeof(cls)} offsets {got}, Rust has size {want['size']} "
+                f"offsets {want['offsets']} (rebuild the native module?)"
+            )
+
+
+_check_layouts((ObservationHeader, ActionHeader, ControlRequest, ControlResponse))
+
+
 class DaemonError(RuntimeError):
     """Base class of the client's errors."""
 
@@ -204,7 +218,8 @@ class HoldError(DaemonError):
         self.hold = hold
         self.observation_seq = int(observation_seq)
         super().__init__(
-            f"robottt-serve held observation {observation_seq}: {self.reason_name} (reason {self.reason})"
+            f"robottt-serve held observation {observation_seq}: "
+            f"{self.reason_name} (reason {self.reason})"
         )
 
 
@@ -459,7 +474,8 @@ class RobotClient:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise DaemonTimeout(
-                    f"no answer to observation {seq} on {self._names['action']} within {self.timeout:g} s: "
+                    f"no answer to observation {seq} on {self._names['action']} "
+                    f"within {self.timeout:g} s: "
                     f"is robottt-serve running with --robot {self.robot}?"
                 )
             self._act_listener.timed_wait(iox2.Duration.from_secs_f64(min(left, 1.0)))

@@ -46,17 +46,8 @@ class DemoConfig:
 
     out: str = "demo_out"
     task: str = "reach-cued"
-    # Shorter cue and delay than the task's defaults (10 / 10): the episode (and so the
-    # training window that must hold cue and act together) is 29 steps instead of 36.
-    # A fixed station with one pad in each corner (pad_slots, docs/sim.md): only the cue
-    # changes between episodes, and every cue asks for a clearly different reach (another
-    # arm, or the other end of the table), so the cue-dependent part of the loss is large.
-    # (With a new layout every seed neither policy learned to reach a pad in this budget;
-    # with layout_seed 3 three pads were within 11 cm: docs/demo.md.) The cue lamp lights a
-    # disc of 15 cm radius around the pad (cue_halo), several image patches instead of one.
-    # The interlock holds the arms at home through the cue and the delay; the policy acts
-    # through the wait (its chunks planned there reach into the act phase), so the memory
-    # is asked for at every delay step.
+    # The station that asks for memory: a fixed pad per corner, a short cue, an 8-step wait
+    # held by the interlock (docs/demo.md, "Task and recipe").
     task_kwargs: dict = field(
         default_factory=lambda: {
             "n_targets": 4,
@@ -69,17 +60,8 @@ class DemoConfig:
     train_episodes: int = 64
     data_seed: int = 0
     config: str = "tiny"
-    # The tiny preset narrowed for this CPU budget (docs/demo.md, "Runs"): d_model 64 with
-    # 2 heads, 1 VL layer and 2 registers make a step about 2.5x cheaper than tiny's; the
-    # gate starts at tanh(0.5) instead of tanh(0.1), so the memory branch speaks from the
-    # start (docs/design.md §3.3 allows any init; training.md: 0.1 did not learn the cue-memory task
-    # in 300 steps, 0.5 did). state_advance "first": the state is carried by the τ = 0
-    # evaluation, so it never holds the noised ground-truth chunk (docs/model.md: with
-    # "last" the loss falls by copying the previous step's x_τ, without any memory of the
-    # cue). The same config for both policies (for `none` state_advance changes nothing).
-    # 1000 steps (cosine to the end): with this recipe the cue is read and kept between
-    # steps 600 and 800 (docs/demo.md); a 1000-step plan's checkpoint at 800 already went
-    # to the right pad in 49 of 50 episodes, its end in 50 of 50.
+    # The tiny preset narrowed for the CPU budget, a gate that starts open and the state
+    # carried by the τ = 0 evaluation (docs/demo.md, "Task and recipe"; docs/model.md).
     config_overrides: dict = field(
         default_factory=lambda: {
             "d_model": 64,
@@ -98,9 +80,8 @@ class DemoConfig:
     lr: float = 2e-3
     warmup: int = 10
     train_seed: int = 0
-    # torch.compile the head's per-step evaluation in both trainers: the same math, about
-    # half the time of a TTT step on this CPU (docs/training.md, "Speed"); ~1 min to compile
-    # on a cold cache, seconds once torch's cache holds it.
+    # torch.compile of the head's per-step evaluation: the same math, half a TTT step's time
+    # (docs/training.md, "Speed").
     compile: bool = True
     eval_episodes: int = 20
     eval_seed: int = 100_000
@@ -211,7 +192,8 @@ def capabilities() -> dict:
             f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e})"
         )
     try:
-        daemon_client_class()  # the client only; whether robottt-serve answers is checked at stage 5
+        # the client only; whether robottt-serve answers is checked at stage 5
+        daemon_client_class()
         caps["daemon client"] = None
     except DriverUnavailable as e:
         caps["daemon client"] = str(e)
@@ -253,7 +235,8 @@ def stage_record(cfg: DemoConfig, cache: Path, caps: dict) -> dict:
     ok = sum(r[1] for r in res)
     if ok < len(res):
         print(
-            f"note: the expert failed {len(res) - ok} of {len(res)} episodes; they stay in the data",
+            f"note: the expert failed {len(res) - ok} of {len(res)} episodes; "
+            "they stay in the data",
             flush=True,
         )
     marker.write_text(
@@ -341,7 +324,8 @@ def stage_train(cfg: DemoConfig, cache: Path, data: dict, on_core_free=None) -> 
         procs[m] = p
     if procs:
         print(
-            f"training {', '.join(procs)} in parallel ({cfg.steps} steps, batch {cfg.batch_size}, T={cfg.context}); "
+            f"training {', '.join(procs)} in parallel "
+            f"({cfg.steps} steps, batch {cfg.batch_size}, T={cfg.context}); "
             f"logs: <run>/train.log",
             flush=True,
         )
@@ -490,7 +474,8 @@ def stage_evaluate(cfg: DemoConfig, cache: Path, runs: dict, caps: dict, prebuil
                 continue
             except (DriverUnavailable, _daemon_errors()) as e:
                 print(
-                    f"robottt-serve unavailable: {type(e).__name__}: {e}\n-> evaluating {m} in process instead "
+                    f"robottt-serve unavailable: {type(e).__name__}: {e}\n"
+                    f"-> evaluating {m} in process instead "
                     f'(results.json says "via_daemon": false)',
                     flush=True,
                 )
@@ -533,14 +518,16 @@ def _evaluate_via_daemon(cfg: DemoConfig, ckpt: Path, d: Path, m: str, prebuild=
     n = min(cfg.workers, cfg.eval_episodes)
     t = time.perf_counter()
     print(
-        f"starting {n} robottt-serve daemon(s) with {ckpt} (one per rollout worker; logs in {d / 'daemon_logs'})",
+        f"starting {n} robottt-serve daemon(s) with {ckpt} "
+        f"(one per rollout worker; logs in {d / 'daemon_logs'})",
         flush=True,
     )
     with serve_many(
         exe, ckpt, n, log_dir=d / "daemon_logs", seed=cfg.serve_seed, prefix="demo"
     ) as daemons:
         print(
-            f"  ready in {time.perf_counter() - t:.1f} s: robots {', '.join(x.robot for x in daemons)}",
+            f"  ready in {time.perf_counter() - t:.1f} s: "
+            f"robots {', '.join(x.robot for x in daemons)}",
             flush=True,
         )
         res = _evaluate_one(cfg, ckpt, d, m, via_daemon=True, robots=[x.robot for x in daemons])
@@ -705,8 +692,8 @@ def run(cfg: DemoConfig) -> dict:
         stage_export_check(runs)
 
         _banner(
-            f"5/6 evaluate closed loop: {cfg.eval_episodes} held-out episodes each, execute {cfg.execute} of "
-            f"each chunk"
+            f"5/6 evaluate closed loop: {cfg.eval_episodes} held-out episodes each, "
+            f"execute {cfg.execute} of each chunk"
         )
         t = time.perf_counter()
         evals = stage_evaluate(cfg, cache, runs, caps, prebuild)
@@ -725,7 +712,8 @@ def run(cfg: DemoConfig) -> dict:
         json.dump(results, f, indent=2)
     print(
         f"\ntotal {timings['total_s'] / 60:.1f} min (record {timings['record_s']:.0f} s, train "
-        f"{timings['train_s'] / 60:.1f} min, eval {timings['eval_s']:.0f} s); results, plots and a GIF in {out}/"
+        f"{timings['train_s'] / 60:.1f} min, eval {timings['eval_s']:.0f} s); "
+        f"results, plots and a GIF in {out}/"
     )
     return results
 

@@ -24,10 +24,16 @@ except ImportError as exc:  # pragma: no cover - only without the native module
         "build it with `make setup` (maturin develop) or `pip install py-robottt`"
     ) from exc
 
+# The engine's exception tree (robottt.EngineError ⊃ EpisodeLogError ⊃ ...), for callers
+# that import them from here.
 EpisodeLogError = _engine.EpisodeLogError
 NotAnEpisodeLogError = _engine.NotAnEpisodeLogError
+UnsupportedLogVersionError = _engine.UnsupportedLogVersionError
 CorruptLogError = _engine.CorruptLogError
+LogLimitError = _engine.LogLimitError
 LogInputError = _engine.LogInputError
+LogIoError = _engine.LogIoError
+WriterClosedError = _engine.WriterClosedError
 
 PathLike = Union[str, Path]
 

@@ -1,4 +1,5 @@
-"""Export a training checkpoint to the engine's ``model.safetensors`` (docs/design.md §5, docs/checkpoint.md).
+"""Export a training checkpoint to the engine's ``model.safetensors`` (docs/design.md §5,
+docs/checkpoint.md).
 
     python -m robottt.export runs/NAME/ckpt.pt runs/NAME/model.safetensors
 
@@ -112,11 +113,9 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
     model), and otherwise on every missing, unexpected, wrongly typed or shaped tensor and
     every tensor with NaN/Inf, all listed in one message.
     """
-    import torch
     from safetensors import SafetensorError, safe_open
 
-    from robottt.data.windows import validate_normalization
-    from robottt.model import PolicyConfig, RoboTTTPolicy
+    from robottt.model import RoboTTTPolicy
 
     path = Path(path)
     if not path.is_file():
@@ -127,7 +126,6 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
         raise ValueError(f"{str(path)!r} is not a readable safetensors file: {e}") from e
     with handle as f:
         meta = dict(f.metadata() or {})
-        problems = []
         version = meta.get(KEY_VERSION)
         if version is None:
             raise ValueError(
@@ -135,35 +133,11 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
             )
         if version != str(FORMAT_VERSION):
             raise ValueError(
-                f"{str(path)!r}: unknown {KEY_VERSION} {version!r}; this version of robottt reads {FORMAT_VERSION}"
+                f"{str(path)!r}: unknown {KEY_VERSION} {version!r}; "
+                f"this version of robottt reads {FORMAT_VERSION}"
             )
-        config = normalization = None
-        try:
-            config = PolicyConfig.from_json(meta[KEY_CONFIG])
-        except KeyError:
-            problems.append(f"metadata lacks {KEY_CONFIG!r}")
-        except (ValueError, TypeError) as e:
-            problems.append(f"{KEY_CONFIG} is invalid: {e}")
-        try:
-            normalization = json.loads(meta[KEY_NORMALIZATION])
-            if config is not None:
-                validate_normalization(normalization, config.state_dim, config.action_dim)
-        except KeyError:
-            problems.append(f"metadata lacks {KEY_NORMALIZATION!r}")
-        except ValueError as e:
-            problems.append(f"{KEY_NORMALIZATION} is invalid: {e}")
-        try:
-            cams = json.loads(meta[KEY_CAMERAS])
-            if not isinstance(cams, list) or not all(isinstance(c, str) for c in cams):
-                problems.append(f"{KEY_CAMERAS} must be a JSON list of strings")
-            elif config is not None and len(cams) != config.n_cams:
-                problems.append(
-                    f"{KEY_CAMERAS} names {len(cams)} cameras, config has n_cams = {config.n_cams}"
-                )
-        except KeyError:
-            problems.append(f"metadata lacks {KEY_CAMERAS!r}")
-        except ValueError as e:
-            problems.append(f"{KEY_CAMERAS} is not JSON: {e}")
+        problems = []
+        config, normalization = _read_config_metadata(meta, problems)
         if problems:
             raise ValueError(f"{str(path)!r}: invalid metadata: " + "; ".join(problems))
 
@@ -172,19 +146,7 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
         present = set(f.keys())
         missing = sorted(set(expected) - present)
         unexpected = sorted(present - set(expected))
-        loaded = {}
-        for name in sorted(present & set(expected)):
-            t = f.get_tensor(name)
-            want = tuple(expected[name].shape)
-            if t.dtype != torch.float32:
-                problems.append(
-                    f"{name}: dtype {str(t.dtype).replace('torch.', '')}, expected float32"
-                )
-            if tuple(t.shape) != want:
-                problems.append(f"{name}: shape {list(t.shape)}, expected {list(want)}")
-            elif t.is_floating_point() and not torch.isfinite(t).all():
-                problems.append(f"{name}: has NaN/Inf")
-            loaded[name] = t
+        loaded = _read_tensors(f, expected, sorted(present & set(expected)), problems)
     if missing:
         problems.append(f"missing tensors: {missing}")
     if unexpected:
@@ -196,6 +158,61 @@ def load_safetensors(path: Union[str, Path], device: str = "cpu"):
         )
     policy.load_state_dict(loaded, strict=True)
     return policy.to(device).eval()
+
+
+def _read_config_metadata(meta: dict, problems: list) -> tuple:
+    """The config and normalization of a checkpoint's metadata, and its camera names
+    checked; every problem appended to ``problems`` (docs/checkpoint.md)."""
+    from robottt.data.windows import validate_normalization
+    from robottt.model import PolicyConfig
+
+    config = normalization = None
+    try:
+        config = PolicyConfig.from_json(meta[KEY_CONFIG])
+    except KeyError:
+        problems.append(f"metadata lacks {KEY_CONFIG!r}")
+    except (ValueError, TypeError) as e:
+        problems.append(f"{KEY_CONFIG} is invalid: {e}")
+    try:
+        normalization = json.loads(meta[KEY_NORMALIZATION])
+        if config is not None:
+            validate_normalization(normalization, config.state_dim, config.action_dim)
+    except KeyError:
+        problems.append(f"metadata lacks {KEY_NORMALIZATION!r}")
+    except ValueError as e:
+        problems.append(f"{KEY_NORMALIZATION} is invalid: {e}")
+    try:
+        cams = json.loads(meta[KEY_CAMERAS])
+        if not isinstance(cams, list) or not all(isinstance(c, str) for c in cams):
+            problems.append(f"{KEY_CAMERAS} must be a JSON list of strings")
+        elif config is not None and len(cams) != config.n_cams:
+            problems.append(
+                f"{KEY_CAMERAS} names {len(cams)} cameras, config has n_cams = {config.n_cams}"
+            )
+    except KeyError:
+        problems.append(f"metadata lacks {KEY_CAMERAS!r}")
+    except ValueError as e:
+        problems.append(f"{KEY_CAMERAS} is not JSON: {e}")
+    return config, normalization
+
+
+def _read_tensors(f, expected: dict, names: list, problems: list) -> dict:
+    """The tensors ``names`` of an open safetensors file, each checked against the model's
+    (dtype float32, shape, finite); every problem appended to ``problems``."""
+    import torch
+
+    loaded = {}
+    for name in names:
+        t = f.get_tensor(name)
+        want = tuple(expected[name].shape)
+        if t.dtype != torch.float32:
+            problems.append(f"{name}: dtype {str(t.dtype).replace('torch.', '')}, expected float32")
+        if tuple(t.shape) != want:
+            problems.append(f"{name}: shape {list(t.shape)}, expected {list(want)}")
+        elif t.is_floating_point() and not torch.isfinite(t).all():
+            problems.append(f"{name}: has NaN/Inf")
+        loaded[name] = t
+    return loaded
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -153,3 +153,23 @@ def test_spin_us_is_checked_and_a_spinning_client_still_times_out():
         assert c.spin_us == 50_000
         with pytest.raises(rc.DaemonTimeout):
             c.step({"images": np.zeros((1, 2, 2, 3), np.uint8), "state": np.zeros(14, np.float32)})
+
+
+def test_wire_format_comes_from_the_rust_side():
+    from robottt import _engine
+
+    wire = _engine.wire_format()
+    assert rc.STATE_CAPACITY == wire["constants"]["STATE_CAPACITY"] == 32
+    assert rc.REASONS == wire["reasons"] and rc.REASONS[0] == "ok"
+    assert wire["layouts"]["ObservationHeader"]["size"] == ctypes.sizeof(rc.ObservationHeader)
+    assert wire["layouts"]["ControlResponse"]["offsets"]["message"] == 56
+    assert (rc.CMD_RESET, rc.CMD_STATS) == (1, 5)
+
+
+def test_a_struct_that_drifted_from_the_wire_format_is_refused():
+    class ActionHeader(ctypes.Structure):
+        _fields_ = [("seq", ctypes.c_uint64), ("observation_seq", ctypes.c_uint32)]
+
+    with pytest.raises(ImportError, match="ActionHeader does not match"):
+        rc._check_layouts((ActionHeader,))
+    rc._check_layouts((rc.ActionHeader, rc.ControlRequest))

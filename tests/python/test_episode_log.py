@@ -2,11 +2,9 @@
 truncated files and bad input."""
 
 import os
-import shutil
 
 import numpy as np
 import pytest
-
 from robottt.data import Episode
 
 episode_log = pytest.importorskip("robottt.episode_log", reason="native module not built")

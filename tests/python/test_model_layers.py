@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 
 from robottt.model import PolicyConfig, tokenize, tokenize_batch  # noqa: E402
 from robottt.model import flow_matching as fm  # noqa: E402
-from robottt.model.state import TTTLinearState, TTTMLPState  # noqa: E402
+from robottt.model.state import TTTLinearState  # noqa: E402
 from robottt.model.ttt_linear import TTTLinear, ttt_linear_hand_grad  # noqa: E402
 from robottt.model.ttt_mlp import TTTMLP, ttt_mlp_hand_grad  # noqa: E402
 

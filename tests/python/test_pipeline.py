@@ -15,14 +15,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
+# robottt is imported only after MUJOCO_GL is set (MuJoCo reads it on import) and torch
+# was found (the whole module is skipped without it), hence the noqa: E402 below.
 from robottt.demo import MIXERS, DemoConfig, _key, data_spec, run, train_args  # noqa: E402
-from robottt.rollout.serve import (
+from robottt.rollout.serve import (  # noqa: E402
     DaemonUnavailable,
     ServeProcess,
     build_in_background,
     repo_root,
     serve_binary,
-)  # noqa: E402,E501
+)
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +152,8 @@ def test_demo_pipeline_end_to_end_and_cached(serve_exe, tmp_path, capsys, monkey
     for name in ("training_curves.png", "success.png", "sample_ttt_mlp.gif"):
         assert (out / name).stat().st_size > 0, name
 
-    # Both checkpoints differ (two mixers), and the second run reuses data, checkpoints, evaluations.
+    # Both checkpoints differ (two mixers), and the second run reuses data, checkpoints,
+    # evaluations.
     ckpts = [saved["policies"][m]["checkpoint"] for m in MIXERS]
     assert ckpts[0] != ckpts[1]
     mtimes = [os.stat(c).st_mtime_ns for c in ckpts]

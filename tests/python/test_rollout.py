@@ -10,12 +10,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
-from robottt.rollout import (
+# robottt is imported only after MUJOCO_GL is set (MuJoCo reads it on import) and torch
+# was found (the whole module is skipped without it), hence the noqa: E402 below.
+from robottt.rollout import (  # noqa: E402
     ChunkExecutor,
     DriverUnavailable,
     evaluate,
     format_table,
-    make_driver,  # noqa: E402
+    make_driver,
     resolve_engine,
     run_episode,
     summarize,
@@ -282,7 +284,7 @@ def test_fixed_layout_hides_the_cue_from_a_memoryless_policy():
             cues.add(e.layout.cue)
             pads.append(e.layout.pads.copy())
             firsts.append(obs["images"])
-            for t in range(FAST["cue_steps"] + FAST["delay_steps"]):
+            for _t in range(FAST["cue_steps"] + FAST["delay_steps"]):
                 a = yam.home_action()
                 a[0 if e.layout.cue < 2 else 7] += 0.2 * (
                     e.layout.cue + 1

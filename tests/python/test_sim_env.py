@@ -4,7 +4,6 @@ import time
 
 import numpy as np
 import pytest
-
 from robottt.data import SOURCES, Episode
 from robottt.sim import make, yam
 from robottt.sim.record import record, record_episode

@@ -3,7 +3,6 @@
 import mujoco
 import numpy as np
 import pytest
-
 from robottt.sim import assets, yam
 from robottt.sim.urdf import UrdfModel
 
@@ -68,8 +67,8 @@ def test_urdf_names_limits_and_masses():
     np.testing.assert_allclose(np.degrees(hi[:6]), [180, 210, 180, 90, 90, 120], atol=0.05)
     model = mujoco.MjModel.from_xml_path(str(assets.MJCF_PATH))
     arm_mass = sum(
-        model.body(f"left_{l}").mass[0]
-        for l in ("base", "link1", "link2", "link3", "link4", "link5")
+        model.body(f"left_{link}").mass[0]
+        for link in ("base", "link1", "link2", "link3", "link4", "link5")
     )
     assert arm_mass == pytest.approx(4.292, abs=1e-3)
 

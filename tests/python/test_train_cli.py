@@ -1,4 +1,5 @@
-"""The training entry point: CLI outputs, checkpoint/resume, torchrun data parallelism, export CLI."""
+"""The training entry point: CLI outputs, checkpoint/resume, torchrun data parallelism,
+export CLI."""
 
 import json
 import os
@@ -8,13 +9,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from safetensors.torch import load_file
-
 from robottt.export import load_safetensors
 from robottt.train.checkpoint import load_checkpoint
 from robottt.train.cue_memory import CPU_OVERRIDES
 from robottt.train.loop import TrainConfig, train
 from robottt.train.metrics import COLUMNS, read_jsonl
+from safetensors.torch import load_file
 
 torch.set_num_threads(1)
 

@@ -1,11 +1,11 @@
-"""Training data: the cue-memory generator, sample builders, window sampler, normalization, loader."""
+"""Training data: the cue-memory generator, sample builders, window sampler, normalization,
+loader."""
 
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-
 from robottt.data.dataset import load_episode_dir
 from robottt.data.episode import SOURCES, Episode
 from robottt.data.synthetic import (

@@ -5,8 +5,6 @@ import json
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import load_file, save_file
-
 from robottt.data.synthetic import cue_memory_dataset
 from robottt.data.windows import normalization_stats
 from robottt.export import (
@@ -22,6 +20,7 @@ from robottt.export import (
 )
 from robottt.model import PolicyConfig, RoboTTTPolicy
 from robottt.train.cue_memory import CPU_OVERRIDES
+from safetensors.torch import load_file, save_file
 
 torch.set_num_threads(1)
 

@@ -1,14 +1,15 @@
-"""Learning check on the cue-memory task (T = 32): memory learns it, no memory cannot.
+r"""Learning check on the cue-memory task (T = 32): memory learns it, no memory cannot.
 
 Slow (minutes on a shared 2-core CPU). The same run from the command line:
 
-    python -m robottt.train.cue_memory --mixer ttt_mlp --steps 300 --go-steps 16 --gate-init 0.5 --out runs/cue-ttt
-    python -m robottt.train.cue_memory --mixer none    --steps 300 --go-steps 16 --gate-init 0.5 --out runs/cue-none
+    python -m robottt.train.cue_memory --mixer ttt_mlp --steps 300 --go-steps 16 \
+        --gate-init 0.5 --out runs/cue-ttt
+    python -m robottt.train.cue_memory --mixer none    --steps 300 --go-steps 16 \
+        --gate-init 0.5 --out runs/cue-none
 """
 
 import pytest
 import torch
-
 from robottt.train.cue_memory import run
 
 torch.set_num_threads(1)
@@ -33,8 +34,10 @@ def test_cue_memory_ttt_mlp_remembers_none_cannot(tmp_path):
     none = run("none", out=str(tmp_path / "none"), **BUDGET)
     for r in (ttt, none):
         print(
-            f"{r['mixer']}: final loss {r['final_loss']:.4f} (mean of last 10 {r['mean_loss_last10']:.4f}), "
-            f"held-out accuracy {r['accuracy']:.3f} {r['correct_per_cue']}, train {r['train_s']:.0f} s, "
+            f"{r['mixer']}: final loss {r['final_loss']:.4f} "
+            f"(mean of last 10 {r['mean_loss_last10']:.4f}), "
+            f"held-out accuracy {r['accuracy']:.3f} {r['correct_per_cue']}, "
+            f"train {r['train_s']:.0f} s, "
             f"eval {r['eval_s']:.0f} s"
         )
     assert ttt["accuracy"] >= 0.9

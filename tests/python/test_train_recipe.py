@@ -9,7 +9,6 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from robottt.data.synthetic import cue_memory_dataset
 from robottt.data.windows import WindowSampler, normalization_stats, video_imitation_sample
 from robottt.model import PolicyConfig, RoboTTTPolicy, tokenize
@@ -142,7 +141,8 @@ def test_tbptt_w0_gets_gradient_and_loss_is_window_mean():
 
 
 class _SavedTensorPeak:
-    """Peak bytes of tensors held by autograd graphs (saved for backward), deduplicated by storage."""
+    """Peak bytes of tensors held by autograd graphs (saved for backward), deduplicated by
+    storage."""
 
     def __init__(self):
         self.live, self.peak, self.refs = 0, 0, {}
@@ -198,7 +198,8 @@ def test_tbptt_peak_graph_memory_depends_on_segment_not_window():
     assert no_cut >= 3 * short  # the measure does see the graph grow with the segment
 
 
-_RSS_SCRIPT = r"""
+_RSS_SCRIPT = (
+    r"""
 import json, resource, sys, numpy as np, torch
 torch.set_num_threads(1)
 from robottt.data.synthetic import cue_memory_dataset
@@ -213,12 +214,14 @@ cfg = PolicyConfig.preset("tiny", mixer="ttt_mlp")
 eps, _ = cue_memory_dataset(4, T, image_size=cfg.image_size)
 policy = RoboTTTPolicy(cfg, normalization_stats(eps))
 sampler = WindowSampler(eps, T, cfg.horizon)
-batch = draw_batch(sampler, B, cfg, np.random.default_rng(0), torch.Generator().manual_seed(0), tokenize, shared_tau=False)
+batch = draw_batch(sampler, B, cfg, np.random.default_rng(0), """
+    r"""torch.Generator().manual_seed(0), tokenize, shared_tau=False)
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 train_window(policy, batch, segment=S, n_supervised_total=n_supervised(batch))
 after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({"T": T, "S": S, "maxrss_before_kib": before, "maxrss_kib": after}))
 """
+)
 
 
 @pytest.mark.slow

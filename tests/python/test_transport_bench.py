@@ -21,15 +21,15 @@ def test_parses_the_rust_clients_lines_as_printed_by_transport_rs():
     src = (ROOT / "crates" / "robottt-serve" / "benches" / "transport.rs").read_text()
     # The format string of transport.rs, so a change to it breaks this test.
     assert (
-        '"iceoryx2 round trip, Rust client, spin daemon {spin_us} us client {client_spin_us} us, n={}: '
-        'p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us ({:.1} s, {:.2} s CPU)"'
+        '"iceoryx2 round trip, Rust client, spin daemon {spin_us} us client {client_spin_us} us, '
+        'n={}: p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us ({:.1} s, {:.2} s CPU)"'
     ) in src
     out = (
         "warming up\n"
-        "iceoryx2 round trip, Rust client, spin daemon 0 us client 0 us, n=19500: p50 121.8 us, p90 300.2 us, "
-        "p99 530.7 us, max 2210.0 us (3.1 s, 2.93 s CPU)\n"
-        "iceoryx2 round trip, Rust client, spin daemon 200 us client 0 us, n=19500: p50 16.1 us, p90 20.0 us, "
-        "p99 54.9 us, max 812.4 us (0.4 s, 0.78 s CPU)\n"
+        "iceoryx2 round trip, Rust client, spin daemon 0 us client 0 us, n=19500: "
+        "p50 121.8 us, p90 300.2 us, p99 530.7 us, max 2210.0 us (3.1 s, 2.93 s CPU)\n"
+        "iceoryx2 round trip, Rust client, spin daemon 200 us client 0 us, n=19500: "
+        "p50 16.1 us, p90 20.0 us, p99 54.9 us, max 812.4 us (0.4 s, 0.78 s CPU)\n"
     )
     runs = load_bench().parse_rust_lines(out)
     assert list(runs) == ["0", "200:0"]  # keys as --spin-us spells them

@@ -1,13 +1,12 @@
 """The wheel installs into a clean venv and runs without torch: `maturin build --release`,
 `python -m venv`, `pip install --no-deps` the wheel (+ numpy), then load and step a
-checkpoint written with the safetensors package. It reuses the release build of `make setup`, so it runs in the default suite."""
+checkpoint written with the safetensors package. It reuses the release build of
+`make setup`, so it runs in the default suite."""
 
 import os
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -8,78 +8,15 @@ use std::sync::Mutex;
 use numpy::{
     PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray4, PyUntypedArrayMethods,
 };
-use pyo3::create_exception;
-use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use robottt::robot_io::Error as IoError;
+
+use crate::errors::{CorruptLogError, EpisodeLogError, LogInputError, log_to_py as to_py};
 use robottt::robot_io::log::{
     self, EpisodeMeta, EpisodeWriter, ImageRef, Outcome, Source, StepFlags, StepRecord,
     WriterOptions,
 };
-
-create_exception!(
-    _engine,
-    EpisodeLogError,
-    PyRuntimeError,
-    "An episode log could not be written or read."
-);
-create_exception!(
-    _engine,
-    NotAnEpisodeLogError,
-    EpisodeLogError,
-    "The file is not a RoboTTT episode log."
-);
-create_exception!(
-    _engine,
-    UnsupportedLogVersionError,
-    EpisodeLogError,
-    "The log's format_version is not supported."
-);
-create_exception!(
-    _engine,
-    CorruptLogError,
-    EpisodeLogError,
-    "The log is damaged (beyond a clean truncation)."
-);
-create_exception!(
-    _engine,
-    LogLimitError,
-    EpisodeLogError,
-    "A length in the log is over its bound."
-);
-create_exception!(
-    _engine,
-    LogInputError,
-    EpisodeLogError,
-    "A step does not match the episode metadata."
-);
-create_exception!(
-    _engine,
-    LogIoError,
-    EpisodeLogError,
-    "The file system refused a read or write."
-);
-create_exception!(
-    _engine,
-    WriterClosedError,
-    EpisodeLogError,
-    "The episode writer was already finished."
-);
-
-/// Maps each core error kind to its own Python exception class.
-fn to_py(e: IoError) -> PyErr {
-    let msg = e.to_string();
-    match e {
-        IoError::Io { .. } | IoError::Read(_) | IoError::McapWrite(_) => LogIoError::new_err(msg),
-        IoError::NotAnEpisodeLog(_) => NotAnEpisodeLogError::new_err(msg),
-        IoError::UnsupportedVersion { .. } => UnsupportedLogVersionError::new_err(msg),
-        IoError::Limit { .. } => LogLimitError::new_err(msg),
-        IoError::InvalidInput(_) => LogInputError::new_err(msg),
-        IoError::WriterClosed => WriterClosedError::new_err(msg),
-        _ => CorruptLogError::new_err(msg),
-    }
-}
 
 /// Streaming writer of one episode log: `write_step` per control step, then `finish`.
 #[pyclass(name = "EpisodeLogWriter", module = "robottt._engine")]
@@ -288,23 +225,8 @@ fn recover_episode<'py>(
 
 /// Adds this module's classes and functions to `robottt._engine`.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    let py = m.py();
     m.add_class::<PyEpisodeWriter>()?;
     m.add_function(wrap_pyfunction!(read_episode_raw, m)?)?;
     m.add_function(wrap_pyfunction!(recover_episode, m)?)?;
-    m.add("EpisodeLogError", py.get_type::<EpisodeLogError>())?;
-    m.add(
-        "NotAnEpisodeLogError",
-        py.get_type::<NotAnEpisodeLogError>(),
-    )?;
-    m.add(
-        "UnsupportedLogVersionError",
-        py.get_type::<UnsupportedLogVersionError>(),
-    )?;
-    m.add("CorruptLogError", py.get_type::<CorruptLogError>())?;
-    m.add("LogLimitError", py.get_type::<LogLimitError>())?;
-    m.add("LogInputError", py.get_type::<LogInputError>())?;
-    m.add("LogIoError", py.get_type::<LogIoError>())?;
-    m.add("WriterClosedError", py.get_type::<WriterClosedError>())?;
     Ok(())
 }

@@ -5,12 +5,15 @@ use pyo3::prelude::*;
 mod episode_log;
 mod errors;
 mod policy;
+mod wire;
 
 /// The native module.
 #[pymodule]
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    errors::register(m)?;
     policy::register(m)?;
     episode_log::register(m)?;
+    wire::register(m)?;
     Ok(())
 }

@@ -235,7 +235,6 @@ impl PyPolicy {
 
 /// Adds this module's classes and functions to `robottt._engine`.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    crate::errors::register(m)?;
     m.add_class::<PyPolicy>()?;
     Ok(())
 }

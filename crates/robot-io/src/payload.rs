@@ -78,8 +78,8 @@ impl Reason {
         self as u32
     }
 
-    /// The reason of a wire code; `None` for an unknown one.
-    pub fn from_code(code: u32) -> Option<Reason> {
+    /// Every reason, in code order.
+    pub const ALL: [Reason; 14] = {
         use Reason::*;
         [
             Ok,
@@ -97,8 +97,31 @@ impl Reason {
             ActionShapeInvalid,
             UnknownStatus,
         ]
-        .into_iter()
-        .find(|r| r.code() == code)
+    };
+
+    /// The reason of a wire code; `None` for an unknown one.
+    pub fn from_code(code: u32) -> Option<Reason> {
+        Self::ALL.into_iter().find(|r| r.code() == code)
+    }
+
+    /// The reason's identifier in snake case (`state_dim_mismatch`), as clients name it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Reason::Ok => "ok",
+            Reason::Stale => "stale",
+            Reason::StateDimOverCapacity => "state_dim_over_capacity",
+            Reason::StateDimMismatch => "state_dim_mismatch",
+            Reason::ImageShapeOutOfBounds => "image_shape_out_of_bounds",
+            Reason::ImageShapeMismatch => "image_shape_mismatch",
+            Reason::PayloadLengthMismatch => "payload_length_mismatch",
+            Reason::NonFiniteState => "non_finite_state",
+            Reason::UnknownFlags => "unknown_flags",
+            Reason::OutOfOrder => "out_of_order",
+            Reason::PolicyError => "policy_error",
+            Reason::NotReady => "not_ready",
+            Reason::ActionShapeInvalid => "action_shape_invalid",
+            Reason::UnknownStatus => "unknown_status",
+        }
     }
 }
 
@@ -714,6 +737,11 @@ mod tests {
             assert_eq!(Reason::from_code(code).map(Reason::code), Some(code));
         }
         assert_eq!(Reason::from_code(14), None);
+        let names: std::collections::HashSet<_> = Reason::ALL.iter().map(|r| r.name()).collect();
+        assert_eq!(names.len(), Reason::ALL.len(), "reason names are distinct");
+        for (i, r) in Reason::ALL.iter().enumerate() {
+            assert_eq!(r.code() as usize, i, "ALL is in code order");
+        }
     }
 
     #[test]

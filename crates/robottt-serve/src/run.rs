@@ -130,6 +130,69 @@ fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> Error {
     }
 }
 
+/// The `ready` line: what is served, and where.
+fn ready_line(cfg: &ServeConfig, shape: &Shape, names: &ServiceNames) -> String {
+    format!(
+        "ready: robot {} ({} policy), observations {} cameras {}x{} state_dim {}, chunks {}x{}, \
+         spin {} us, services {}, {}, {}",
+        cfg.robot,
+        match &cfg.policy {
+            PolicyChoice::Checkpoint(_) => "checkpoint",
+            PolicyChoice::Null { .. } => "null",
+        },
+        shape.spec.n_cams,
+        shape.spec.height,
+        shape.spec.width,
+        shape.spec.state_dim,
+        shape.horizon,
+        shape.action_dim,
+        cfg.spin_ns / 1_000,
+        names.observation,
+        names.action,
+        names.control,
+    )
+}
+
+/// Serves every observation and control request waiting now (each observation gets
+/// exactly one answer through `publish`), then reports the errors they left.
+fn drain<C: Clock>(
+    daemon: &mut Daemon<C>,
+    observations: &ObservationReceiver,
+    control: &ControlServer,
+    publish: &mut crate::daemon::Publish<'_>,
+    report: &mut dyn FnMut(&str),
+) {
+    // Drop the wake-ups first, then take every sample: one that arrives after the
+    // drain wakes the next wait.
+    if let Err(e) = observations.listener().try_wait(|_| {}) {
+        report(&format!("draining observation events: {e:?}"));
+    }
+    loop {
+        match observations.try_receive() {
+            Ok(Some(sample)) => {
+                let t_recv = daemon.clock().now_ns();
+                daemon.handle_observation(sample.user_header(), sample.payload(), t_recv, publish);
+            }
+            Ok(None) => break,
+            Err(e) => {
+                report(&format!("receiving an observation: {e}"));
+                break;
+            }
+        }
+    }
+    if let Err(e) = control.serve_pending(|req| daemon.handle_control(req)) {
+        report(&format!("control service: {e}"));
+    }
+    if let Some(e) = daemon.take_error() {
+        report(&e);
+    }
+    if let Some(e) = daemon.logger().and_then(|l| l.counters().take_error()) {
+        report(&format!(
+            "episode log: {e} (log records are dropped, actions are not)"
+        ));
+    }
+}
+
 /// Serves until SIGINT/SIGTERM; `report` receives every line for stderr.
 pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<()> {
     let clock = SystemMonotonic;
@@ -158,25 +221,7 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<()> {
 
     let stats_every = cfg.stats_every_s.map(|s| (s * 1e9) as u64);
     let mut next_stats = stats_every.map(|p| daemon.clock().now_ns().saturating_add(p));
-    report(&format!(
-        "ready: robot {} ({} policy), observations {} cameras {}x{} state_dim {}, chunks {}x{}, \
-         spin {} us, services {}, {}, {}",
-        cfg.robot,
-        match &cfg.policy {
-            PolicyChoice::Checkpoint(_) => "checkpoint",
-            PolicyChoice::Null { .. } => "null",
-        },
-        shape.spec.n_cams,
-        shape.spec.height,
-        shape.spec.width,
-        shape.spec.state_dim,
-        shape.horizon,
-        shape.action_dim,
-        cfg.spin_ns / 1_000,
-        names.observation,
-        names.action,
-        names.control,
-    ));
+    report(&ready_line(cfg, &shape, &names));
 
     let mut publish = |h: &robot_io::payload::ActionHeader, chunk: &[f32]| {
         actions.send(h, chunk).map(|_| ()).map_err(Error::from)
@@ -207,40 +252,7 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<()> {
         if result == WaitSetRunResult::TerminationRequest {
             break;
         }
-        // Drop the wake-ups first, then take every sample: one that arrives after the
-        // drain wakes the next wait.
-        if let Err(e) = observations.listener().try_wait(|_| {}) {
-            report(&format!("draining observation events: {e:?}"));
-        }
-        loop {
-            match observations.try_receive() {
-                Ok(Some(sample)) => {
-                    let t_recv = daemon.clock().now_ns();
-                    daemon.handle_observation(
-                        sample.user_header(),
-                        sample.payload(),
-                        t_recv,
-                        &mut publish,
-                    );
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    report(&format!("receiving an observation: {e}"));
-                    break;
-                }
-            }
-        }
-        if let Err(e) = control.serve_pending(|req| daemon.handle_control(req)) {
-            report(&format!("control service: {e}"));
-        }
-        if let Some(e) = daemon.take_error() {
-            report(&e);
-        }
-        if let Some(e) = daemon.logger().and_then(|l| l.counters().take_error()) {
-            report(&format!(
-                "episode log: {e} (log records are dropped, actions are not)"
-            ));
-        }
+        drain(&mut daemon, &observations, &control, &mut publish, report);
         if let (Some(t), Some(p)) = (next_stats, stats_every) {
             let now = daemon.clock().now_ns();
             if now >= t {

@@ -135,6 +135,8 @@ fn null_policy_spinning_on_both_sides() {
 }
 
 /// The null-policy test with `daemon_args` added and the client spinning `client_spin_ns`.
+// One scenario read top to bottom (tests and benches are exempt from the length bound).
+#[allow(clippy::too_many_lines)]
 fn null_policy_case(daemon_args: &[&str], client_spin_ns: u64) {
     let robot = unique("null");
     let logs = tmpdir("null-logs");

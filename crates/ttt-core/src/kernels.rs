@@ -3,10 +3,11 @@
 //!
 //! Why not faer alone: the step's products are thin (21 head tokens, 240 VL tokens) and
 //! faer packs an operand on every call; with the weights constant, that packing was 22% of
-//! a `small` step (perf, docs/architecture.md "Where the step's time goes"). These kernels
-//! read row-major operands in place: `C = α·A·B (+ C)` with `B` and `C` rows contiguous
-//! and `A` at any strides (its elements are broadcast one at a time), register tiles of
-//! 6 rows × 2 vectors. `Linear` stores `Wᵀ` once at load so that `x Wᵀ` is this shape.
+//! a `small` step (perf, docs/benchmarks.md "Where the step's time goes"). These kernels
+//! compute `C = α·A·B (+ C)` with `A` at any strides (its elements are broadcast one at a
+//! time) and `B` either row-major in place or a [`PackedMatrix`] (the weights, packed once
+//! at load into column panels of [`PANEL`]). Register tiles: AVX-512, 4 rows × 6 vectors
+//! (96 columns) or 7 × 3 when that wastes fewer rows; AVX2, 6 rows × 2 vectors.
 //!
 //! The elementwise kernels (`exp`, `gelu_tanh`, its derivative, softmax) are plain Rust
 //! compiled three times (AVX-512F / AVX2+FMA / baseline) so LLVM vectorizes them; `exp`

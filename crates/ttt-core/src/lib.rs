@@ -9,6 +9,7 @@
 
 pub mod activation;
 pub mod attention;
+pub mod bytes;
 pub mod error;
 pub mod gate;
 pub mod gdn;

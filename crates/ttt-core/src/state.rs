@@ -20,6 +20,7 @@
 //! `W1, b1, W2, b2` (ttt_mlp), `S [nh,d,d]` (gdn), `k_cache, v_cache [nh,L,d]`
 //! (kv_attention).
 
+use crate::bytes::ByteReader;
 use crate::error::{Error, Result};
 use crate::mixer::MixerKind;
 use crate::tensor::Matrix;
@@ -485,37 +486,6 @@ pub struct FastWeightState {
     pub layers: Vec<MixerState>,
 }
 
-struct Reader<'a> {
-    b: &'a [u8],
-    pos: usize,
-}
-
-impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
-        let end = self.pos.checked_add(n).filter(|&e| e <= self.b.len());
-        let Some(end) = end else {
-            return Err(Error::State(format!(
-                "snapshot truncated reading {what} at byte {} (length {})",
-                self.pos,
-                self.b.len()
-            )));
-        };
-        let s = &self.b[self.pos..end];
-        self.pos = end;
-        Ok(s)
-    }
-    fn u32(&mut self, what: &str) -> Result<u32> {
-        let s = self.take(4, what)?;
-        Ok(u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
-    }
-    fn u64(&mut self, what: &str) -> Result<u64> {
-        let s = self.take(8, what)?;
-        let mut a = [0u8; 8];
-        a.copy_from_slice(s);
-        Ok(u64::from_le_bytes(a))
-    }
-}
-
 /// One parsed snapshot tensor.
 type SnapTensor = (String, Vec<usize>, Vec<f32>);
 
@@ -541,7 +511,7 @@ impl FastWeightState {
     /// snapshot whose layer count, mixer kinds or tensor shapes differ from this state's
     /// (a KV cache may hold any number of tokens), naming both.
     pub fn restore(&mut self, bytes: &[u8]) -> Result<()> {
-        let mut r = Reader { b: bytes, pos: 0 };
+        let mut r = ByteReader::new(bytes);
         if r.take(8, "magic")? != SNAPSHOT_MAGIC {
             return Err(Error::State(
                 "not a fast-weight snapshot (bad magic)".into(),
@@ -619,12 +589,7 @@ impl FastWeightState {
             }
             parsed.push((steps, tensors));
         }
-        if r.pos != bytes.len() {
-            return Err(Error::State(format!(
-                "snapshot has {} trailing byte(s)",
-                bytes.len() - r.pos
-            )));
-        }
+        r.finish()?;
         for (layer, (steps, tensors)) in self.layers.iter_mut().zip(parsed) {
             layer.steps = steps;
             if let Some(kv) = &mut layer.kv {

@@ -382,6 +382,8 @@ mod tests {
     }
 
     #[test]
+    // One scenario read top to bottom (tests and benches are exempt from the length bound).
+    #[allow(clippy::too_many_lines)]
     fn state_after_step_is_w_minus_mean_of_per_token_updates() {
         // Running the update on each token alone (n = 1, scale η_i) gives the per-token
         // update Δ_i; the step's update with all n tokens must be (1/n) Σ Δ_i, and the

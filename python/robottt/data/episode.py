@@ -74,7 +74,8 @@ class Episode:
             problems.append(f"images must be [T, n_cams, H, W, 3], got {self.images.shape}")
         elif self.images.shape[1] != len(self.camera_names):
             problems.append(
-                f"images have {self.images.shape[1]} cameras but camera_names has {len(self.camera_names)}"
+                f"images have {self.images.shape[1]} cameras "
+                f"but camera_names has {len(self.camera_names)}"
             )
         if self.state.ndim != 2:
             problems.append(f"state must be [T, state_dim], got {self.state.shape}")

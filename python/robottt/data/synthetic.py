@@ -145,7 +145,8 @@ def cue_memory_dataset(
 
 
 def classify_cue(actions: np.ndarray, action_dim: Optional[int] = None) -> int:
-    """The cue whose target is nearest (L2) to ``actions`` (``[A]`` or a chunk ``[H, A]``, averaged)."""
+    """The cue whose target is nearest (L2) to ``actions`` (``[A]`` or a chunk ``[H, A]``,
+    averaged)."""
     a = np.asarray(actions, dtype=np.float32)
     if a.ndim == 2:
         a = a.mean(axis=0)

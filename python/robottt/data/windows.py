@@ -123,7 +123,8 @@ def dagger_sample(rollout: Episode, supervise_sources: Sequence[str] = ("correct
     supervise = np.isin(rollout.source, codes) & ~context_only
     if not supervise.any():
         raise ValueError(
-            f"dagger_sample: no step has a source in {list(supervise_sources)}; nothing to learn from"
+            f"dagger_sample: no step has a source in {list(supervise_sources)}; "
+            "nothing to learn from"
         )
     return Episode(
         images=rollout.images,

@@ -120,7 +120,8 @@ class PolicyConfig:
                 problems.append(f"d_model ({self.d_model}) must be even (sinusoidal τ embedding)")
             if self.image_size % self.patch_size != 0:
                 problems.append(
-                    f"image_size ({self.image_size}) must be divisible by patch_size ({self.patch_size})"
+                    f"image_size ({self.image_size}) must be divisible by "
+                    f"patch_size ({self.patch_size})"
                 )
         if self.mixer not in MIXERS:
             problems.append(f"mixer must be one of {MIXERS}, got {self.mixer!r}")

@@ -47,7 +47,8 @@ def gated_delta_chunk(q, k, v, alpha, beta, S):
     """The same recurrence over the step's n tokens in closed form (one chunk, WY form).
 
     With γ_i = Π_{j≤i} α_j and S_i = α_i S_{i−1} + k_i δ_iᵀ,
-        δ_i = β_i (v_i − γ_i S_0ᵀ k_i − Σ_{j<i} (γ_i/γ_j)(k_iᵀ k_j) δ_j)   (a unit-triangular solve),
+        δ_i = β_i (v_i − γ_i S_0ᵀ k_i − Σ_{j<i} (γ_i/γ_j)(k_iᵀ k_j) δ_j)
+              (a unit-triangular solve),
         o_i = γ_i S_0ᵀ q_i + Σ_{j≤i} (γ_i/γ_j)(q_iᵀ k_j) δ_j,
         S_n = γ_n S_0 + Σ_j (γ_n/γ_j) k_j δ_jᵀ.
     Equal to ``gated_delta_sequential`` up to float rounding (tested). Same shapes.

@@ -35,7 +35,8 @@ class KVAttention(nn.Module):
         )
 
     def forward(self, x: torch.Tensor, state: KVState):
-        """# Shapes: x [B, n, D] → (out [B, n, D], cache with this evaluation's n entries appended)."""
+        """# Shapes: x [B, n, D] → (out [B, n, D], cache with this evaluation's n entries
+        appended)."""
         q = split_heads(self.q_proj(x), self.n_heads)
         k = split_heads(self.k_proj(x), self.n_heads).float()
         v = split_heads(self.v_proj(x), self.n_heads).float()

@@ -103,14 +103,14 @@ class RoboTTTPolicy(nn.Module):
         if self._compiled_evaluate is not None and torch.is_grad_enabled():
             try:
                 return self._compiled_evaluate(*args)
-            except (
-                Exception
-            ) as e:  # a compiler failure: fall back for good (real errors re-raise below)
+            # A compiler failure: fall back for good (real errors re-raise below).
+            except Exception as e:
                 import warnings
 
                 warnings.warn(
                     f"torch.compile of the head failed ({type(e).__name__}: {str(e)[:300]}); "
-                    "running eagerly"
+                    "running eagerly",
+                    stacklevel=2,
                 )
                 self._compiled_evaluate = None
         return self.head.evaluate(*args)
@@ -251,25 +251,42 @@ class RoboTTTPolicy(nn.Module):
             steps with supervise & valid & ~context_only (0 if there are none).
         """
         B, T = self.check_batch(batch)
-        cfg, dev = self.cfg, self.device
         if state is None:
             state = self.initial_state(B)
         if state.batch_size != B:
             raise ValueError(f"state has batch_size {state.batch_size}, batch has {B}")
-        is_first, ctx, valid = batch["is_first"], batch["context_only"], batch["valid"]
-        loss_mask = batch["supervise"] & valid & ~ctx
+        ctx = batch["context_only"]
+        loss_mask = batch["supervise"] & batch["valid"] & ~ctx
+        tau, noise, x_tau, u = self._flow_inputs(batch, shared_tau, generator)
+        cross, key_mask, hist, hv = self._encode_segment(batch, state)
+        c, tokens, cross, key_mask, advance_first = self._step_inputs(
+            batch, tau, x_tau, cross, key_mask, generator
+        )
+        v, blocks, steps = self._run_steps(batch, state, c, tokens, cross, key_mask, advance_first)
+        loss, info = self._segment_loss(v, u, loss_mask, tau)
+        return loss, info, PolicyState(blocks, hist, hv, steps)
 
+    def _flow_inputs(self, batch: dict, shared_tau: bool, generator) -> tuple:
+        """τ per step (0 on context-only steps), the noise, x_τ and the target velocity u
+        (docs/design.md §3.6; sequence action forcing, §4)."""
+        B, T = batch["is_first"].shape
+        ctx = batch["context_only"]
         tau = batch.get("tau")
         if tau is None:
-            tau = fm.sample_tau((B, 1) if shared_tau else (B, T), generator, dev).expand(B, T)
+            tau = fm.sample_tau((B, 1) if shared_tau else (B, T), generator, self.device)
+            tau = tau.expand(B, T)
         tau = torch.where(ctx, torch.zeros_like(tau), tau.float())
         noise = batch.get("noise")
         if noise is None:
-            noise = torch.randn(batch["actions"].shape, generator=generator, device=dev)
+            noise = torch.randn(batch["actions"].shape, generator=generator, device=self.device)
         actions = self.normalize_action(batch["actions"].float())
-        x_tau = fm.interpolate(actions, noise, tau)
-        u = fm.target_velocity(actions, noise)
+        return tau, noise, fm.interpolate(actions, noise, tau), fm.target_velocity(actions, noise)
 
+    def _encode_segment(self, batch: dict, state: PolicyState) -> tuple:
+        """The VL encoder over all B·T frames (with their history frames) at once: per-step
+        cross-attention K/V of every block, the key mask, and the history carried out."""
+        B, T = batch["is_first"].shape
+        is_first, valid = batch["is_first"], batch["valid"]
         # Frames with history: a cheap loop of indexing, then the VL encoder over all B·T.
         frames, hist, hv = [], state.history, state.history_valid
         for t in range(T):
@@ -289,8 +306,12 @@ class RoboTTTPolicy(nn.Module):
             list(zip(*(x.unflatten(0, (B, T)).unbind(1) for x in kv)))
             for kv in self.head.cross_kv(vl)
         ]
-        key_mask = key_mask.unflatten(0, (B, T))
+        return cross, key_mask.unflatten(0, (B, T)), hist, hv
 
+    def _step_inputs(self, batch, tau, x_tau, cross, key_mask, generator) -> tuple:
+        """Per-step time conditioning and tokens; with state_advance = "first" each doubled
+        to [2B] with the τ = 0 evaluation in rows B..2B (docs/model.md)."""
+        ctx = batch["context_only"]
         c = self.head.embed_time(tau).unbind(1)  # T × [B, D]
         q_norm = self.normalize_state(batch["state"].float())
         tokens = self.head.embed_tokens(q_norm, x_tau, tau, ctx).unbind(1)
@@ -298,7 +319,7 @@ class RoboTTTPolicy(nn.Module):
         # chunk input is fresh noise (as the first Euler evaluation at inference), so it holds
         # nothing of the noised ground truth x_τ; the loss evaluation reads from the same W_t
         # and its update is dropped. On context-only steps the two evaluations are the same.
-        advance_first = cfg.state_advance == "first" and any(
+        advance_first = self.cfg.state_advance == "first" and any(
             b.temporal is not None for b in self.head.blocks
         )
         # The two evaluations of a step run as one pass over a doubled batch [2B]: rows B..2B
@@ -307,7 +328,9 @@ class RoboTTTPolicy(nn.Module):
         if advance_first:
             noise0 = batch.get("noise0")
             if noise0 is None:
-                noise0 = torch.randn(batch["actions"].shape, generator=generator, device=dev)
+                noise0 = torch.randn(
+                    batch["actions"].shape, generator=generator, device=self.device
+                )
             zero = torch.zeros_like(tau)
             c0 = self.head.embed_time(zero).unbind(1)
             tokens0 = self.head.embed_tokens(q_norm, noise0, zero, ctx).unbind(1)
@@ -317,7 +340,15 @@ class RoboTTTPolicy(nn.Module):
                 [tuple(torch.cat([x, x]) for x in kv) for kv in per_block] for per_block in cross
             ]
             key_mask = torch.cat([key_mask, key_mask])
+        return c, tokens, cross, key_mask, advance_first
 
+    def _run_steps(self, batch, state, c, tokens, cross, key_mask, advance_first) -> tuple:
+        """The head over the segment's steps in order, the temporal state carried from step
+        to step (reset at is_first, kept on padding): v [B, T, H, A], the blocks' states and
+        the step counters after the segment."""
+        cfg = self.cfg
+        is_first, valid = batch["is_first"], batch["valid"]
+        B, T = is_first.shape
         init = self.initial_state(B)
         blocks, steps = state.blocks, state.steps
         velocities = []
@@ -339,28 +370,9 @@ class RoboTTTPolicy(nn.Module):
                 velocities.append(None)
                 continue
             kv_t = [kv[t] for kv in cross]
-            if advance_first and not self.pair_in_one_pass:
-                v, _ = self._evaluate(
-                    tokens[t][:B],
-                    c[t][:B],
-                    [tuple(x[:B] for x in kv) for kv in kv_t],
-                    key_mask[:B, t],
-                    blocks,
-                )
-                _, new_blocks = self._evaluate(
-                    tokens[t][B:],
-                    c[t][B:],
-                    [tuple(x[B:] for x in kv) for kv in kv_t],
-                    key_mask[B:, t],
-                    blocks,
-                )
-            elif advance_first:
-                both = [None if s is None else s.doubled() for s in blocks]
-                v, new_blocks = self._evaluate(tokens[t], c[t], kv_t, key_mask[:, t], both)
-                v = v[:B]
-                new_blocks = [None if n is None else n.rows(B, 2 * B) for n in new_blocks]
-            else:
-                v, new_blocks = self._evaluate(tokens[t], c[t], kv_t, key_mask[:, t], blocks)
+            v, new_blocks = self._evaluate_step(
+                tokens[t], c[t], kv_t, key_mask[:, t], blocks, advance_first, B
+            )
             if any_hold[t]:
                 hold = ~valid[:, t]
                 new_blocks = [
@@ -374,11 +386,31 @@ class RoboTTTPolicy(nn.Module):
             B,
             cfg.horizon,
             cfg.action_dim,
-            device=dev,
+            device=self.device,
             dtype=done.dtype if done is not None else torch.float32,
         )
         v = torch.stack([pad if x is None else x for x in velocities], 1).float()  # [B, T, H, A]
+        return v, blocks, steps
 
+    def _evaluate_step(self, tokens, c, kv, key_mask, blocks, advance_first, B) -> tuple:
+        """One step's evaluation: the loss evaluation's v and the state the step carries on
+        (with state_advance = "first", the τ = 0 evaluation's update, rows B..2B)."""
+        if advance_first and not self.pair_in_one_pass:
+            v, _ = self._evaluate(
+                tokens[:B], c[:B], [tuple(x[:B] for x in p) for p in kv], key_mask[:B], blocks
+            )
+            _, new_blocks = self._evaluate(
+                tokens[B:], c[B:], [tuple(x[B:] for x in p) for p in kv], key_mask[B:], blocks
+            )
+            return v, new_blocks
+        if advance_first:
+            both = [None if s is None else s.doubled() for s in blocks]
+            v, new_blocks = self._evaluate(tokens, c, kv, key_mask, both)
+            return v[:B], [None if n is None else n.rows(B, 2 * B) for n in new_blocks]
+        return self._evaluate(tokens, c, kv, key_mask, blocks)
+
+    def _segment_loss(self, v, u, loss_mask, tau) -> tuple:
+        """The mean per-step MSE(v, u) over supervised steps, and the logged figures."""
         per_step = (v - u).pow(2).mean((-1, -2))
         n_sup = int(loss_mask.sum())
         loss = (per_step * loss_mask).sum() / max(n_sup, 1)
@@ -394,7 +426,7 @@ class RoboTTTPolicy(nn.Module):
             "tau": tau.detach(),
             "gate_abs_mean": float(torch.stack(gates).mean()) if gates else 0.0,
         }
-        return loss, info, PolicyState(blocks, hist, hv, steps)
+        return loss, info
 
     # ---- inference ----------------------------------------------------------------------
 
@@ -425,7 +457,8 @@ class RoboTTTPolicy(nn.Module):
         s = cfg.image_size
         if tuple(images.shape) != (cfg.n_cams, s, s, 3) or images.dtype != torch.uint8:
             problems.append(
-                f"images must be uint8 [{cfg.n_cams}, {s}, {s}, 3], got {images.dtype} {list(images.shape)}"
+                f"images must be uint8 [{cfg.n_cams}, {s}, {s}, 3], "
+                f"got {images.dtype} {list(images.shape)}"
             )
         q = torch.zeros(cfg.state_dim)
         if not context_only:
@@ -437,7 +470,8 @@ class RoboTTTPolicy(nn.Module):
             noise = torch.as_tensor(np.asarray(noise, dtype=np.float32))
             if tuple(noise.shape) != (cfg.horizon, cfg.action_dim):
                 problems.append(
-                    f"noise must have shape [{cfg.horizon}, {cfg.action_dim}], got {list(noise.shape)}"
+                    f"noise must have shape [{cfg.horizon}, {cfg.action_dim}], "
+                    f"got {list(noise.shape)}"
                 )
         if not isinstance(obs["instruction"], str):
             problems.append("instruction must be a str")
@@ -455,7 +489,8 @@ class RoboTTTPolicy(nn.Module):
         }
 
     def _begin_step(self, o: dict) -> tuple:
-        """State entering the step (reset on is_first), the cross-attention keys/values, key mask."""
+        """State entering the step (reset on is_first), the cross-attention keys/values and
+        the key mask."""
         state = self._state if self._state is not None else self.initial_state(1)
         if o["is_first"] or self._state is None:
             state = state.reset(

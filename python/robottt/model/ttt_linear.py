@@ -67,7 +67,8 @@ def ttt_linear_hand_grad(
 
 
 def inner_loss(y: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """Σ_i weight_i · ½‖y_i − target_i‖², summed over batch and heads (their gradients are independent)."""
+    """Σ_i weight_i · ½‖y_i − target_i‖², summed over batch and heads (their gradients are
+    independent)."""
     return (0.5 * (y - target).pow(2).sum(-1) * weight).sum()
 
 

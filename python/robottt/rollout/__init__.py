@@ -1,4 +1,5 @@
-"""Closed-loop evaluation through the engine, the PyTorch model or the daemon (docs/design.md §1, §6).
+"""Closed-loop evaluation through the engine, the PyTorch model or the daemon
+(docs/design.md §1, §6).
 
 ``python -m robottt.rollout --checkpoint model.safetensors --task reach-cued --episodes 50``
 

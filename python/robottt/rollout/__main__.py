@@ -40,8 +40,8 @@ def parse_args(argv=None):
         "--robot",
         action="append",
         default=None,
-        help="--via-daemon: the robot name a running robottt-serve serves (repeat it for one daemon "
-        "per worker; default yam-bimanual)",
+        help="--via-daemon: the robot name a running robottt-serve serves (repeat it for one "
+        "daemon per worker; default yam-bimanual)",
     )
     p.add_argument("--workers", type=int, default=2, help="worker processes, one policy each")
     p.add_argument(

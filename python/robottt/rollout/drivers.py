@@ -153,7 +153,8 @@ def daemon_client_class():
     except Exception as e:  # ImportError, or a client module that does not match this build
         raise DriverUnavailable(
             "robottt-serve client not available yet: robottt.client.RobotClient (iceoryx2) is not "
-            f"usable in this build ({type(e).__name__}: {e}); evaluate in process instead (drop --via-daemon)"
+            f"usable in this build ({type(e).__name__}: {e}); "
+            "evaluate in process instead (drop --via-daemon)"
         ) from None
     cls = getattr(module, "RobotClient", None)
     if cls is None:
@@ -186,7 +187,8 @@ class DaemonDriver(_NoiseMixin):
             self.client.stats()  # a control round trip: is a daemon serving this robot?
         except Exception as e:  # the client's DaemonError kinds, iceoryx2 errors
             raise DriverUnavailable(
-                f"robottt-serve is not answering for robot {robot!r} ({type(e).__name__}: {e}); start it "
+                f"robottt-serve is not answering for robot {robot!r} "
+                f"({type(e).__name__}: {e}); start it "
                 "with the checkpoint first, or evaluate in process (drop --via-daemon)"
             ) from None
         cfg = info["config"]

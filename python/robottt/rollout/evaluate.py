@@ -55,7 +55,8 @@ def episode_writer() -> tuple:
         module = importlib.import_module("robottt.episode_log")
     except Exception as e:  # ImportError, or a module that does not match the built engine
         return None, (
-            f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e}); episodes were kept in memory "
+            f"robottt.episode_log is not usable in this build ({type(e).__name__}: {e}); "
+            "episodes were kept in memory "
             "and not written"
         )
     fn = getattr(module, "write_episode", None)
@@ -83,7 +84,8 @@ def leak_warning(task: str, task_kwargs: dict, execute: int) -> Optional[str]:
     )
     if execute > t.delay_steps:
         return (
-            f"execute={execute} > delay_steps={t.delay_steps}: an open-loop chunk planned during the cue "
+            f"execute={execute} > delay_steps={t.delay_steps}: "
+            "an open-loop chunk planned during the cue "
             "reaches the act phase, so it can carry the cue without memory"
         )
     return None

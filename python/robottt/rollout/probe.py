@@ -5,11 +5,11 @@
 
 The scripted expert's episode (with the hold interlock the arms wait at home until the go
 lamp) is fed to the policy step by step up to step ``t``, in the delay or at the go step,
-where neither the frames nor the pose depend on the cue. The chunk planned there is compared, over its rows
-that fall in the act phase, with the expert's actions of each of the ``n_targets`` cues
-(mean absolute difference); the nearest cue is the guess. ``reps`` noise draws per cue;
-chance is ``1 / n_targets``. Closed-loop success mixes this with reaching; the probe
-isolates the memory (docs/demo.md).
+where neither the frames nor the pose depend on the cue. The chunk planned there is
+compared, over its rows that fall in the act phase, with the expert's actions of each of
+the ``n_targets`` cues (mean absolute difference); the nearest cue is the guess. ``reps``
+noise draws per cue; chance is ``1 / n_targets``. Closed-loop success mixes this with
+reaching; the probe isolates the memory (docs/experiments/2026-12-demo-recipe.md).
 """
 
 from __future__ import annotations
@@ -172,7 +172,8 @@ def main(argv=None) -> int:
         print(f"robottt.rollout.probe: error: {e}", file=sys.stderr)
         return 2
     print(
-        f"memory probe at t={r['t']} (rows {r['rows']}): {r['hits']}/{r['n']} = {100 * r['accuracy']:.0f}% "
+        f"memory probe at t={r['t']} (rows {r['rows']}): "
+        f"{r['hits']}/{r['n']} = {100 * r['accuracy']:.0f}% "
         f"(chance {100 * r['chance']:.0f}%); confusion (true x guess) {r['confusion']}"
     )
     return 0

@@ -67,8 +67,8 @@ def serve_binary(build: bool = True, quiet: bool = False) -> Path:
         )
         if not quiet:
             print(
-                f"building robottt-serve: {' '.join(cmd[1:])} (into {target}; minutes the first time, "
-                "seconds after)",
+                f"building robottt-serve: {' '.join(cmd[1:])} "
+                f"(into {target}; minutes the first time, seconds after)",
                 flush=True,
             )
         t = time.perf_counter()

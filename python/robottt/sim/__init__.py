@@ -28,7 +28,8 @@ def make(
     render: bool = True,
     **task_kwargs,
 ):
-    """Build a station environment for task ``name`` (``reach-cued``, ``sequence-recall``, ``assemble``).
+    """Build a station environment for task ``name`` (``reach-cued``, ``sequence-recall``,
+    ``assemble``).
 
     ``task_kwargs`` go to the task: ``n_targets`` (reach-cued), ``k`` (sequence-recall,
     assemble), phase lengths. See :class:`robottt.sim.env.StationEnv` for the rest.

@@ -52,7 +52,8 @@ def _objects_xml(task: T.Task) -> str:
     out = []
     for i in range(task.n_pads):
         out.append(
-            f'    <geom name="pad{i}" class="prop" type="cylinder" size="{T.PAD_RADIUS} {T.PAD_HALF_H}" '
+            f'    <geom name="pad{i}" class="prop" type="cylinder" '
+            f'size="{T.PAD_RADIUS} {T.PAD_HALF_H}" '
             f'pos="0 0 {T.PAD_HALF_H}" rgba="{" ".join(map(str, T.PAD_DARK))}"/>\n'
         )
     halo = float(getattr(task, "cue_halo", 0.0))
@@ -65,23 +66,29 @@ def _objects_xml(task: T.Task) -> str:
         )
     for i in range(task.n_sockets):
         out.append(
-            f'    <geom name="socket{i}" class="prop" type="box" size="{T.SOCKET_HALF} {T.SOCKET_HALF} 0.001" '
+            f'    <geom name="socket{i}" class="prop" type="box" '
+            f'size="{T.SOCKET_HALF} {T.SOCKET_HALF} 0.001" '
             f'pos="0 0 0.001" rgba="{" ".join(map(str, T.SOCKET_COLOR))}"/>\n'
         )
     for i in range(task.n_parts):
         out.append(
-            f'    <body name="part{i}" pos="0 0 {T.PART_HALF}">\n      <freejoint name="part{i}"/>\n'
-            f'      <geom name="part{i}" type="box" size="{T.PART_HALF} {T.PART_HALF} {T.PART_HALF}" mass="0.05" '
+            f'    <body name="part{i}" pos="0 0 {T.PART_HALF}">\n'
+            f'      <freejoint name="part{i}"/>\n'
+            f'      <geom name="part{i}" type="box" '
+            f'size="{T.PART_HALF} {T.PART_HALF} {T.PART_HALF}" mass="0.05" '
             f'rgba="{" ".join(map(str, T.PART_COLOR))}" group="2"/>\n    </body>\n'
         )
     out.append(
-        f'    <geom name="go_lamp" class="prop" type="cylinder" size="0.025 0.003" pos="0 0.30 0.003" '
+        '    <geom name="go_lamp" class="prop" type="cylinder" size="0.025 0.003" '
+        'pos="0 0.30 0.003" '
         f'rgba="{" ".join(map(str, T.GO_OFF))}"/>\n'
     )
     out.append(
         f'    <body name="hand" mocap="true" pos="{" ".join(map(str, HAND_HIDDEN))}">\n'
-        '      <geom class="prop" type="capsule" fromto="0 0 0.005 0 0 0.07" size="0.012" rgba="0.92 0.72 0.58 1"/>\n'
-        '      <geom class="prop" type="box" pos="0 0 0.1" size="0.045 0.035 0.03" rgba="0.92 0.72 0.58 1"/>\n'
+        '      <geom class="prop" type="capsule" fromto="0 0 0.005 0 0 0.07" size="0.012" '
+        'rgba="0.92 0.72 0.58 1"/>\n'
+        '      <geom class="prop" type="box" pos="0 0 0.1" size="0.045 0.035 0.03" '
+        'rgba="0.92 0.72 0.58 1"/>\n'
         "    </body>\n"
     )
     return "".join(out)
@@ -478,7 +485,8 @@ class StationEnv:
         else:
             self.failed = (
                 self.failed
-                or f"put part {part} into socket {socket}, expected {None if sub is None else (sub.part, sub.socket)}"
+                or f"put part {part} into socket {socket}, "
+                f"expected {None if sub is None else (sub.part, sub.socket)}"
             )
 
     def _carry_parts(self) -> None:

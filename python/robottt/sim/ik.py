@@ -55,7 +55,8 @@ class ArmIK:
         w_rot: float = 0.3,
         null_gain: float = 0.05,
     ) -> np.ndarray:
-        """Joints near ``q0`` putting the ee at ``target`` with the fingers pointing along ``point``.
+        """Joints near ``q0`` putting the ee at ``target`` with the fingers pointing along
+        ``point``.
 
         ``point`` is a world direction for the gripper's finger axis (the ee frame's -z);
         ``None`` leaves the orientation free.

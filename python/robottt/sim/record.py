@@ -39,8 +39,9 @@ def default_writer() -> Callable:
         AttributeError,
     ) as e:  # AttributeError: a native module older than the wrapper
         raise RuntimeError(
-            "writing MCAP episodes needs robottt.episode_log.write_episode (the Rust MCAP writer in "
-            "robot-io, exposed through robottt._engine); it is not available in this build "
+            "writing MCAP episodes needs robottt.episode_log.write_episode "
+            "(the Rust MCAP writer in robot-io, exposed through robottt._engine); "
+            "it is not available in this build "
             f"({e}). Build the engine (`make setup`) or pass writer= to record()."
         ) from None
     fn = getattr(module, "write_episode", None)

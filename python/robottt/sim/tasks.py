@@ -71,7 +71,8 @@ def _slots(xs, ys) -> list:
 
 @dataclass
 class Subgoal:
-    """One step of a task: ``touch`` pad ``pad``, or ``place`` part ``part`` into socket ``socket``."""
+    """One step of a task: ``touch`` pad ``pad``, or ``place`` part ``part`` into socket
+    ``socket``."""
 
     kind: str
     side: str
@@ -141,7 +142,7 @@ class ReachCued(Task):
     the cue and the delay the arms are held at home whatever the policy commands (the
     applied action is the home pose). Without it a policy that moves during the cue can
     keep the cue in its own pose and read it back after the lit pad goes dark, so a
-    memoryless policy could beat chance through its body (docs/demo.md).
+    memoryless policy could beat chance through its body (docs/experiments/2026-12-demo-recipe.md).
 
     ``observe_until_go`` (default False): the cue and delay frames are context-only
     observations (no proprioception, no action: the policy watches, as in a video
@@ -149,7 +150,7 @@ class ReachCued(Task):
     ``observe_context`` until the go lamp. With the interlock nothing the policy commands
     there is applied anyway; this also keeps the trainer's carried state from holding the
     expert's (noised) future chunk before the go lamp, a shortcut that lets the loss fall
-    without any memory of the cue (docs/demo.md).
+    without any memory of the cue (docs/experiments/2026-12-demo-recipe.md).
     """
 
     name = "reach-cued"

@@ -48,7 +48,7 @@ class UrdfModel:
         if not path.is_file():
             raise ValueError(f"no URDF file at {path}")
         root = ET.parse(path).getroot()
-        self.links = [l.get("name") for l in root.findall("link")]
+        self.links = [link.get("name") for link in root.findall("link")]
         self.joints: dict[str, UrdfJoint] = {}
         self._by_child: dict[str, UrdfJoint] = {}
         for j in root.findall("joint"):
@@ -71,7 +71,8 @@ class UrdfModel:
             self._by_child[joint.child] = joint
 
     def link_pose(self, link: str, q: dict) -> np.ndarray:
-        """World (root-link) pose 4×4 of ``link`` with joint positions ``q`` (name → value; missing = 0)."""
+        """World (root-link) pose 4×4 of ``link`` with joint positions ``q`` (name → value;
+        missing = 0)."""
         if link not in self.links:
             raise ValueError(f"unknown link {link!r}")
         chain = []

@@ -106,9 +106,11 @@ def main(argv=None) -> int:
     if not a.gif and not a.png:
         print("error: give --gif and/or --png", file=sys.stderr)
         return 2
+    from robottt import EngineError
+
     try:
         ep = load_episode(a.episode)
-    except RuntimeError as e:
+    except (EngineError, OSError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if a.gif:

@@ -84,7 +84,8 @@ def parse_args(argv: Optional[List[str]] = None):
     p.add_argument(
         "--compile",
         action="store_true",
-        help="torch.compile the head's per-step evaluation (hand inner gradient; ~2x faster TTT steps on CPU)",
+        help="torch.compile the head's per-step evaluation "
+        "(hand inner gradient; ~2x faster TTT steps on CPU)",
     )
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
     p.add_argument(

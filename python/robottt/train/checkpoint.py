@@ -59,7 +59,8 @@ def load_checkpoint(
         )
     if ckpt.get("version") != CKPT_VERSION:
         raise ValueError(
-            f"checkpoint {str(path)!r} has layout version {ckpt.get('version')!r}; this trainer reads {CKPT_VERSION}"
+            f"checkpoint {str(path)!r} has layout version {ckpt.get('version')!r}; "
+            f"this trainer reads {CKPT_VERSION}"
         )
     missing = [k for k in _REQUIRED if k not in ckpt]
     if missing:

@@ -1,4 +1,5 @@
-"""The training loop (docs/design.md §4), top to bottom: data → model → optimizer → windows → checkpoint.
+"""The training loop (docs/design.md §4), top to bottom: data → model → optimizer → windows →
+checkpoint.
 
 One optimizer step per window batch: sample B windows of T steps, draw τ and noise per
 step (sequence action forcing), run TBPTT over segments of S steps with gradient
@@ -8,7 +9,6 @@ learning rate of :func:`robottt.train.schedule.lr_at`. See docs/training.md.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -207,14 +207,41 @@ def train(cfg: TrainConfig) -> dict:
         dist_util.shutdown(info)
 
 
-def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dict:
-    torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out)
-    ckpt_path = out / "ckpt.pt"
-    if cfg.batch_size % info.world_size != 0:
-        raise ValueError(
-            f"batch_size {cfg.batch_size} must be divisible by the {info.world_size} ranks"
-        )
+@dataclass
+class _Run:
+    """What one training run carries from step to step (and into its checkpoint)."""
+
+    policy: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    policy_cfg: object
+    normalization: dict
+    episodes: list
+    sampler: WindowSampler
+    data_rng: np.random.Generator
+    forcing_gen: torch.Generator
+    step: int
+
+    def payload(self, cfg: TrainConfig) -> dict:
+        """The resumable checkpoint (docs/training.md, "Outputs")."""
+        return {
+            "model": {k: v.detach().cpu() for k, v in self.policy.state_dict().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step,
+            "config": self.policy_cfg.to_dict(),
+            "normalization": self.normalization,
+            "camera_names": list(self.episodes[0].camera_names),
+            "instruction": _common_instruction(self.episodes),
+            "train_args": cfg.to_dict(),
+            "rng": {
+                "data": self.data_rng.bit_generator.state,
+                "forcing": self.forcing_gen.get_state(),
+                "torch": torch.get_rng_state(),
+            },
+        }
+
+
+def _load_resume(cfg: TrainConfig, ckpt_path: Path, info) -> Optional[dict]:
+    """The checkpoint to resume from (None: start fresh); refuses a changed recipe."""
     resume = load_checkpoint(ckpt_path) if cfg.resume and ckpt_path.exists() else None
     if cfg.resume and resume is None and info.is_main:
         print(f"robottt.train: --resume given but {ckpt_path} does not exist; starting fresh")
@@ -227,8 +254,11 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
         ]
         if diff:
             raise ValueError("cannot resume with different recipe arguments: " + "; ".join(diff))
+    return resume
 
-    # ---- data and model config
+
+def _start_run(cfg: TrainConfig, info, resume, PolicyConfig, RoboTTTPolicy) -> _Run:
+    """Data, model config, model, optimizer and RNGs, fresh or restored from ``resume``."""
     preset = PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides})
     episodes = load_episodes(
         cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim
@@ -246,161 +276,163 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
         raise ValueError(f"the dataset does not fit the checkpoint's config: {mismatch}")
     sampler = WindowSampler(episodes, cfg.context, policy_cfg.horizon)
 
-    # ---- model, optimizer, RNGs
     torch.manual_seed(cfg.seed)
     policy = RoboTTTPolicy(
         policy_cfg, normalization=normalization, inner_grad="hand" if cfg.compile else "autograd"
     ).to(info.device)
     if cfg.compile:
         policy.compile_head()
-    optimizer = make_optimizer(policy, cfg)
-    data_rng = np.random.default_rng(cfg.seed)
-    forcing_gen = torch.Generator().manual_seed(cfg.seed + 1)
-    step = 0
+    run = _Run(
+        policy=policy,
+        optimizer=make_optimizer(policy, cfg),
+        policy_cfg=policy_cfg,
+        normalization=normalization,
+        episodes=episodes,
+        sampler=sampler,
+        data_rng=np.random.default_rng(cfg.seed),
+        forcing_gen=torch.Generator().manual_seed(cfg.seed + 1),
+        step=0,
+    )
     if resume is not None:
         policy.load_state_dict(resume["model"])
-        optimizer.load_state_dict(resume["optimizer"])
-        step = int(resume["step"])
-        data_rng.bit_generator.state = resume["rng"]["data"]
-        forcing_gen.set_state(resume["rng"]["forcing"])
+        run.optimizer.load_state_dict(resume["optimizer"])
+        run.step = int(resume["step"])
+        run.data_rng.bit_generator.state = resume["rng"]["data"]
+        run.forcing_gen.set_state(resume["rng"]["forcing"])
         torch.set_rng_state(resume["rng"]["torch"])
     dist_util.broadcast_module(policy, info)
     policy.train()
+    return run
+
+
+def _optimizer_step(run: _Run, cfg: TrainConfig, info, tokenize, rows, autocast) -> dict:
+    """One optimizer step on a fresh batch (docs/training.md, "The recipe"): the loss, the
+    gradient norm and the supervised-step count, all ranks reduced."""
+    lr = lr_at(
+        run.step,
+        base_lr=cfg.lr,
+        warmup_steps=cfg.warmup,
+        total_steps=cfg.steps,
+        min_lr_ratio=cfg.min_lr_ratio,
+    )
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr
+    batch = draw_batch(
+        run.sampler,
+        cfg.batch_size,
+        run.policy_cfg,
+        run.data_rng,
+        run.forcing_gen,
+        tokenize,
+        shared_tau=cfg.shared_tau,
+        rows=rows,
+    )
+    batch = to_device(batch, info.device)
+    n_total = int(dist_util.all_reduce_sum(torch.tensor(float(n_supervised(batch))), info).item())
+
+    run.optimizer.zero_grad(set_to_none=True)
+    res = train_window(
+        run.policy,
+        batch,
+        segment=cfg.segment,
+        n_supervised_total=n_total,
+        shared_tau=cfg.shared_tau,
+        autocast=autocast,
+    )
+    dist_util.all_reduce_grads(run.policy, info)
+    params = [p for p in run.policy.parameters() if p.grad is not None]
+    if cfg.grad_clip > 0:
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+    else:
+        grad_norm = (
+            float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params])))
+            if params
+            else 0.0
+        )
+    if not math.isfinite(grad_norm):
+        raise FloatingPointError(
+            f"step {run.step}: gradient norm is {grad_norm}; stopping (lower --lr?)"
+        )
+    run.optimizer.step()
+    run.step += 1
+    loss = float(
+        dist_util.all_reduce_sum(torch.tensor(res["loss"], dtype=torch.float64), info).item()
+    )
+    return {"loss": loss, "lr": lr, "grad_norm": grad_norm, "n_supervised": n_total}
+
+
+def _finish(run: _Run, cfg: TrainConfig, out: Path, ckpt_path: Path, summary: dict) -> None:
+    """The last checkpoint, the loss plot, the exported safetensors and summary.json."""
+    save_checkpoint(ckpt_path, run.payload(cfg))
+    records = read_jsonl(out / "metrics.jsonl")
+    if records:
+        pc = run.policy_cfg
+        plot_loss(
+            records,
+            out / "loss.png",
+            title=f"{pc.name} {pc.mixer} T={cfg.context} S={cfg.segment}",
+        )
+    if cfg.export:
+        from robottt.export import export_checkpoint
+
+        export_checkpoint(ckpt_path, out / "model.safetensors")
+        summary["safetensors"] = str(out / "model.safetensors")
+    with open(out / "summary.json", "w") as f:
+        json.dump(summary, f, indent=2)
+
+
+def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dict:
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    ckpt_path = out / "ckpt.pt"
+    if cfg.batch_size % info.world_size != 0:
+        raise ValueError(
+            f"batch_size {cfg.batch_size} must be divisible by the {info.world_size} ranks"
+        )
+    resume = _load_resume(cfg, ckpt_path, info)
+    run = _start_run(cfg, info, resume, PolicyConfig, RoboTTTPolicy)
 
     use_amp = cfg.amp and info.device.type == "cuda"
     # bf16 autocast on GPU; the policy keeps its fast-weight state in float32 (docs/design.md §4).
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if use_amp else None
     local_b = cfg.batch_size // info.world_size
     rows = slice(info.rank * local_b, (info.rank + 1) * local_b)
-    metrics = (
-        MetricsLog(out, resume_step=step if resume is not None else None) if info.is_main else None
-    )
-    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, step + cfg.stop_after)
+    resumed_at = run.step if resume is not None else None
+    metrics = MetricsLog(out, resume_step=resumed_at) if info.is_main else None
+    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, run.step + cfg.stop_after)
     bar = None
     if cfg.progress and info.is_main:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=step, desc="train", dynamic_ncols=True)
-
-    def payload(at_step: int) -> dict:
-        return {
-            "model": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
-            "optimizer": optimizer.state_dict(),
-            "step": at_step,
-            "config": policy_cfg.to_dict(),
-            "normalization": normalization,
-            "camera_names": list(episodes[0].camera_names),
-            "instruction": _common_instruction(episodes),
-            "train_args": cfg.to_dict(),
-            "rng": {
-                "data": data_rng.bit_generator.state,
-                "forcing": forcing_gen.get_state(),
-                "torch": torch.get_rng_state(),
-            },
-        }
+        bar = tqdm(total=cfg.steps, initial=run.step, desc="train", dynamic_ncols=True)
 
     t_start = time.perf_counter()
     t_last, last_loss = t_start, float("nan")
-    while step < end:
-        lr = lr_at(
-            step,
-            base_lr=cfg.lr,
-            warmup_steps=cfg.warmup,
-            total_steps=cfg.steps,
-            min_lr_ratio=cfg.min_lr_ratio,
-        )
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-
-        batch = draw_batch(
-            sampler,
-            cfg.batch_size,
-            policy_cfg,
-            data_rng,
-            forcing_gen,
-            tokenize,
-            shared_tau=cfg.shared_tau,
-            rows=rows,
-        )
-        batch = to_device(batch, info.device)
-        n_total = int(
-            dist_util.all_reduce_sum(torch.tensor(float(n_supervised(batch))), info).item()
-        )
-
-        optimizer.zero_grad(set_to_none=True)
-        res = train_window(
-            policy,
-            batch,
-            segment=cfg.segment,
-            n_supervised_total=n_total,
-            shared_tau=cfg.shared_tau,
-            autocast=autocast,
-        )
-        dist_util.all_reduce_grads(policy, info)
-        params = [p for p in policy.parameters() if p.grad is not None]
-        if cfg.grad_clip > 0:
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
-        else:
-            grad_norm = (
-                float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params])))
-                if params
-                else 0.0
-            )
-        if not math.isfinite(grad_norm):
-            raise FloatingPointError(
-                f"step {step}: gradient norm is {grad_norm}; stopping (lower --lr?)"
-            )
-        optimizer.step()
-        step += 1
-
-        loss = float(
-            dist_util.all_reduce_sum(torch.tensor(res["loss"], dtype=torch.float64), info).item()
-        )
-        last_loss = loss
+    while run.step < end:
+        rec = _optimizer_step(run, cfg, info, tokenize, rows, autocast)
+        last_loss = rec["loss"]
         now = time.perf_counter()
         sps = 1.0 / max(1e-9, now - t_last)
         t_last = now
         if info.is_main:
-            metrics.write(
-                {
-                    "step": step,
-                    "loss": loss,
-                    "lr": lr,
-                    "grad_norm": grad_norm,
-                    "n_supervised": n_total,
-                    "steps_per_s": sps,
-                    "elapsed_s": now - t_start,
-                }
-            )
+            metrics.write({"step": run.step, **rec, "steps_per_s": sps, "elapsed_s": now - t_start})
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", steps_s=f"{sps:.2f}")
-            if cfg.ckpt_every and step % cfg.ckpt_every == 0 and step < end:
-                save_checkpoint(ckpt_path, payload(step))
+                bar.set_postfix(
+                    loss=f"{last_loss:.4f}", lr=f"{rec['lr']:.2e}", steps_s=f"{sps:.2f}"
+                )
+            if cfg.ckpt_every and run.step % cfg.ckpt_every == 0 and run.step < end:
+                save_checkpoint(ckpt_path, run.payload(cfg))
     if bar is not None:
         bar.close()
 
     summary = {
-        "step": step,
+        "step": run.step,
         "final_loss": last_loss,
         "seconds": time.perf_counter() - t_start,
         "ckpt": str(ckpt_path),
         "out": str(out),
     }
     if info.is_main:
-        save_checkpoint(ckpt_path, payload(step))
-        records = read_jsonl(out / "metrics.jsonl")
-        if records:
-            plot_loss(
-                records,
-                out / "loss.png",
-                title=f"{policy_cfg.name} {policy_cfg.mixer} T={cfg.context} S={cfg.segment}",
-            )
-        if cfg.export:
-            from robottt.export import export_checkpoint
-
-            export_checkpoint(ckpt_path, out / "model.safetensors")
-            summary["safetensors"] = str(out / "model.safetensors")
-        with open(out / "summary.json", "w") as f:
-            json.dump(summary, f, indent=2)
+        _finish(run, cfg, out, ckpt_path, summary)
     return summary

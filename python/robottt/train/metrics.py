@@ -1,4 +1,5 @@
-"""Metrics to ``metrics.jsonl`` (one JSON object per optimizer step), ``metrics.csv`` and a loss plot."""
+"""Metrics to ``metrics.jsonl`` (one JSON object per optimizer step), ``metrics.csv`` and a
+loss plot."""
 
 from __future__ import annotations
 

@@ -316,14 +316,9 @@ impl<R: Read + Seek> EpisodeReader<R> {
         Ok(route)
     }
 
-    /// Adds one message to the pending step; returns the step when `/step` completes it.
-    fn on_message(
-        &mut self,
-        route: Route,
-        h: &mcap::records::MessageHeader,
-        data: &[u8],
-    ) -> Result<Option<Step>> {
-        let m = &self.meta;
+    /// The partial step a message of `h` belongs to: the pending one, or a new one if the
+    /// message starts the next step; steps arrive whole and in order.
+    fn pending_for(&mut self, h: &mcap::records::MessageHeader) -> Result<Partial> {
         let seq = u64::from(h.sequence);
         let p = match self.pending.take() {
             Some(p) if p.index == seq => p,
@@ -338,7 +333,7 @@ impl<R: Read + Seek> EpisodeReader<R> {
                 stamp_ns: h.log_time,
                 state: None,
                 images: Vec::new(),
-                cams_seen: vec![false; m.camera_names.len()],
+                cams_seen: vec![false; self.meta.camera_names.len()],
                 chunk: None,
                 applied: None,
                 latency: None,
@@ -350,13 +345,25 @@ impl<R: Read + Seek> EpisodeReader<R> {
                 )));
             }
         };
-        let mut p = p;
         if h.log_time != p.stamp_ns {
             return Err(Error::Decode(format!(
                 "step {seq}: messages at {} ns and {} ns",
                 p.stamp_ns, h.log_time
             )));
         }
+        Ok(p)
+    }
+
+    /// Adds one message to the pending step; returns the step when `/step` completes it.
+    fn on_message(
+        &mut self,
+        route: Route,
+        h: &mcap::records::MessageHeader,
+        data: &[u8],
+    ) -> Result<Option<Step>> {
+        let seq = u64::from(h.sequence);
+        let mut p = self.pending_for(h)?;
+        let m = &self.meta;
         let dup = |what: &str| Error::Decode(format!("step {seq}: two {what} messages"));
         match route {
             Route::State => {
@@ -414,41 +421,80 @@ impl<R: Read + Seek> EpisodeReader<R> {
             }
             Route::Ignore => {}
             Route::Step => {
-                let s = messages::decode_step(data)?;
-                if s.index != seq {
-                    return Err(Error::Decode(format!(
-                        "/step says index {} in step {seq}",
-                        s.index
-                    )));
-                }
-                let Some(state) = p.state.take() else {
-                    return Err(Error::Decode(format!(
-                        "step {seq} has no {TOPIC_STATE} message"
-                    )));
-                };
-                if let Some(i) = p.cams_seen.iter().position(|s| !s) {
-                    return Err(Error::Decode(format!(
-                        "step {seq} has no image from camera {:?}",
-                        m.camera_names[i]
-                    )));
-                }
+                let step = finish_step(&mut p, data, seq, m)?;
                 self.steps_read += 1;
-                return Ok(Some(Step {
-                    index: seq,
-                    stamp_ns: p.stamp_ns,
-                    state,
-                    images: std::mem::take(&mut p.images),
-                    action_chunk: p.chunk.take(),
-                    action_applied: p.applied.take(),
-                    flags: s.flags,
-                    source: s.source,
-                    stage: s.stage,
-                    latency_ns: p.latency,
-                }));
+                return Ok(Some(step));
             }
         }
         self.pending = Some(p);
         Ok(None)
+    }
+
+    /// A read error of the MCAP stream: a clean cut (the file ends inside a record, or
+    /// an unclosed file's last chunk is incomplete) ends the episode with its
+    /// [`Truncation`] (`Ok`); anything else is corruption.
+    fn on_read_error(&mut self, e: McapError) -> Result<()> {
+        self.done = true;
+        let reason = match e {
+            McapError::UnexpectedEof => {
+                if self.in_summary {
+                    "file ends inside the summary section (every step is present)".to_owned()
+                } else if let Some(p) = &self.pending {
+                    format!(
+                        "file ends inside a chunk or record; step {} was incomplete",
+                        p.index
+                    )
+                } else {
+                    "file ends inside a chunk or record, before the summary".to_owned()
+                }
+            }
+            e if !self.closed => format!(
+                "the file was not closed (no end magic) and its last chunk is incomplete ({e})"
+            ),
+            e => return Err(self.corrupt(e.to_string())),
+        };
+        self.pending = None;
+        self.truncation = Some(Truncation {
+            steps_read: self.steps_read,
+            reason,
+        });
+        Ok(())
+    }
+
+    /// A channel declaration: routed by topic and schema, at most one channel a topic.
+    fn on_channel(&mut self, c: mcap::records::Channel) -> Result<()> {
+        if self.schemas.len() + self.channels.len() >= MAX_DECLARATIONS {
+            return Err(self.corrupt(format!("more than {MAX_DECLARATIONS} schemas and channels")));
+        }
+        let route = self.route_for(&c).map_err(|reason| self.corrupt(reason))?;
+        let taken = self
+            .channels
+            .values()
+            .any(|r| *r == route && route != Route::Ignore);
+        if taken && self.channels.get(&c.id) != Some(&route) {
+            return Err(self.corrupt(format!("two channels for topic {}", c.topic)));
+        }
+        self.channels.insert(c.id, route);
+        self.counts.entry(c.id).or_insert((c.topic, 0));
+        Ok(())
+    }
+
+    /// The end of the file: no step may be left incomplete, and the closing record's
+    /// step count must match the steps read.
+    fn on_end(&mut self) -> Result<()> {
+        self.done = true;
+        if let Some(p) = self.pending.take() {
+            return Err(self.corrupt(format!("the file ends with step {} incomplete", p.index)));
+        }
+        if let Some(n) = self.claimed_steps
+            && n != self.steps_read
+        {
+            return Err(self.corrupt(format!(
+                "the closing metadata record counts {n} steps, the file holds {}",
+                self.steps_read
+            )));
+        }
+        Ok(())
     }
 
     /// The next complete step; `Ok(None)` at the end of the episode, or at a cut (then
@@ -458,37 +504,10 @@ impl<R: Read + Seek> EpisodeReader<R> {
         while !self.done {
             let ev = match pump(&mut self.source, &mut self.linear) {
                 Ok(ev) => ev,
-                Err(McapError::UnexpectedEof) => {
-                    self.done = true;
-                    let reason = if self.in_summary {
-                        "file ends inside the summary section (every step is present)".to_owned()
-                    } else if let Some(p) = &self.pending {
-                        format!(
-                            "file ends inside a chunk or record; step {} was incomplete",
-                            p.index
-                        )
-                    } else {
-                        "file ends inside a chunk or record, before the summary".to_owned()
-                    };
-                    self.pending = None;
-                    self.truncation = Some(Truncation {
-                        steps_read: self.steps_read,
-                        reason,
-                    });
+                Err(e) => {
+                    self.on_read_error(e)?;
                     return Ok(None);
                 }
-                Err(e) if !self.closed => {
-                    self.done = true;
-                    self.pending = None;
-                    self.truncation = Some(Truncation {
-                        steps_read: self.steps_read,
-                        reason: format!(
-                            "the file was not closed (no end magic) and its last chunk is incomplete ({e})"
-                        ),
-                    });
-                    return Ok(None);
-                }
-                Err(e) => return Err(self.corrupt(e.to_string())),
             };
             if self.in_summary && !matches!(ev, Ev::End) {
                 continue;
@@ -502,29 +521,7 @@ impl<R: Read + Seek> EpisodeReader<R> {
                     }
                     self.schemas.insert(id, (name, encoding));
                 }
-                Ev::Channel(c) => {
-                    if self.schemas.len() + self.channels.len() >= MAX_DECLARATIONS {
-                        return Err(self.corrupt(format!(
-                            "more than {MAX_DECLARATIONS} schemas and channels"
-                        )));
-                    }
-                    match self.route_for(&c) {
-                        Ok(route) => {
-                            let taken = self
-                                .channels
-                                .values()
-                                .any(|r| *r == route && route != Route::Ignore);
-                            if taken && self.channels.get(&c.id) != Some(&route) {
-                                return Err(
-                                    self.corrupt(format!("two channels for topic {}", c.topic))
-                                );
-                            }
-                            self.channels.insert(c.id, route);
-                            self.counts.entry(c.id).or_insert((c.topic, 0));
-                        }
-                        Err(reason) => return Err(self.corrupt(reason)),
-                    }
-                }
+                Ev::Channel(c) => self.on_channel(c)?,
                 Ev::Message(h, data) => {
                     let Some(route) = self.channels.get(&h.channel_id).copied() else {
                         return Err(
@@ -552,22 +549,7 @@ impl<R: Read + Seek> EpisodeReader<R> {
                 }
                 Ev::Metadata(..) | Ev::Other => {}
                 Ev::DataEnd => self.in_summary = true,
-                Ev::End => {
-                    self.done = true;
-                    if let Some(p) = self.pending.take() {
-                        return Err(
-                            self.corrupt(format!("the file ends with step {} incomplete", p.index))
-                        );
-                    }
-                    if let Some(n) = self.claimed_steps
-                        && n != self.steps_read
-                    {
-                        return Err(self.corrupt(format!(
-                            "the closing metadata record counts {n} steps, the file holds {}",
-                            self.steps_read
-                        )));
-                    }
-                }
+                Ev::End => self.on_end()?,
             }
         }
         Ok(None)
@@ -737,4 +719,39 @@ impl EpisodeData {
 /// Reads a whole episode log: [`EpisodeReader::open`] then [`EpisodeReader::read_all`].
 pub fn read_episode(path: impl AsRef<Path>) -> Result<EpisodeData> {
     EpisodeReader::open(path)?.read_all()
+}
+
+/// The `/step` message that closes step `seq`: the step, once its state and every camera
+/// are there (docs/episode-log.md).
+fn finish_step(p: &mut Partial, data: &[u8], seq: u64, m: &EpisodeMeta) -> Result<Step> {
+    let s = messages::decode_step(data)?;
+    if s.index != seq {
+        return Err(Error::Decode(format!(
+            "/step says index {} in step {seq}",
+            s.index
+        )));
+    }
+    let Some(state) = p.state.take() else {
+        return Err(Error::Decode(format!(
+            "step {seq} has no {TOPIC_STATE} message"
+        )));
+    };
+    if let Some(i) = p.cams_seen.iter().position(|s| !s) {
+        return Err(Error::Decode(format!(
+            "step {seq} has no image from camera {:?}",
+            m.camera_names[i]
+        )));
+    }
+    Ok(Step {
+        index: seq,
+        stamp_ns: p.stamp_ns,
+        state,
+        images: std::mem::take(&mut p.images),
+        action_chunk: p.chunk.take(),
+        action_applied: p.applied.take(),
+        flags: s.flags,
+        source: s.source,
+        stage: s.stage,
+        latency_ns: p.latency,
+    })
 }
