@@ -6,7 +6,7 @@ import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-# `docs/design.md §3.4`, `design.md §6` (inside docs/), `model.md §2`; a range `§3.4–3.5`.
+# `docs/design.md §3.4`, or `design.md §6` from inside docs/; a range `§3.4–3.5`.
 CITE = re.compile(
     r"((?:docs/)?[\w-]+\.md)`?\s+§(\d+(?:\.\d+)?[a-z]?)(?:[–-](\d+(?:\.\d+)?[a-z]?))?"
 )
