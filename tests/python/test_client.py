@@ -173,3 +173,14 @@ def test_a_struct_that_drifted_from_the_wire_format_is_refused():
     with pytest.raises(ImportError, match="ActionHeader does not match"):
         rc._check_layouts((ActionHeader,))
     rc._check_layouts((rc.ActionHeader, rc.ControlRequest))
+
+
+def test_the_package_reexports_the_whole_exception_tree():
+    import robottt
+    from robottt import _engine
+
+    errors = [n for n in _engine.__all__ if n.endswith("Error")]
+    assert set(errors) <= set(robottt._ENGINE_NAMES), "robottt does not re-export every error"
+    for name in errors:
+        assert issubclass(getattr(robottt, name), robottt.EngineError), name
+    assert not issubclass(robottt.EpisodeLogError, RuntimeError)

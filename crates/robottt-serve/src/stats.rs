@@ -116,31 +116,11 @@ impl Counters {
         let mut parts = Vec::new();
         for (code, n) in self.holds_by_reason.iter().enumerate() {
             if *n > 0 {
-                let name = Reason::from_code(code as u32).map_or("unknown", reason_name);
+                let name = Reason::from_code(code as u32).map_or("unknown", Reason::name);
                 parts.push(format!("{name}={n}"));
             }
         }
         parts.join(",")
-    }
-}
-
-/// Short snake_case name of a reason (stats line, docs).
-pub fn reason_name(r: Reason) -> &'static str {
-    match r {
-        Reason::Ok => "ok",
-        Reason::Stale => "stale",
-        Reason::StateDimOverCapacity => "state_dim_over_capacity",
-        Reason::StateDimMismatch => "state_dim_mismatch",
-        Reason::ImageShapeOutOfBounds => "image_shape_out_of_bounds",
-        Reason::ImageShapeMismatch => "image_shape_mismatch",
-        Reason::PayloadLengthMismatch => "payload_length_mismatch",
-        Reason::NonFiniteState => "non_finite_state",
-        Reason::UnknownFlags => "unknown_flags",
-        Reason::OutOfOrder => "out_of_order",
-        Reason::PolicyError => "policy_error",
-        Reason::NotReady => "not_ready",
-        Reason::ActionShapeInvalid => "action_shape_invalid",
-        Reason::UnknownStatus => "unknown_status",
     }
 }
 
