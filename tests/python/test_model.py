@@ -470,6 +470,31 @@ def test_state_advance_first_one_pass_equals_two_evaluations(mixer):
         torch.testing.assert_close(g1[k], g2[k], rtol=1e-4, atol=1e-6, msg=k)
 
 
+@pytest.mark.parametrize("mixer", ["ttt_mlp", "gdn"])
+def test_state_advance_first_runs_one_evaluation_on_all_context_steps(mixer):
+    """Where every sequence of the batch is context-only (a watched cue and delay), the
+    loss and τ = 0 evaluations agree, so one is run: the loss, every gradient and the
+    carried state equal those of the doubled pass."""
+    results = []
+    for single in (True, False):
+        p = make_policy(mixer, state_advance="first")
+        p.single_pass_on_context = single
+        batch = make_batch(p.cfg, B=3, T=5)
+        batch["context_only"][:, :3] = True  # steps 0-2 for all: one evaluation each
+        batch["context_only"][1, 3] = True  # step 3 for one sequence only: doubled
+        loss, info, state = p(batch)
+        loss.backward()
+        grads = {k: v.grad.clone() for k, v in p.named_parameters() if v.grad is not None}
+        results.append((float(loss.detach()), state, grads))
+    (l1, s1, g1), (l2, s2, g2) = results
+    assert l1 == pytest.approx(l2, rel=1e-6)
+    for i in range(3):
+        assert_states_close(flat(s1, i), flat(s2, i), tol=1e-5)
+    assert g1.keys() == g2.keys() and len(g1) > 0
+    for k in g1:
+        torch.testing.assert_close(g1[k], g2[k], rtol=1e-4, atol=1e-6, msg=k)
+
+
 def test_compiled_head_trains_like_the_eager_one():
     """``compile_head`` (torch.compile of the per-step evaluation, hand inner gradient) gives
     the loss and gradients of the eager policy; it refuses the autograd inner gradient."""

@@ -167,6 +167,55 @@ def test_reach_cued_observe_until_go_makes_the_wait_context_only():
 
 
 @pytest.mark.parametrize(
+    "name,kw",
+    [
+        ("sequence-recall", {"k": 2, "n_pads": 4, "on_steps": 2, "off_steps": 1, "delay_steps": 3}),
+        ("assemble", {"k": 2, "on_steps": 2, "off_steps": 1, "delay_steps": 3}),
+    ],
+)
+def test_sequence_recall_and_assemble_have_the_fixed_station_and_the_interlock(name, kw):
+    """``layout_seed``: every seed gets that station's layout (pads, parts, sockets) and its
+    own cue; ``hold_until_go``: during cue and delay the arms stay at home whatever is
+    commanded; ``observe_until_go``: the wait is context-only. Bad values are named."""
+    home = yam.home_action()
+    fixed = make(name, seed=0, cameras=("top",), image_size=32, layout_seed=7, **kw)
+    layouts, cues = [], set()
+    for seed in range(6):
+        obs, _ = fixed.reset(seed=seed)
+        lay = fixed.layout
+        layouts.append(np.concatenate([lay.pads.ravel(), lay.parts.ravel(), lay.sockets.ravel()]))
+        cues.add(str(lay.cue))
+        if seed == 0:
+            wait = fixed.task.cue_steps + fixed.task.delay_steps
+            for t in range(wait):
+                cmd = home + 0.3 * np.sin(np.arange(home.size) + t)
+                obs, _, term, trunc, info = fixed.step(cmd)
+                np.testing.assert_allclose(info["applied_action"], home, atol=1e-6)
+            np.testing.assert_allclose(obs["state"], home, atol=2e-3)
+    for lay in layouts[1:]:
+        np.testing.assert_array_equal(lay, layouts[0])
+    assert len(cues) > 1, "the cue still follows the seed"
+    fixed.close()
+    free = make(name, seed=0, render=False, **kw)
+    drawn = set()
+    for seed in range(6):
+        free.reset(seed=seed)
+        drawn.add(free.layout.parts.tobytes() + free.layout.pads.tobytes())
+    assert len(drawn) > 1, "without layout_seed every seed draws its own layout"
+    ep = record_episode(name, 3, cameras=("top",), image_size=32, observe_until_go=True, **kw)
+    wait = fixed.task.cue_steps + fixed.task.delay_steps
+    assert ep.context_only[:wait].all() and not ep.context_only[wait:].any()
+    for bad, match in (
+        ({"layout_seed": -1}, "layout_seed"),
+        ({"layout_seed": 1.5}, "layout_seed"),
+        ({"hold_until_go": 1}, "hold_until_go"),
+        ({"observe_until_go": "yes"}, "observe_until_go"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            make(name, seed=0, render=False, **kw, **bad)
+
+
+@pytest.mark.parametrize(
     "name,kw,cues",
     [
         ("reach-cued", {"n_targets": 4}, (0, 3)),

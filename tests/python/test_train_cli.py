@@ -223,3 +223,24 @@ def test_torchrun_two_gloo_ranks_match_one_process(single_run, tmp_path):
     )
     for k in wa:
         torch.testing.assert_close(wb[k], wa[k], rtol=1e-4, atol=1e-5)
+
+
+def test_init_starts_from_a_checkpoints_weights_with_a_fresh_optimizer(tmp_path):
+    """``init``: a fresh run whose weights, config and normalization are another run's
+    (fine-tuning, the studies' delay curriculum); a checkpoint of another mixer is refused."""
+    train(_cfg(tmp_path / "base"))
+    base = load_checkpoint(tmp_path / "base" / "ckpt.pt")
+    tuned = train(_cfg(tmp_path / "tuned", init=str(tmp_path / "base" / "ckpt.pt"), stop_after=1))
+    assert tuned["step"] == 1
+    after = load_checkpoint(tmp_path / "tuned" / "ckpt.pt")
+    assert after["normalization"] == base["normalization"]
+    # One AdamW step from the base weights: close to them, not equal, and a fresh step count.
+    moved = [k for k, v in base["model"].items() if not torch.equal(after["model"][k], v)]
+    assert moved
+    fresh = load_checkpoint(tmp_path / "base" / "ckpt.pt")["optimizer"]["state"]
+    assert all(int(s["step"]) == 1 for s in after["optimizer"]["state"].values())
+    assert any(int(s["step"]) > 1 for s in fresh.values())
+    with pytest.raises(ValueError, match="is a 'ttt_mlp' policy, this run trains 'none'"):
+        train(_cfg(tmp_path / "other", init=str(tmp_path / "base" / "ckpt.pt"), mixer="none"))
+    with pytest.raises(ValueError, match="does not exist"):
+        train(_cfg(tmp_path / "missing", init=str(tmp_path / "nope.pt")))

@@ -84,6 +84,9 @@ class RoboTTTPolicy(nn.Module):
         # pass over a doubled batch (True), or one after the other (False: the reference the
         # tests compare the one-pass result with).
         self.pair_in_one_pass = True
+        # On steps that are context-only for every sequence the two evaluations are the same
+        # (τ = 0, no state or action tokens): run one (True), or both (False: the reference).
+        self.single_pass_on_context = True
 
     def compile_head(self) -> None:
         """Run the training forward's per-step head evaluation through ``torch.compile``.
@@ -357,6 +360,10 @@ class RoboTTTPolicy(nn.Module):
         any_reset = is_first.any(0).tolist()
         any_hold = (~valid).any(0).tolist()
         all_hold = (~valid).all(0).tolist()
+        # Steps context-only for every sequence: both evaluations of state_advance = "first"
+        # are the same there (τ = 0, no state, no action tokens), so one is run.
+        single = advance_first and self.single_pass_on_context
+        all_ctx = batch["context_only"].all(0).tolist() if single else [False] * T
         for t in range(T):
             reset = is_first[:, t]
             if any_reset[t]:
@@ -371,7 +378,7 @@ class RoboTTTPolicy(nn.Module):
                 continue
             kv_t = [kv[t] for kv in cross]
             v, new_blocks = self._evaluate_step(
-                tokens[t], c[t], kv_t, key_mask[:, t], blocks, advance_first, B
+                tokens[t], c[t], kv_t, key_mask[:, t], blocks, advance_first and not all_ctx[t], B
             )
             if any_hold[t]:
                 hold = ~valid[:, t]
@@ -407,6 +414,9 @@ class RoboTTTPolicy(nn.Module):
             both = [None if s is None else s.doubled() for s in blocks]
             v, new_blocks = self._evaluate(tokens, c, kv, key_mask, both)
             return v[:B], [None if n is None else n.rows(B, 2 * B) for n in new_blocks]
+        if tokens.shape[0] != B:  # the doubled inputs of a step whose two evaluations agree
+            tokens, c, key_mask = tokens[:B], c[:B], key_mask[:B]
+            kv = [tuple(x[:B] for x in p) for p in kv]
         return self._evaluate(tokens, c, kv, key_mask, blocks)
 
     def _segment_loss(self, v, u, loss_mask, tau) -> tuple:

@@ -110,6 +110,10 @@ class Task:
     act_steps = 40
     #: Extra act steps of the perturbation variant (to redo what the perturbation undid).
     perturb_steps = 30
+    #: Station options (:meth:`_station_options`): a fixed layout, the interlock, a watched wait.
+    layout_seed = None
+    hold_until_go = False
+    observe_until_go = False
 
     def sample(
         self, layout_rng: np.random.Generator, cue_rng: np.random.Generator, cue=None
@@ -119,6 +123,27 @@ class Task:
     @property
     def max_steps(self) -> int:
         return self.cue_steps + self.delay_steps + self.act_steps
+
+    def _station_options(self, layout_seed, hold_until_go, observe_until_go) -> None:
+        """The options every task has: a fixed station, the interlock, a watched wait."""
+        if layout_seed is not None and (
+            isinstance(layout_seed, bool)
+            or not isinstance(layout_seed, (int, np.integer))
+            or int(layout_seed) < 0
+        ):
+            raise ValueError(f"layout_seed must be None or an integer >= 0, got {layout_seed!r}")
+        for name, v in (("hold_until_go", hold_until_go), ("observe_until_go", observe_until_go)):
+            if not isinstance(v, bool):
+                raise ValueError(f"{name} must be a bool, got {v!r}")
+        self.layout_seed = None if layout_seed is None else int(layout_seed)
+        self.hold_until_go = hold_until_go
+        self.observe_until_go = observe_until_go
+
+    def _layout_rng(self, layout_rng: np.random.Generator) -> np.random.Generator:
+        """The episode's layout stream, or the fixed station's (``layout_seed``)."""
+        if self.layout_seed is None:
+            return layout_rng
+        return np.random.default_rng([self.layout_seed, 0])
 
 
 class ReachCued(Task):
@@ -179,8 +204,6 @@ class ReachCued(Task):
         ):
             if int(v) < 1:
                 raise ValueError(f"{k} must be >= 1, got {v}")
-        if layout_seed is not None and (isinstance(layout_seed, bool) or int(layout_seed) < 0):
-            raise ValueError(f"layout_seed must be None or an integer >= 0, got {layout_seed!r}")
         if pad_slots is not None:
             if layout_seed is not None:
                 raise ValueError("give layout_seed or pad_slots, not both")
@@ -212,22 +235,14 @@ class ReachCued(Task):
             int(delay_steps),
             int(act_steps),
         )
-        self.layout_seed = None if layout_seed is None else int(layout_seed)
-        if not isinstance(hold_until_go, bool):
-            raise ValueError(f"hold_until_go must be a bool, got {hold_until_go!r}")
-        self.hold_until_go = hold_until_go
-        if not isinstance(observe_until_go, bool):
-            raise ValueError(f"observe_until_go must be a bool, got {observe_until_go!r}")
-        self.observe_until_go = observe_until_go
+        self._station_options(layout_seed, hold_until_go, observe_until_go)
 
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
         if self.pad_slots is not None:
             pick = self.pad_slots
         else:
-            if self.layout_seed is not None:
-                layout_rng = np.random.default_rng([self.layout_seed, 0])
-            pick = layout_rng.choice(len(slots), size=self.n_pads, replace=False)
+            pick = self._layout_rng(layout_rng).choice(len(slots), size=self.n_pads, replace=False)
         pads = np.array([slots[i] for i in pick], dtype=float)
         target = int(cue_rng.integers(self.n_pads)) if cue is None else int(cue)
         if not 0 <= target < self.n_pads:
@@ -241,6 +256,10 @@ class SequenceRecall(Task):
     """``k`` pads light one after another, then all go dark; touch them in that order.
 
     Pads on the left half are touched by the left arm, those on the right by the right.
+
+    ``layout_seed`` (a fixed station: the pads of that seed in every episode, only the
+    sequence follows the episode seed), ``hold_until_go`` (the interlock, default True)
+    and ``observe_until_go`` (a watched wait) are those of :class:`ReachCued`.
     """
 
     name = "sequence-recall"
@@ -254,7 +273,11 @@ class SequenceRecall(Task):
         on_steps: int = 5,
         off_steps: int = 2,
         delay_steps: int = 10,
+        layout_seed=None,
+        hold_until_go: bool = True,
+        observe_until_go: bool = False,
     ) -> None:
+        self._station_options(layout_seed, hold_until_go, observe_until_go)
         if not 1 <= int(k) <= MAX_SEQUENCE:
             raise ValueError(f"k must be in [1, {MAX_SEQUENCE}], got {k}")
         if (
@@ -275,6 +298,7 @@ class SequenceRecall(Task):
         per_side = self.n_pads // 2
         half = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y)
         slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
+        layout_rng = self._layout_rng(layout_rng)
         left = layout_rng.choice(half, size=per_side, replace=False)
         right = half + layout_rng.choice(half, size=per_side, replace=False)
         pads = np.array([slots[i] for i in np.concatenate([left, right])], dtype=float)
@@ -307,6 +331,10 @@ class Assemble(Task):
     light square on the center line) and the other arm takes it from there into the
     socket. A part is grasped when the closed gripper is at it (a proximity grasp, not
     contact friction) and counts as placed when released over a socket.
+
+    ``layout_seed`` (a fixed station: the parts, sockets and handover legs of that seed in
+    every episode, only the order follows the episode seed), ``hold_until_go`` (the
+    interlock, default True) and ``observe_until_go`` are those of :class:`ReachCued`.
     """
 
     name = "assemble"
@@ -321,7 +349,11 @@ class Assemble(Task):
         off_steps: int = 3,
         delay_steps: int = 10,
         far_prob: float = 0.5,
+        layout_seed=None,
+        hold_until_go: bool = True,
+        observe_until_go: bool = False,
     ) -> None:
+        self._station_options(layout_seed, hold_until_go, observe_until_go)
         if not 1 <= int(k) <= MAX_PARTS:
             raise ValueError(f"k must be in [1, {MAX_PARTS}], got {k}")
         if int(on_steps) < 1 or int(off_steps) < 0 or int(delay_steps) < 1:
@@ -342,6 +374,7 @@ class Assemble(Task):
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         half = len(PART_SLOTS_X) * len(PART_SLOTS_Y)
         slots = _slots(PART_SLOTS_X, PART_SLOTS_Y)
+        layout_rng = self._layout_rng(layout_rng)
         sides = layout_rng.integers(2, size=self.k)
         if self.k >= 2 and sides.min() == sides.max():
             sides[-1] = 1 - sides[0]  # both arms take part

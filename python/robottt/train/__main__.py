@@ -89,6 +89,11 @@ def parse_args(argv: Optional[List[str]] = None):
     )
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
     p.add_argument(
+        "--init",
+        metavar="CKPT",
+        help="start from this ckpt.pt's weights, config and normalization (fresh optimizer)",
+    )
+    p.add_argument(
         "--ckpt-every",
         type=int,
         default=d.ckpt_every,
@@ -139,6 +144,7 @@ def parse_args(argv: Optional[List[str]] = None):
             threads=a.threads,
             compile=a.compile,
             resume=a.resume,
+            init=a.init,
             ckpt_every=a.ckpt_every,
             stop_after=a.stop_after,
             progress=not a.no_progress,

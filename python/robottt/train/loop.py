@@ -65,6 +65,9 @@ class TrainConfig:
     # math as autograd's, tested equal): docs/training.md, "Speed".
     compile: bool = False
     resume: bool = False
+    # Start from this checkpoint's weights, config and normalization (a ckpt.pt), with a fresh
+    # optimizer and LR plan: fine-tuning, e.g. the delay curriculum of docs/studies.md.
+    init: Optional[str] = None
     ckpt_every: int = 200
     stop_after: Optional[int] = None
     progress: bool = True
@@ -109,6 +112,7 @@ _RESUME_MUST_MATCH = (
     "shared_tau",
     "seed",
     "synthetic",
+    "init",
 )
 
 
@@ -257,15 +261,40 @@ def _load_resume(cfg: TrainConfig, ckpt_path: Path, info) -> Optional[dict]:
     return resume
 
 
+def _load_init(cfg: TrainConfig) -> Optional[dict]:
+    """The checkpoint a fresh run starts its weights from (``init``), checked against the recipe."""
+    if cfg.init is None:
+        return None
+    path = Path(cfg.init)
+    if not path.is_file():
+        raise ValueError(f"init checkpoint {path} does not exist")
+    init = load_checkpoint(path)
+    saved = init["config"]
+    if saved.get("mixer") != cfg.mixer:
+        raise ValueError(
+            f"init checkpoint {path} is a {saved.get('mixer')!r} policy, "
+            f"this run trains {cfg.mixer!r}"
+        )
+    differ = {
+        k: (saved.get(k), v)
+        for k, v in cfg.config_overrides.items()
+        if k in saved and saved.get(k) != v
+    }
+    if differ:
+        raise ValueError(f"init checkpoint {path} has another config (saved, asked): {differ}")
+    return init
+
+
 def _start_run(cfg: TrainConfig, info, resume, PolicyConfig, RoboTTTPolicy) -> _Run:
     """Data, model config, model, optimizer and RNGs, fresh or restored from ``resume``."""
     preset = PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides})
     episodes = load_episodes(
         cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim
     )
-    if resume is not None:
-        policy_cfg = PolicyConfig.from_dict(resume["config"])
-        normalization = resume["normalization"]
+    init = _load_init(cfg) if resume is None else None
+    if resume is not None or init is not None:
+        policy_cfg = PolicyConfig.from_dict((resume or init)["config"])
+        normalization = (resume or init)["normalization"]
     else:
         policy_cfg = PolicyConfig.preset(
             cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides, **data_overrides(episodes)}
@@ -293,6 +322,8 @@ def _start_run(cfg: TrainConfig, info, resume, PolicyConfig, RoboTTTPolicy) -> _
         forcing_gen=torch.Generator().manual_seed(cfg.seed + 1),
         step=0,
     )
+    if init is not None:
+        policy.load_state_dict(init["model"])
     if resume is not None:
         policy.load_state_dict(resume["model"])
         run.optimizer.load_state_dict(resume["optimizer"])

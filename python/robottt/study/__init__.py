@@ -1,0 +1,61 @@
+"""``python -m robottt.study NAME``: the studies of docs/studies.md, each end to end.
+
+A study records its data, trains every arm (cached and resumable), evaluates every
+checkpoint closed loop on held-out seeds and writes ``results.json``, ``results.md`` and
+plots. The studies are registered in :data:`STUDIES`; each module holds its own table of
+sizes, its plan and its study-specific fields.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Callable, Tuple
+
+from robottt.study import memory_horizon
+
+#: Evaluation seeds, drawn once here and never used to choose anything; recipes are chosen
+#: on the validation seeds (``--validation``). Both far from the recorder's training seeds.
+EVAL_SEED = 100_000
+VALIDATION_SEED = 200_000
+
+#: Training cost, ms per sample-step (B·T·steps), one torch thread, ``--compile``, the
+#: studies' preset at B = 8, T = 64: ``benches/study_cost.py`` on AMD EPYC (Zen 3, AVX2),
+#: 2026-12-17 (docs/studies.md, "Budget").
+COST_MS = {
+    "ttt_mlp": 4.62,
+    "ttt_linear": 3.42,
+    "gdn": 4.16,
+    "kv_attention": 10.80,
+    "hist1": 2.29,
+    "none": 1.93,
+}
+
+
+@dataclass(frozen=True)
+class Study:
+    """A registered study: its module (``SIZES``, ``plan``, ``cell_fields``), the setting
+    plotted on x, the extra panels of its plot and the expected episode length of a
+    setting (for the budget)."""
+
+    name: str
+    question: str
+    module: ModuleType
+    x: str
+    extra_plots: Tuple[str, ...]
+    episode_length: Callable[[dict], int]
+
+
+STUDIES = {
+    "memory-horizon": Study(
+        "memory-horizon",
+        "How long does each arm keep a cue? reach-cued, 4 corner pads, success against "
+        "the delay D between the cue and the go lamp (chance 25%).",
+        memory_horizon,
+        "delay",
+        ("touched_any",),
+        lambda s: memory_horizon.STATION["cue_steps"] + int(s["delay"]) + 17,
+    ),
+}
+
+__all__ = ["COST_MS", "EVAL_SEED", "STUDIES", "Study", "VALIDATION_SEED"]

@@ -1,0 +1,159 @@
+"""``python -m robottt.study NAME [--out DIR] [--size smoke|full] [--workers N] [--seeds ...]``
+
+Runs one study end to end (docs/studies.md): record → train → evaluate → report, each
+stage reusing what the cache holds. ``--list`` names the studies; ``--estimate`` prints
+the plan's runs and their estimated machine time without running anything;
+``--validation`` evaluates on the validation seeds (for choosing a recipe) instead of the
+held-out evaluation seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from robottt.study import COST_MS, EVAL_SEED, STUDIES, VALIDATION_SEED
+from robottt.study.report import record_of, write_report
+from robottt.study.stages import (
+    _ordered,
+    evaluate_cells,
+    git_commit,
+    record_data,
+    run_dir,
+    run_done,
+    source_hash,
+    train_runs,
+)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(
+        prog="python -m robottt.study", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument("name", nargs="?", help="the study (--list names them)")
+    ap.add_argument("--list", action="store_true", help="name the studies and exit")
+    ap.add_argument("--out", help="output directory (default studies/<name>, or <name>-<size>)")
+    ap.add_argument("--cache", help="cache directory (default <out>/cache)")
+    ap.add_argument("--size", choices=("smoke", "full"), default="full")
+    ap.add_argument("--workers", type=int, default=2, help="trainers (and rollout workers) at once")
+    ap.add_argument(
+        "--seeds", type=int, nargs="+", help="training seeds (the first is every arm's)"
+    )
+    ap.add_argument("--validation", action="store_true", help="evaluate on the validation seeds")
+    ap.add_argument(
+        "--estimate", action="store_true", help="print the plan and its cost, run nothing"
+    )
+    ap.add_argument(
+        "--no-train", action="store_true", help="evaluate and report only what is trained"
+    )
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+    if not a.list and not a.name:
+        ap.error("give a study name (--list names them)")
+    if a.name and a.name not in STUDIES:
+        ap.error(f"unknown study {a.name!r}; known: {', '.join(STUDIES)}")
+    if a.workers < 1:
+        ap.error(f"--workers must be >= 1, got {a.workers}")
+    return a
+
+
+def estimate(study, cells) -> list:
+    """Rows (arm, setting, seed, sample-steps, estimated hours on one core) of the plan's runs."""
+    rows = []
+    for run in _ordered([c.run for c in cells]):
+        n = run.sample_steps(study.episode_length(run.setting))
+        rows.append((run.arm, run.setting, run.train_seed, n, n * COST_MS[run.arm] / 3.6e6))
+    return rows
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    if a.list:
+        for s in STUDIES.values():
+            print(f"{s.name:16s} {s.question}")
+        return 0
+    study = STUDIES[a.name]
+    size = study.module.SIZES[a.size]
+    split = "validation" if a.validation else "evaluation"
+    seed0 = VALIDATION_SEED if a.validation else EVAL_SEED
+    cells = study.module.plan(size, seed0, a.seeds)
+    default_out = f"studies/{a.name}" + ("" if a.size == "full" else f"-{a.size}")
+    out = Path(a.out or default_out) / ("validation" if a.validation else "")
+    cache = Path(a.cache) if a.cache else Path(a.out or default_out) / "cache"
+    rows = estimate(study, cells)
+    core_h = sum(r[4] for r in rows)
+    print(
+        f"{a.name} ({a.size}): {len(cells)} cells, {len(rows)} runs, "
+        f"{sum(r[3] for r in rows) / 1e6:.2f} M sample-steps, about {core_h:.1f} core-hours of "
+        f"training ({core_h / a.workers:.1f} h on {a.workers} cores); cache {cache}",
+        flush=True,
+    )
+    if a.estimate:
+        for arm, setting, seed, n, h in rows:
+            print(
+                f"  {arm:12s} {json.dumps(setting):16s} seed {seed}  {n / 1e3:8.0f} k  {h:5.2f} h"
+            )
+        return 0
+    t0 = time.perf_counter()
+    progress = not a.no_progress
+    runs = _ordered([c.run for c in cells])
+    try:
+        if not a.no_train:
+            print("== record", flush=True)
+            record_data(
+                cache, list({r.data.key(): r.data for r in runs}.values()), a.workers, progress
+            )
+            print("== train", flush=True)
+            train_runs(cache, runs, a.workers, progress)
+        print(f"== evaluate ({split} seeds from {seed0})", flush=True)
+        results = evaluate_cells(cache, cells, a.workers, progress)
+    except (ValueError, RuntimeError) as e:
+        print(f"robottt.study: error: {e}", file=sys.stderr)
+        return 2
+    records = []
+    for c in cells:
+        if c.key() in results:
+            records.append(
+                record_of(c, results[c.key()], study.module.cell_fields, _train_info(cache, c.run))
+            )
+    paths = write_report(
+        out,
+        a.name,
+        a.size,
+        split,
+        records,
+        study.x,
+        study.question,
+        study.extra_plots,
+        missing=len(cells) - len(records),
+        provenance={"source": source_hash(), "commit": git_commit(), "cache": str(cache)},
+    )
+    print((out / "results.md").read_text())
+    print(
+        f"{len(records)}/{len(cells)} cells in {time.perf_counter() - t0:.0f} s; "
+        + ", ".join(str(p) for p in paths.values())
+    )
+    return 0
+
+
+def _train_info(cache: Path, run) -> dict:
+    d = run_dir(cache, run)
+    if not run_done(cache, run):
+        return {}
+    summary = json.loads((d / "summary.json").read_text())
+    meta = json.loads((d / "run.json").read_text()) if (d / "run.json").exists() else {}
+    return {
+        "steps": summary.get("step"),
+        "seconds": summary.get("seconds"),
+        "final_loss": summary.get("final_loss"),
+        "parent_setting": None if run.parent is None else run.parent.setting,
+        "commit": meta.get("commit"),
+        "dir": d.name,
+    }
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""A study's report: ``results.json`` (one record per cell), ``results.md`` (the table) and
+PNG plots (docs/studies.md, "Outputs")."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence
+
+from robottt.study.plan import Cell, wilson
+
+RESULTS_FORMAT = "robottt.study/1"
+
+
+def record_of(
+    cell: Cell, res: dict, fields: Optional[Callable] = None, train: Optional[dict] = None
+) -> dict:
+    """One ``results.json`` record: the issue's fields, then the study's own."""
+    n = int(res["episodes"])
+    k = sum(1 for r in res["per_episode"] if r["success"])
+    lo, hi = wilson(k, n)
+    rec = {
+        "study": cell.study,
+        "arm": cell.run.arm,
+        "mixer": cell.run.mixer,
+        "setting": dict(cell.run.setting),
+        "train_seed": cell.run.train_seed,
+        "episodes": n,
+        "successes": k,
+        "success_rate": k / n if n else 0.0,
+        "ci95": [lo, hi],
+        "chance": cell.chance,
+        "stages_mean": float(res.get("stages_mean", 0.0)),
+        "eval_seeds": [cell.seed, cell.seed + n - 1],
+        "engine": res.get("engine"),
+    }
+    if fields is not None:
+        rec.update(fields(cell, res))
+    if train is not None:
+        rec["train"] = train
+    return rec
+
+
+def _fmt(rec: Optional[dict]) -> str:
+    if rec is None:
+        return "—"
+    lo, hi = rec["ci95"]
+    return (
+        f"{100 * rec['success_rate']:.0f}% ({rec['successes']}/{rec['episodes']}; "
+        f"{100 * lo:.0f}–{100 * hi:.0f})"
+    )
+
+
+def markdown_table(records: Sequence[dict], x: str) -> str:
+    """Rows: arm (and train seed), columns: the setting ``x``; each cell success (k/n; CI)."""
+    xs = sorted({r["setting"][x] for r in records})
+    rows: Dict[tuple, Dict] = {}
+    for r in records:
+        rows.setdefault((r["arm"], r["train_seed"]), {})[r["setting"][x]] = r
+    head = "| arm | seed | " + " | ".join(f"{x} = {v}" for v in xs) + " |"
+    lines = [head, "|" + "---|" * (len(xs) + 2)]
+    for (arm, seed), by_x in rows.items():
+        lines.append(f"| `{arm}` | {seed} | " + " | ".join(_fmt(by_x.get(v)) for v in xs) + " |")
+    chance = sorted({r["chance"] for r in records})
+    lines.append("")
+    lines.append(
+        "Success rate (successes/episodes; 95% Wilson interval); chance "
+        + ", ".join(f"{100 * c:.0f}%" for c in chance)
+        + "."
+    )
+    return "\n".join(lines)
+
+
+def plot(
+    records: Sequence[dict], x: str, path: Path, title: str, extra: Sequence[str] = ()
+) -> Path:
+    """Success against the setting ``x`` per arm (seed-0 runs joined, other seeds as dots),
+    Wilson intervals as bars, chance dashed; one more panel per field in ``extra``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    panels = ["success_rate", *extra]
+    fig = Figure(figsize=(5.2 * len(panels), 4.0))
+    FigureCanvasAgg(fig)
+    arms = list(dict.fromkeys(r["arm"] for r in records))
+    xs = sorted({r["setting"][x] for r in records})
+    for i, field in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
+        for j, arm in enumerate(arms):
+            mine = [r for r in records if r["arm"] == arm]
+            seeds = sorted({r["train_seed"] for r in mine})
+            main = sorted(
+                (r for r in mine if r["train_seed"] == seeds[0]), key=lambda r: r["setting"][x]
+            )
+            pos = [xs.index(r["setting"][x]) + 0.04 * (j - len(arms) / 2) for r in main]
+            ys = [r[field] for r in main]
+            if field == "success_rate":
+                err = [
+                    [r[field] - r["ci95"][0] for r in main],
+                    [r["ci95"][1] - r[field] for r in main],
+                ]
+                line = ax.errorbar(pos, ys, yerr=err, marker="o", capsize=3, label=arm)
+            else:
+                line = ax.errorbar(pos, ys, marker="o", label=arm)
+            color = line[0].get_color()
+            for r in mine:
+                if r["train_seed"] != seeds[0]:
+                    ax.plot(
+                        xs.index(r["setting"][x]) + 0.04 * (j - len(arms) / 2),
+                        r[field],
+                        "x",
+                        color=color,
+                    )
+        if field == "success_rate":
+            for c in sorted({r["chance"] for r in records}):
+                ax.axhline(c, ls="--", color="gray", lw=1)
+        ax.set_xticks(range(len(xs)), [str(v) for v in xs])
+        ax.set_xlabel(x)
+        ax.set_ylabel(field.replace("_", " "))
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+        if i == 0:
+            ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def write_report(
+    out: Path,
+    study: str,
+    size: str,
+    split: str,
+    records: List[dict],
+    x: str,
+    question: str,
+    extra_plots: Sequence[str] = (),
+    missing: int = 0,
+    provenance: Optional[dict] = None,
+) -> dict:
+    """``results.json``, ``results.md`` and ``success.png`` in ``out``; returns the paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "format": RESULTS_FORMAT,
+        "study": study,
+        "size": size,
+        "split": split,
+        "records": records,
+        "cells_missing": missing,
+        "provenance": provenance or {},
+    }
+    (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
+    table = markdown_table(records, x) if records else "(no cell evaluated yet)"
+    note = f"\n\n{missing} cells not trained or evaluated yet.\n" if missing else "\n"
+    (out / "results.md").write_text(
+        f"# {study} ({size}, {split} seeds)\n\n{question}\n\n{table}{note}"
+    )
+    paths = {"json": out / "results.json", "md": out / "results.md"}
+    if records:
+        paths["png"] = plot(records, x, out / "success.png", f"{study} ({size})", extra_plots)
+    return paths

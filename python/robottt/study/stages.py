@@ -1,0 +1,279 @@
+"""The stages of a study: record the data, train the runs, evaluate the cells. Each
+stage skips what its cache already holds and continues what an interruption left
+(docs/studies.md, "Machinery").
+
+Layout under the cache directory (``<out>/cache`` unless given):
+
+    data-<key>/     *.mcap and complete.json (the recording's summary)
+    run-<arm>-<key>/ ckpt.pt (resumable), metrics.jsonl, model.safetensors, summary.json,
+                    run.json (the run's arguments, its source hash and git commit), train.log
+    eval-<key>.json  one cell's closed-loop results (robottt.rollout/1 with per-episode rows)
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Sequence
+
+from robottt.study.plan import Cell, DataSpec, Run
+
+
+def source_hash() -> str:
+    """sha256 (16 hex) over the sources a trained run depends on (sim, data, model, train)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in ("sim", "data", "model", "train"):
+        for f in sorted((root / pkg).rglob("*.py")):
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def git_commit() -> str:
+    """The checkout's HEAD (with ``+dirty`` if it has changes), or ``"unknown"``."""
+    root = Path(__file__).resolve().parents[3]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if head.returncode != 0:
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+# ---- record ----------------------------------------------------------------------------------
+
+
+def data_dir(cache: Path, spec: DataSpec) -> Path:
+    return cache / f"data-{spec.key()}"
+
+
+def record_data(cache: Path, specs: Sequence[DataSpec], workers: int, progress: bool) -> Dict:
+    """Every data set the plan needs, recorded once (``complete.json`` marks a finished one;
+    an unfinished directory is recorded anew). Returns ``{key: summary}``."""
+    from robottt.sim.record import record
+
+    out = {}
+    for spec in specs:
+        d = data_dir(cache, spec)
+        marker = d / "complete.json"
+        if marker.exists():
+            out[spec.key()] = json.loads(marker.read_text())
+            continue
+        if d.exists():
+            shutil.rmtree(d)
+        t0 = time.perf_counter()
+        res = record(
+            spec.task,
+            spec.episodes,
+            d,
+            seed=spec.seed,
+            variant=spec.variant,
+            workers=workers,
+            cameras=spec.cameras,
+            image_size=spec.image_size,
+            progress=progress,
+            **spec.task_kwargs,
+        )
+        summary = {
+            "spec": json.loads(json.dumps(spec.__dict__, default=list)),
+            "expert_success": sum(r[1] for r in res),
+            "episodes": len(res),
+            "steps": sum(r[2] for r in res),
+            "max_length": max(r[2] for r in res),
+            "seconds": time.perf_counter() - t0,
+        }
+        marker.write_text(json.dumps(summary, indent=2))
+        out[spec.key()] = summary
+    return out
+
+
+# ---- train -----------------------------------------------------------------------------------
+
+
+def run_dir(cache: Path, run: Run) -> Path:
+    return cache / f"run-{run.arm}-{run.key()}"
+
+
+def run_done(cache: Path, run: Run) -> bool:
+    d = run_dir(cache, run)
+    return (d / "model.safetensors").exists() and (d / "summary.json").exists()
+
+
+def _train_worker(out: str, targs: dict) -> None:
+    """One run in its own process, one torch thread, output to ``out/train.log``."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    log = open(Path(out) / "train.log", "a", buffering=1)
+    sys.stdout = sys.stderr = log
+    import torch
+    import torch._dynamo  # noqa: F401  (before any EGL context: docs/demo.md)
+
+    torch.set_num_threads(1)
+    from robottt.train import loop
+
+    summary = loop.train(loop.TrainConfig(out=out, threads=1, progress=False, resume=True, **targs))
+    print(json.dumps(summary))
+
+
+def _targs(cache: Path, run: Run, ckpt_every: int) -> dict:
+    targs = dict(run.train_args(), data=str(data_dir(cache, run.data)), ckpt_every=ckpt_every)
+    if run.parent is not None:
+        targs["init"] = str(run_dir(cache, run.parent) / "ckpt.pt")
+    return targs
+
+
+def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -> None:
+    """Train every run not yet done, ``workers`` at a time (a run waits for its parent),
+    each resumable from its last checkpoint; a failure stops the others and raises with
+    the end of its log."""
+    from tqdm import tqdm
+
+    from robottt.train.metrics import read_jsonl
+
+    todo = [r for r in _ordered(runs) if not run_done(cache, r)]
+    if not todo:
+        return
+    ctx = mp.get_context("spawn")
+    active: Dict[Run, tuple] = {}
+    total = tqdm(total=len(todo), desc="runs done", unit="run", disable=not progress, position=0)
+    slots = list(range(1, workers + 1))
+    while todo or active:
+        for run in [r for r in todo if r.parent is None or run_done(cache, r.parent)]:
+            if len(active) >= workers:
+                break
+            d = run_dir(cache, run)
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "run.json").write_text(
+                json.dumps(
+                    {
+                        "arm": run.arm,
+                        "setting": run.setting,
+                        "train_seed": run.train_seed,
+                        "train_args": _targs(cache, run, 0),
+                        "source": source_hash(),
+                        "commit": git_commit(),
+                    },
+                    indent=2,
+                )
+            )
+            proc = ctx.Process(target=_train_worker, args=(str(d), _targs(cache, run, 25)))
+            proc.start()
+            pos = slots.pop(0)
+            bar = tqdm(
+                total=run.recipe["steps"],
+                desc=f"{run.arm} {_setting_str(run.setting)} s{run.train_seed}",
+                unit="step",
+                position=pos,
+                leave=False,
+                disable=not progress,
+                dynamic_ncols=True,
+            )
+            active[run] = (proc, bar, pos)
+            todo.remove(run)
+        if not active:
+            raise RuntimeError("runs wait for parents that are not in the plan")
+        time.sleep(2.0)
+        for run, (proc, bar, pos) in list(active.items()):
+            recs = read_jsonl(run_dir(cache, run) / "metrics.jsonl")
+            if recs and recs[-1]["step"] != bar.n:
+                bar.n = recs[-1]["step"]
+                bar.set_postfix(loss=f"{recs[-1]['loss']:.3f}")
+                bar.refresh()
+            if proc.is_alive():
+                continue
+            proc.join()
+            bar.close()
+            slots.append(pos)
+            del active[run]
+            if proc.exitcode != 0 or not run_done(cache, run):
+                for other, _, _ in active.values():
+                    other.terminate()
+                tail = (run_dir(cache, run) / "train.log").read_text()[-3000:]
+                raise RuntimeError(
+                    f"training {run.arm} {run.setting} failed (exit {proc.exitcode}); "
+                    f"end of {run_dir(cache, run) / 'train.log'}:\n{tail}"
+                )
+            total.update(1)
+    total.close()
+
+
+def _ordered(runs: Sequence[Run]) -> List[Run]:
+    """Every run and its ancestors, parents first, each once."""
+    seen, out = set(), []
+
+    def visit(r: Run) -> None:
+        if r.parent is not None:
+            visit(r.parent)
+        if r.key() not in seen:
+            seen.add(r.key())
+            out.append(r)
+
+    for r in runs:
+        visit(r)
+    return out
+
+
+def _setting_str(setting: dict) -> str:
+    return " ".join(f"{k}={v}" for k, v in setting.items())
+
+
+# ---- evaluate --------------------------------------------------------------------------------
+
+
+def eval_path(cache: Path, cell: Cell) -> Path:
+    return cache / f"eval-{cell.key()}.json"
+
+
+def evaluate_cells(cache: Path, cells: Sequence[Cell], workers: int, progress: bool) -> Dict:
+    """Closed-loop results of every cell whose run is trained, in process on the Rust
+    engine (the PyTorch policy where the engine is not built); cached per cell."""
+    from robottt.rollout.evaluate import evaluate, write_results
+
+    out = {}
+    for cell in cells:
+        p = eval_path(cache, cell)
+        if p.exists():
+            out[cell.key()] = json.loads(p.read_text())
+            continue
+        if not run_done(cache, cell.run):
+            continue
+        ckpt = run_dir(cache, cell.run) / "model.safetensors"
+        res = evaluate(
+            ckpt,
+            cell.task,
+            episodes=cell.episodes,
+            seed=cell.seed,
+            execute=cell.execute,
+            # a rollout worker process pays for itself from about 8 episodes on
+            workers=max(1, min(workers, cell.episodes // 8)),
+            out_dir=None,
+            task_kwargs=cell.task_kwargs,
+            progress=progress,
+            desc=f"eval {cell.run.arm} {_setting_str(cell.run.setting)} s{cell.run.train_seed}",
+            **cell.extra,
+        )
+        tmp = p.with_suffix(".part")
+        write_results(res, tmp)
+        tmp.replace(p)  # a cell's result appears whole or not at all
+        out[cell.key()] = res
+    return out

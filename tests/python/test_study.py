@@ -1,0 +1,95 @@
+"""The study machinery (docs/studies.md): plans, keys, Wilson intervals, the CLI, and the
+smoke size of every study end to end (its table, JSON and plot exist and agree)."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import pytest
+from robottt.study import STUDIES
+from robottt.study.__main__ import main
+from robottt.study.plan import Run, wilson
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_wilson_interval_matches_the_closed_form():
+    lo, hi = wilson(8, 20)
+    assert (round(lo, 4), round(hi, 4)) == (0.2188, 0.6134)
+    assert wilson(0, 10)[0] == 0.0 and wilson(10, 10)[1] == 1.0
+    assert wilson(0, 0) == (0.0, 1.0)
+    lo, hi = wilson(50, 50)
+    assert hi == 1.0 and math.isclose(lo, 0.9287, abs_tol=1e-4)
+
+
+def test_plans_have_distinct_keys_and_reach_their_parents():
+    for study in STUDIES.values():
+        for size in study.module.SIZES.values():
+            cells = study.module.plan(size, 100_000)
+            keys = [c.key() for c in cells]
+            assert len(set(keys)) == len(keys), study.name
+            runs = {c.run.key() for c in cells}
+            for c in cells:
+                p = c.run.parent
+                while p is not None:  # a parent is a run of the same arm at an earlier setting
+                    assert p.arm == c.run.arm
+                    p = p.parent
+            assert len(runs) <= len(cells)
+            # the evaluation seeds never change a run, only its cells
+            again = study.module.plan(size, 200_000)
+            assert {c.run.key() for c in again} == runs
+            assert not {c.key() for c in again} & set(keys)
+
+
+def test_a_run_of_an_unknown_arm_is_refused():
+    mh = STUDIES["memory-horizon"].module
+    cell = mh.plan(mh.SIZES["smoke"], 0)[0]
+    with pytest.raises(ValueError, match="unknown arm 'lstm'"):
+        Run("lstm", {}, 0, cell.run.data, cell.run.recipe)
+
+
+def test_cli_names_bad_input(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["no-such-study"])
+    assert e.value.code == 2 and "unknown study 'no-such-study'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["memory-horizon", "--workers", "0"])
+    assert main(["--list"]) == 0
+    assert "memory-horizon" in capsys.readouterr().out
+    assert main(["memory-horizon", "--estimate"]) == 0
+    out = capsys.readouterr().out
+    assert "core-hours" in out and "ttt_mlp" in out
+
+
+@pytest.mark.parametrize("name", sorted(STUDIES))
+def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, capsys):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    out = tmp_path / name
+    assert main([name, "--size", "smoke", "--out", str(out), "--no-progress"]) == 0
+    doc = json.loads((out / "results.json").read_text())
+    study = STUDIES[name]
+    cells = study.module.plan(study.module.SIZES["smoke"], 100_000)
+    assert doc["study"] == name and doc["size"] == "smoke" and doc["cells_missing"] == 0
+    assert len(doc["records"]) == len(cells)
+    table = (out / "results.md").read_text()
+    for r in doc["records"]:
+        for key in ("study", "arm", "mixer", "setting", "train_seed", "episodes", "successes"):
+            assert key in r
+        assert r["success_rate"] == r["successes"] / r["episodes"]
+        assert tuple(r["ci95"]) == pytest.approx(wilson(r["successes"], r["episodes"]))
+        assert f"({r['successes']}/{r['episodes']};" in table
+        assert f"| `{r['arm']}` | {r['train_seed']} |" in table
+    assert (out / "success.png").stat().st_size > 1000
+    # A rerun trains and evaluates nothing: the same records from the cache.
+    capsys.readouterr()
+    assert main([name, "--size", "smoke", "--out", str(out), "--no-progress"]) == 0
+    again = json.loads((out / "results.json").read_text())
+    assert [r["successes"] for r in again["records"]] == [r["successes"] for r in doc["records"]]
+    # A cell whose evaluation is gone is evaluated again; nothing else is redone.
+    evals = sorted((out / "cache").glob("eval-*.json"))
+    evals[0].unlink()
+    assert main([name, "--size", "smoke", "--out", str(out), "--no-progress", "--no-train"]) == 0
+    assert evals[0].exists()
+    third = json.loads((out / "results.json").read_text())
+    assert [r["successes"] for r in third["records"]] == [r["successes"] for r in doc["records"]]
