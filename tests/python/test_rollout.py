@@ -12,6 +12,7 @@ torch.set_num_threads(1)
 
 # robottt is imported only after MUJOCO_GL is set (MuJoCo reads it on import) and torch
 # was found (the whole module is skipped without it), hence the noqa: E402 below.
+from robottt.data import SOURCES  # noqa: E402
 from robottt.rollout import (  # noqa: E402
     ChunkExecutor,
     DriverUnavailable,
@@ -140,6 +141,40 @@ def test_wrong_pad_policy_fails_with_reason(env):
     assert "touched pad" in res.failure
     s = summarize([res, run_episode(env, ScriptedDriver(env), 6, execute=1)[1]])
     assert s["success_rate"] == 0.5 and s["successes"] == 1 and s["stages_mean"] == 0.5
+
+
+class HoldDriver(MarkerDriver):
+    """Always plans the home pose: a policy that does nothing."""
+
+    def step(self, obs):
+        self.t += 1
+        return np.repeat(self.home[None], self.horizon, 0)
+
+
+def test_handover_at_removal_runs_the_expert_then_the_policy():
+    """``handover="removal"``: the expert acts (and places a part, which is taken out), the
+    policy is stepped all along and acts from the removal on; ``reinstalled`` says whether
+    the removed part is back in its socket at the end."""
+    kw = dict(k=2, far_prob=0.0, layout_seed=2, on_steps=2, off_steps=1, delay_steps=2)
+    e = make("assemble", seed=0, cameras=("top",), image_size=32, render=False, perturb=True, **kw)
+    try:
+        hold = HoldDriver()
+        ep, res = run_episode(e, hold, 4, execute=2, handover="removal")
+        h = res.handover_step
+        assert h is not None and 0 < h < len(ep)
+        assert hold.t == len(ep)  # stepped at every step, the expert's prefix included
+        assert (ep.source[:h] == SOURCES.index("expert")).all()
+        assert (ep.source[h:] == SOURCES.index("policy")).all()
+        assert res.reinstalled is False and not res.success
+        np.testing.assert_allclose(ep.action[-1], hold.home, atol=1e-6)  # the policy held
+        ep2, res2 = run_episode(e, ScriptedDriver(e), 4, execute=1, handover="removal")
+        assert res2.handover_step == h and res2.reinstalled is True and res2.success
+        _, plain = run_episode(e, ScriptedDriver(e), 4, execute=1)
+        assert plain.handover_step is None and plain.reinstalled is None
+        with pytest.raises(ValueError, match="unknown handover 'later'"):
+            run_episode(e, hold, 4, handover="later")
+    finally:
+        e.close()
 
 
 def test_run_episode_applies_the_adopted_chunk_and_times_every_step(env):

@@ -205,6 +205,15 @@ def test_sequence_recall_and_assemble_have_the_fixed_station_and_the_interlock(n
     ep = record_episode(name, 3, cameras=("top",), image_size=32, observe_until_go=True, **kw)
     wait = fixed.task.cue_steps + fixed.task.delay_steps
     assert ep.context_only[:wait].all() and not ep.context_only[wait:].any()
+    if name == "sequence-recall":
+        corners = make(name, seed=0, render=False, **{**kw, "pad_slots": [3, 0, 11, 8]})
+        corners.reset(seed=1)
+        np.testing.assert_allclose(
+            corners.layout.pads, [[-0.23, 0.25], [-0.23, -0.25], [0.23, 0.25], [0.23, -0.25]]
+        )
+        for slots in ([11, 0, 3, 8], [3, 3, 11, 8], [3, 0, 11]):
+            with pytest.raises(ValueError, match="pad_slots"):
+                make(name, seed=0, render=False, **{**kw, "pad_slots": slots})
     for bad, match in (
         ({"layout_seed": -1}, "layout_seed"),
         ({"layout_seed": 1.5}, "layout_seed"),

@@ -66,7 +66,9 @@ def test_cli_names_bad_input(capsys):
 def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, capsys):
     os.environ.setdefault("MUJOCO_GL", "egl")
     out = tmp_path / name
-    assert main([name, "--size", "smoke", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main([name, "--size", "smoke", "--out", str(out), "--no-progress", "--workers", "1"]) == 0
+    )
     doc = json.loads((out / "results.json").read_text())
     study = STUDIES[name]
     cells = study.module.plan(study.module.SIZES["smoke"], 100_000)
@@ -83,13 +85,30 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
     assert (out / "success.png").stat().st_size > 1000
     # A rerun trains and evaluates nothing: the same records from the cache.
     capsys.readouterr()
-    assert main([name, "--size", "smoke", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main([name, "--size", "smoke", "--out", str(out), "--no-progress", "--workers", "1"]) == 0
+    )
     again = json.loads((out / "results.json").read_text())
     assert [r["successes"] for r in again["records"]] == [r["successes"] for r in doc["records"]]
     # A cell whose evaluation is gone is evaluated again; nothing else is redone.
     evals = sorted((out / "cache").glob("eval-*.json"))
     evals[0].unlink()
-    assert main([name, "--size", "smoke", "--out", str(out), "--no-progress", "--no-train"]) == 0
+    assert (
+        main(
+            [
+                name,
+                "--size",
+                "smoke",
+                "--out",
+                str(out),
+                "--no-progress",
+                "--workers",
+                "1",
+                "--no-train",
+            ]
+        )
+        == 0
+    )
     assert evals[0].exists()
     third = json.loads((out / "results.json").read_text())
     assert [r["successes"] for r in third["records"]] == [r["successes"] for r in doc["records"]]

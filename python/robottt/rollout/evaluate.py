@@ -121,7 +121,9 @@ def _worker_init(spec: dict, robots=None) -> None:
 
 def _worker_job(seed: int):
     spec = _W["spec"]
-    episode, result = run_episode(_W["env"], _W["driver"], seed, execute=spec["execute"])
+    episode, result = run_episode(
+        _W["env"], _W["driver"], seed, execute=spec["execute"], handover=spec.get("handover")
+    )
     if _W["writer"] is not None:
         path = Path(spec["log_dir"]) / f"{spec['task']}_{seed:06d}.mcap"
         _W["writer"](str(path), episode)
@@ -214,6 +216,7 @@ def evaluate(
     progress: bool = True,
     desc: Optional[str] = None,
     robots: Optional[Sequence[str]] = None,
+    handover: Optional[str] = None,
 ) -> dict:
     """Evaluate ``checkpoint`` closed loop; returns the results dict (and, with
     ``keep_episodes``, the in-memory episodes under ``"_episodes"``, not written to JSON).
@@ -223,7 +226,14 @@ def evaluate(
     per worker, under the robot names ``robots`` (default ``["yam-bimanual"]``): a daemon
     holds one policy state, so there are at most ``len(robots)`` workers. The daemons'
     counters (``stats``) go into the results as ``daemon_stats``.
+    ``handover`` (``robottt.rollout.runner.HANDOVERS``): the scripted expert acts until
+    then, the policy after (each episode row says where, and for ``"removal"`` whether
+    the removed part was reinstalled).
     """
+    from robottt.rollout.runner import HANDOVERS
+
+    if handover is not None and handover not in HANDOVERS:
+        raise ValueError(f"unknown handover {handover!r}; known: {sorted(HANDOVERS)}")
     from robottt.sim import TASK_NAMES
 
     if task not in TASK_NAMES:
@@ -268,6 +278,7 @@ def evaluate(
         "log_dir": None if log_dir is None else str(log_dir),
         "keep_episodes": keep_episodes,
         "robots": robots,
+        "handover": handover,
     }
     seeds = list(range(seed, seed + episodes))
     t0 = time.perf_counter()
@@ -286,6 +297,7 @@ def evaluate(
         "task": task,
         "task_kwargs": task_kwargs,
         "execute": int(execute),
+        "handover": handover,
         "seed": int(seed),
         **summarize(results),
         "episode_logs": None if log_dir is None else str(log_dir),

@@ -73,6 +73,10 @@ class EpisodeResult:
     replans: int
     latency_ms: list = field(default_factory=list)
     log_path: Optional[str] = None
+    #: With a handover: the first step the policy acted on (None: it acted from the start),
+    #: and for ``"removal"`` whether the removed part was back in its socket at the end.
+    handover_step: Optional[int] = None
+    reinstalled: Optional[bool] = None
 
     def to_dict(self, with_latencies: bool = False) -> dict:
         d = asdict(self)
@@ -91,8 +95,26 @@ class EpisodeResult:
         return d
 
 
-def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counter) -> tuple:
+#: Handovers: the scripted expert acts until the condition holds, then the policy does.
+HANDOVERS = {
+    # assemble with perturb: until a placed part has been taken out (docs/studies.md)
+    "removal": lambda env: env.removed_part >= 0,
+}
+
+
+def run_episode(
+    env,
+    driver,
+    seed: int,
+    execute: int = 1,
+    clock=time.perf_counter,
+    handover: Optional[str] = None,
+) -> tuple:
     """Run ``driver`` on ``env`` for one episode from ``env.reset(seed=seed)``.
+
+    ``handover`` (a key of :data:`HANDOVERS`): the scripted expert acts until its condition
+    holds and the policy from then on; before that the policy is stepped on every
+    observation as usual (its memory holds the expert's prefix) and its chunks are dropped.
 
     Returns ``(episode, result)``: the :class:`~robottt.data.Episode` (every step's
     observation, the joint target actually applied, the chunk the policy produced; source
@@ -120,8 +142,15 @@ def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counte
     }
     latency = []
     src_policy, src_video = SOURCES.index("policy"), SOURCES.index("human_video")
+    src_expert = SOURCES.index("expert")
+    if handover is not None and handover not in HANDOVERS:
+        raise ValueError(f"unknown handover {handover!r}; known: {sorted(HANDOVERS)}")
+    expert_acts = handover is not None
+    handover_step = None
     while True:
         context_only = bool(obs.get("context_only", False))
+        if expert_acts and HANDOVERS[handover](env):
+            expert_acts, handover_step = False, len(rows["state"])
         t0 = clock()
         if context_only:
             driver.observe_context(obs)
@@ -131,6 +160,8 @@ def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counte
         latency.append((clock() - t0) * 1e3)
         if chunk is None:
             action = np.asarray(env.last_action, dtype=np.float32)  # the env holds home here anyway
+        elif expert_acts:
+            action = np.asarray(env.expert_action(), dtype=np.float32)
         else:
             action = executor.offer(chunk)
         stage = info["stage"]
@@ -144,7 +175,9 @@ def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counte
         )
         rows["is_first"].append(bool(obs["is_first"]))
         rows["context_only"].append(context_only)
-        rows["source"].append(src_video if context_only else src_policy)
+        rows["source"].append(
+            src_video if context_only else (src_expert if expert_acts else src_policy)
+        )
         rows["stage"].append(stage)
         obs = nobs
         if terminated or truncated:
@@ -179,5 +212,7 @@ def run_episode(env, driver, seed: int, execute: int = 1, clock=time.perf_counte
         cue=layout.cue,
         replans=executor.replans,
         latency_ms=[float(x) for x in latency],
+        handover_step=handover_step,
+        reinstalled=bool(info["reinstalled"]) if handover == "removal" else None,
     )
     return episode, result

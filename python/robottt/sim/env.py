@@ -257,6 +257,7 @@ class StationEnv:
         self._push_dir = self._event_rng.choice([-1.0, 1.0]) * self._event_rng.uniform(2.0, 3.0)
         self._pushed = False
         self._removed = False
+        self.removed_part = -1
         self._remove_at = None
         self._correcting = False
         self._bad = 0
@@ -512,6 +513,7 @@ class StationEnv:
             ):
                 part = self._placed.pop()
                 self._removed = True
+                self.removed_part = part
                 # Back to the first subgoal of that part (its handover leg, if any).
                 self.stages_completed = min(
                     i
@@ -607,6 +609,10 @@ class StationEnv:
             "source": source,
             "applied_action": self.last_action.astype(np.float32),
             "t": self.t,
+            # assemble with perturb: the part taken out (-1: none yet), and whether it is
+            # back in its socket now
+            "removed_part": int(self.removed_part),
+            "reinstalled": bool(self.removed_part >= 0 and self.removed_part in self._placed),
         }
 
     def close(self) -> None:

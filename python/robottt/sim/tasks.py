@@ -258,8 +258,9 @@ class SequenceRecall(Task):
     Pads on the left half are touched by the left arm, those on the right by the right.
 
     ``layout_seed`` (a fixed station: the pads of that seed in every episode, only the
-    sequence follows the episode seed), ``hold_until_go`` (the interlock, default True)
-    and ``observe_until_go`` (a watched wait) are those of :class:`ReachCued`.
+    sequence follows the episode seed), ``pad_slots`` (a fixed station at these slots,
+    the first half on the left, e.g. ``CORNER_SLOTS``), ``hold_until_go`` (the interlock,
+    default True) and ``observe_until_go`` (a watched wait) are those of :class:`ReachCued`.
     """
 
     name = "sequence-recall"
@@ -276,6 +277,7 @@ class SequenceRecall(Task):
         layout_seed=None,
         hold_until_go: bool = True,
         observe_until_go: bool = False,
+        pad_slots=None,
     ) -> None:
         self._station_options(layout_seed, hold_until_go, observe_until_go)
         if not 1 <= int(k) <= MAX_SEQUENCE:
@@ -289,19 +291,48 @@ class SequenceRecall(Task):
         if int(on_steps) < 1 or int(off_steps) < 0 or int(delay_steps) < 1:
             raise ValueError("on_steps and delay_steps must be >= 1, off_steps >= 0")
         self.k, self.n_pads = int(k), int(n_pads)
+        self.pad_slots = self._check_pad_slots(pad_slots, layout_seed)
         self.on_steps, self.off_steps = int(on_steps), int(off_steps)
         self.cue_steps = self.k * (self.on_steps + self.off_steps)
         self.delay_steps = int(delay_steps)
         self.act_steps = 34 * self.k + 16
 
+    def _check_pad_slots(self, pad_slots, layout_seed):
+        """``pad_slots``: the first half on the left (slots 0-7), the second on the right."""
+        if pad_slots is None:
+            return None
+        if layout_seed is not None:
+            raise ValueError("give layout_seed or pad_slots, not both")
+        half = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y)
+        slots = list(pad_slots)
+        per_side = self.n_pads // 2
+        ok = (
+            len(slots) == self.n_pads
+            and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in slots)
+            and len(set(int(v) for v in slots)) == len(slots)
+            and all(0 <= int(v) < half for v in slots[:per_side])
+            and all(half <= int(v) < 2 * half for v in slots[per_side:])
+        )
+        if not ok:
+            raise ValueError(
+                f"pad_slots must be {self.n_pads} distinct slot indices, the first {per_side} "
+                f"in [0, {half}) (left), the rest in [{half}, {2 * half}) (right); "
+                f"got {pad_slots!r}"
+            )
+        return tuple(int(v) for v in slots)
+
     def sample(self, layout_rng, cue_rng, cue=None) -> Layout:
         per_side = self.n_pads // 2
         half = len(PAD_SLOTS_X) * len(PAD_SLOTS_Y)
         slots = _slots(PAD_SLOTS_X, PAD_SLOTS_Y)
-        layout_rng = self._layout_rng(layout_rng)
-        left = layout_rng.choice(half, size=per_side, replace=False)
-        right = half + layout_rng.choice(half, size=per_side, replace=False)
-        pads = np.array([slots[i] for i in np.concatenate([left, right])], dtype=float)
+        if self.pad_slots is not None:
+            pick = list(self.pad_slots)
+        else:
+            layout_rng = self._layout_rng(layout_rng)
+            left = layout_rng.choice(half, size=per_side, replace=False)
+            right = half + layout_rng.choice(half, size=per_side, replace=False)
+            pick = list(np.concatenate([left, right]))
+        pads = np.array([slots[i] for i in pick], dtype=float)
         if cue is None:
             seq = [int(cue_rng.integers(self.n_pads))]
             while len(seq) < self.k:  # no pad twice in a row

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Callable, Tuple
 
-from robottt.study import memory_horizon
+from robottt.study import context_scaling, memory_horizon, perturbation
 
 #: Evaluation seeds, drawn once here and never used to choose anything; recipes are chosen
 #: on the validation seeds (``--validation``). Both far from the recorder's training seeds.
@@ -55,6 +55,25 @@ STUDIES = {
         "delay",
         ("touched_any",),
         lambda s: memory_horizon.STATION["cue_steps"] + int(s["delay"]) + 17,
+    ),
+    "context-scaling": Study(
+        "context-scaling",
+        "Does success rise with the training context T at equal compute? sequence-recall, "
+        "k = 6 at 4 corner pads; ttt_mlp and gdn at every T (success, stages completed).",
+        context_scaling,
+        "context",
+        ("stage_fraction",),
+        # the expert's episodes: 154-213 steps (docs/studies.md)
+        lambda s: min(int(s["context"]), 180),
+    ),
+    "perturbation": Study(
+        "perturbation",
+        "Does the policy put back a part that was taken out? assemble, k = 2, perturb; "
+        "the expert acts up to the removal, the policy from there (reinstalled fraction).",
+        perturbation,
+        "perturb",
+        ("reinstalled",),
+        lambda s: 240,  # the perturbed expert's episodes: 232-253 steps
     ),
 }
 

@@ -99,6 +99,10 @@ def main(argv=None) -> int:
         return 0
     t0 = time.perf_counter()
     progress = not a.no_progress
+    # torch._dynamo (the trainer's optimizer loads it) loads triton's LLVM, which segfaults if
+    # MuJoCo's EGL context (Mesa, its own LLVM) came first: import it before recording.
+    import torch._dynamo  # noqa: F401
+
     runs = _ordered([c.run for c in cells])
     try:
         if not a.no_train:

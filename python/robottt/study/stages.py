@@ -135,6 +135,44 @@ def _train_worker(out: str, targs: dict) -> None:
     print(json.dumps(summary))
 
 
+def _write_run_json(cache: Path, run: Run) -> Path:
+    d = run_dir(cache, run)
+    d.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "arm": run.arm,
+        "setting": run.setting,
+        "train_seed": run.train_seed,
+        "train_args": _targs(cache, run, 0),
+        "source": source_hash(),
+        "commit": git_commit(),
+    }
+    (d / "run.json").write_text(json.dumps(meta, indent=2))
+    return d
+
+
+def _train_here(cache: Path, run: Run) -> None:
+    """One run in this process (its output to ``train.log``), resumable like the others."""
+    import contextlib
+
+    import torch
+
+    from robottt.train import loop
+
+    d = _write_run_json(cache, run)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with open(d / "train.log", "a", buffering=1) as log, contextlib.redirect_stdout(log):
+            with contextlib.redirect_stderr(log):
+                loop.train(
+                    loop.TrainConfig(
+                        out=str(d), threads=1, progress=False, resume=True, **_targs(cache, run, 25)
+                    )
+                )
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _targs(cache: Path, run: Run, ckpt_every: int) -> dict:
     targs = dict(run.train_args(), data=str(data_dir(cache, run.data)), ckpt_every=ckpt_every)
     if run.parent is not None:
@@ -153,6 +191,10 @@ def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -
     todo = [r for r in _ordered(runs) if not run_done(cache, r)]
     if not todo:
         return
+    if workers == 1:  # one at a time, in this process (no process start per run)
+        for run in tqdm(todo, desc="runs", unit="run", disable=not progress):
+            _train_here(cache, run)
+        return
     ctx = mp.get_context("spawn")
     active: Dict[Run, tuple] = {}
     total = tqdm(total=len(todo), desc="runs done", unit="run", disable=not progress, position=0)
@@ -161,21 +203,7 @@ def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -
         for run in [r for r in todo if r.parent is None or run_done(cache, r.parent)]:
             if len(active) >= workers:
                 break
-            d = run_dir(cache, run)
-            d.mkdir(parents=True, exist_ok=True)
-            (d / "run.json").write_text(
-                json.dumps(
-                    {
-                        "arm": run.arm,
-                        "setting": run.setting,
-                        "train_seed": run.train_seed,
-                        "train_args": _targs(cache, run, 0),
-                        "source": source_hash(),
-                        "commit": git_commit(),
-                    },
-                    indent=2,
-                )
-            )
+            d = _write_run_json(cache, run)
             proc = ctx.Process(target=_train_worker, args=(str(d), _targs(cache, run, 25)))
             proc.start()
             pos = slots.pop(0)
