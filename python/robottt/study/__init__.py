@@ -32,11 +32,17 @@ COST_MS = {
 }
 
 
+#: A watched (context-only) step of a mixer with a state costs this fraction of an acted one
+#: (one evaluation instead of the pair of state_advance = "first"): 22% less per step with
+#: 48 of 64 steps watched, ttt_mlp and gdn alike (docs/studies.md, "Budget").
+WATCHED_FACTOR = {"ttt_mlp": 0.71, "ttt_linear": 0.71, "gdn": 0.71, "kv_attention": 0.71}
+
+
 @dataclass(frozen=True)
 class Study:
     """A registered study: its module (``SIZES``, ``plan``, ``cell_fields``), the setting
-    plotted on x, the extra panels of its plot and the expected episode length of a
-    setting (for the budget)."""
+    plotted on x, the extra panels of its plot, and the expected episode length and watched
+    steps (cue and wait) of a setting (for the budget)."""
 
     name: str
     question: str
@@ -44,6 +50,7 @@ class Study:
     x: str
     extra_plots: Tuple[str, ...]
     episode_length: Callable[[dict], int]
+    watched: Callable[[dict], int]
 
 
 STUDIES = {
@@ -55,6 +62,7 @@ STUDIES = {
         "delay",
         ("touched_any",),
         lambda s: memory_horizon.STATION["cue_steps"] + int(s["delay"]) + 17,
+        lambda s: memory_horizon.STATION["cue_steps"] + int(s["delay"]),
     ),
     "context-scaling": Study(
         "context-scaling",
@@ -65,6 +73,7 @@ STUDIES = {
         ("stage_fraction",),
         # the expert's episodes: 154-213 steps (docs/studies.md)
         lambda s: min(int(s["context"]), 180),
+        lambda s: 52 * min(int(s["context"]), 180) // 180,  # cue 42 + wait 10 of 180
     ),
     "perturbation": Study(
         "perturbation",
@@ -74,7 +83,8 @@ STUDIES = {
         "perturb",
         ("reinstalled",),
         lambda s: 240,  # the perturbed expert's episodes: 232-253 steps
+        lambda s: 32,  # cue 22 + wait 10
     ),
 }
 
-__all__ = ["COST_MS", "EVAL_SEED", "STUDIES", "Study", "VALIDATION_SEED"]
+__all__ = ["WATCHED_FACTOR", "COST_MS", "EVAL_SEED", "STUDIES", "Study", "VALIDATION_SEED"]

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from robottt.study import COST_MS, EVAL_SEED, STUDIES, VALIDATION_SEED
+from robottt.study import COST_MS, EVAL_SEED, STUDIES, VALIDATION_SEED, WATCHED_FACTOR
 from robottt.study.report import record_of, write_report
 from robottt.study.stages import (
     _ordered,
@@ -64,8 +64,11 @@ def estimate(study, cells) -> list:
     """Rows (arm, setting, seed, sample-steps, estimated hours on one core) of the plan's runs."""
     rows = []
     for run in _ordered([c.run for c in cells]):
-        n = run.sample_steps(study.episode_length(run.setting))
-        rows.append((run.arm, run.setting, run.train_seed, n, n * COST_MS[run.arm] / 3.6e6))
+        length = study.episode_length(run.setting)
+        n = run.sample_steps(length)
+        share = min(study.watched(run.setting), length) / length
+        per = COST_MS[run.arm] * (1 - share + share * WATCHED_FACTOR.get(run.arm, 1.0))
+        rows.append((run.arm, run.setting, run.train_seed, n, n * per / 3.6e6))
     return rows
 
 

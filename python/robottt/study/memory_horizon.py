@@ -50,7 +50,7 @@ SIZES = {
         "seeds": (0, 1, 2),
         "train_episodes": 64,
         "base_steps": 1000,
-        "tune_steps": 300,
+        "tune_steps": 250,
         "batch_size": 8,
         "segment": 64,
         "compile": True,
