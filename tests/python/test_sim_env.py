@@ -556,3 +556,40 @@ def test_reach_cued_cue_halo_lights_a_disc_during_the_cue_only():
     for bad in (-0.01, 0.25, True, "big"):
         with pytest.raises(ValueError, match="cue_halo"):
             make("reach-cued", seed=0, render=False, cue_halo=bad)
+
+
+def test_preroll_of_another_cue_is_shown_but_the_episode_is_judged_on_its_own():
+    """``reset(options={"preroll_cue": c})``: the hand demonstrates c; after the pre-roll the
+    robot is judged on the episode's own cue, and the touches are recorded in order."""
+    from robottt.sim.expert import Expert
+
+    kw = {"k": 2, "n_pads": 4, "pad_slots": [3, 0, 11, 8], "delay_steps": 2}
+    env = make(
+        "sequence-recall",
+        seed=0,
+        cameras=("top",),
+        image_size=32,
+        render=False,
+        video_preroll=True,
+        **kw,
+    )
+    try:
+        env.reset(seed=3)
+        own = list(env.layout.cue)
+        other = [own[1], own[0]]
+        env.reset(seed=3, options={"preroll_cue": other})
+        assert env.preroll_cue == other and list(env.layout.cue) == other
+        expert = Expert()
+        info = {}
+        for _ in range(env.max_steps):
+            _, _, term, trunc, info = env.step(expert.act(env))
+            if env.phase != "preroll":
+                assert list(env.layout.cue) == own  # judged on its own cue from here on
+            if term or trunc:
+                break
+        assert info["success"] and env.touched == own
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="needs the video_preroll variant"):
+        plain = make("sequence-recall", seed=0, render=False, **kw)
+        plain.reset(seed=3, options={"preroll_cue": [0, 1]})

@@ -112,3 +112,24 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
     assert evals[0].exists()
     third = json.loads((out / "results.json").read_text())
     assert [r["successes"] for r in third["records"]] == [r["successes"] for r in doc["records"]]
+
+
+def test_video_imitation_holds_out_configurations_from_training():
+    """The split is fixed in code: a quarter (rounded up) of the configurations held out;
+    training episodes only of seen ones; each evaluation cell's seeds only of its own."""
+    from robottt.study import video_imitation as vi
+
+    seen, held = vi.split(vi.STATION)
+    configs = vi.configurations(vi.STATION)
+    assert len(configs) == 4 * 3 * 3 and len(held) == math.ceil(len(configs) / 4)
+    assert not set(seen) & set(held) and len(seen) + len(held) == len(configs)
+    assert vi.split(vi.STATION) == (seen, held)  # seeded: the same split every time
+    cells = vi.plan(vi.SIZES["full"], 100_000)
+    train_configs = {vi.configuration_of(s, vi.STATION) for s in cells[0].run.data.seeds}
+    assert train_configs <= set(seen) and len(cells[0].run.data.seeds) == 128
+    for c in cells:
+        want = set(held) if c.fields["configurations"] == "held_out" else set(seen)
+        assert {vi.configuration_of(s, vi.STATION) for s in c.seeds} <= want
+        assert len(c.seeds) == c.episodes == 50 and min(c.seeds) >= 100_000
+    control = [c for c in cells if c.arm_name == "ttt_mlp_other_video"]
+    assert len(control) == 1 and control[0].extra == {"preroll": "other"}

@@ -122,7 +122,12 @@ def _worker_init(spec: dict, robots=None) -> None:
 def _worker_job(seed: int):
     spec = _W["spec"]
     episode, result = run_episode(
-        _W["env"], _W["driver"], seed, execute=spec["execute"], handover=spec.get("handover")
+        _W["env"],
+        _W["driver"],
+        seed,
+        execute=spec["execute"],
+        handover=spec.get("handover"),
+        preroll=spec.get("preroll"),
     )
     if _W["writer"] is not None:
         path = Path(spec["log_dir"]) / f"{spec['task']}_{seed:06d}.mcap"
@@ -217,6 +222,8 @@ def evaluate(
     desc: Optional[str] = None,
     robots: Optional[Sequence[str]] = None,
     handover: Optional[str] = None,
+    preroll: Optional[str] = None,
+    seeds: Optional[Sequence[int]] = None,
 ) -> dict:
     """Evaluate ``checkpoint`` closed loop; returns the results dict (and, with
     ``keep_episodes``, the in-memory episodes under ``"_episodes"``, not written to JSON).
@@ -228,12 +235,16 @@ def evaluate(
     counters (``stats``) go into the results as ``daemon_stats``.
     ``handover`` (``robottt.rollout.runner.HANDOVERS``): the scripted expert acts until
     then, the policy after (each episode row says where, and for ``"removal"`` whether
-    the removed part was reinstalled).
+    the removed part was reinstalled). ``preroll`` (``robottt.rollout.runner.PREROLLS``):
+    what the video pre-roll shows instead of the episode's own configuration. ``seeds``:
+    the episode seeds (default ``seed .. seed + episodes - 1``).
     """
-    from robottt.rollout.runner import HANDOVERS
+    from robottt.rollout.runner import HANDOVERS, PREROLLS
 
     if handover is not None and handover not in HANDOVERS:
         raise ValueError(f"unknown handover {handover!r}; known: {sorted(HANDOVERS)}")
+    if preroll is not None and preroll not in PREROLLS:
+        raise ValueError(f"unknown preroll {preroll!r}; known: {sorted(PREROLLS)}")
     from robottt.sim import TASK_NAMES
 
     if task not in TASK_NAMES:
@@ -279,8 +290,12 @@ def evaluate(
         "keep_episodes": keep_episodes,
         "robots": robots,
         "handover": handover,
+        "preroll": preroll,
     }
-    seeds = list(range(seed, seed + episodes))
+    seeds = list(seeds) if seeds is not None else list(range(seed, seed + episodes))
+    if not seeds:
+        raise ValueError("seeds must hold at least one episode seed")
+    episodes = len(seeds)
     t0 = time.perf_counter()
     runs = _run_jobs(
         spec, seeds, min(workers, episodes), progress, desc or f"rollout {cfg['mixer']}"
@@ -298,6 +313,7 @@ def evaluate(
         "task_kwargs": task_kwargs,
         "execute": int(execute),
         "handover": handover,
+        "preroll": preroll,
         "seed": int(seed),
         **summarize(results),
         "episode_logs": None if log_dir is None else str(log_dir),

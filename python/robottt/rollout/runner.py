@@ -77,6 +77,9 @@ class EpisodeResult:
     #: and for ``"removal"`` whether the removed part was back in its socket at the end.
     handover_step: Optional[int] = None
     reinstalled: Optional[bool] = None
+    #: Pads touched in the act phase, in order, and the cue the video pre-roll showed.
+    touched: list = field(default_factory=list)
+    preroll_cue: object = None
 
     def to_dict(self, with_latencies: bool = False) -> dict:
         d = asdict(self)
@@ -86,14 +89,30 @@ class EpisodeResult:
                 "mean": float(lat.mean()) if lat.size else None,
                 "max": float(lat.max()) if lat.size else None,
             }
-        cue = d["cue"]
-        d["cue"] = (
-            cue
-            if cue is None or isinstance(cue, (int, list))
-            else ([int(c) for c in cue] if hasattr(cue, "__iter__") else int(cue))
-        )
+        for key in ("cue", "preroll_cue"):
+            cue = d[key]
+            d[key] = (
+                cue
+                if cue is None or isinstance(cue, (int, list))
+                else ([int(c) for c in cue] if hasattr(cue, "__iter__") else int(cue))
+            )
         return d
 
+
+def other_cue(env, seed: int):
+    """Another configuration than seed ``seed``'s: the cue a later seed draws (the first of
+    seeds ``seed + 7919 j`` whose cue differs), for the other-video control."""
+    own = env.task.sample(np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])).cue
+    for j in range(1, 1000):
+        s = seed + 7919 * j
+        cue = env.task.sample(np.random.default_rng([s, 0]), np.random.default_rng([s, 1])).cue
+        if list(np.atleast_1d(cue)) != list(np.atleast_1d(own)):
+            return cue
+    raise ValueError(f"no other configuration found for seed {seed}")
+
+
+#: Pre-rolls: what the video pre-roll shows, given the environment and the episode seed.
+PREROLLS = {"other": other_cue}
 
 #: Handovers: the scripted expert acts until the condition holds, then the policy does.
 HANDOVERS = {
@@ -109,42 +128,36 @@ def run_episode(
     execute: int = 1,
     clock=time.perf_counter,
     handover: Optional[str] = None,
+    preroll: Optional[str] = None,
 ) -> tuple:
     """Run ``driver`` on ``env`` for one episode from ``env.reset(seed=seed)``.
 
     ``handover`` (a key of :data:`HANDOVERS`): the scripted expert acts until its condition
     holds and the policy from then on; before that the policy is stepped on every
     observation as usual (its memory holds the expert's prefix) and its chunks are dropped.
+    ``preroll`` (a key of :data:`PREROLLS`, ``video_preroll`` only): the pre-roll shows that
+    configuration instead of the episode's own (the robot is judged on its own).
 
     Returns ``(episode, result)``: the :class:`~robottt.data.Episode` (every step's
     observation, the joint target actually applied, the chunk the policy produced; source
     ``policy``, not supervised) and an :class:`EpisodeResult`. ``clock`` (seconds) times
     each policy call; pass a fake one in tests.
     """
-    obs, info = env.reset(seed=seed)
+    for name, value, known in (("preroll", preroll, PREROLLS), ("handover", handover, HANDOVERS)):
+        if value is not None and value not in known:
+            raise ValueError(f"unknown {name} {value!r}; known: {sorted(known)}")
+    options = {"preroll_cue": PREROLLS[preroll](env, seed)} if preroll is not None else None
+    obs, info = env.reset(seed=seed, options=options)
     if hasattr(driver, "seed"):
         driver.seed(seed)
     driver.reset()
     horizon = int(driver.horizon)
     executor = ChunkExecutor(execute, horizon)
-    rows = {
-        k: []
-        for k in (
-            "images",
-            "state",
-            "action",
-            "chunk",
-            "is_first",
-            "context_only",
-            "source",
-            "stage",
-        )
-    }
+    keys = ("images", "state", "action", "chunk", "is_first", "context_only", "source", "stage")
+    rows = {k: [] for k in keys}
     latency = []
     src_policy, src_video = SOURCES.index("policy"), SOURCES.index("human_video")
     src_expert = SOURCES.index("expert")
-    if handover is not None and handover not in HANDOVERS:
-        raise ValueError(f"unknown handover {handover!r}; known: {sorted(HANDOVERS)}")
     expert_acts = handover is not None
     handover_step = None
     while True:
@@ -182,8 +195,28 @@ def run_episode(
         obs = nobs
         if terminated or truncated:
             break
-    layout = env.layout
-    episode = Episode(
+    episode = _episode(rows, env, seed, info)
+    result = EpisodeResult(
+        seed=int(seed),
+        success=bool(info["success"]),
+        stages_completed=int(info["stages_completed"]),
+        n_subgoals=len(env.layout.subgoals),
+        length=len(episode),
+        failure=str(info.get("failure", "")),
+        cue=env.layout.cue,
+        replans=executor.replans,
+        latency_ms=[float(x) for x in latency],
+        handover_step=handover_step,
+        reinstalled=bool(info["reinstalled"]) if handover == "removal" else None,
+        touched=list(env.touched),
+        preroll_cue=env.preroll_cue,
+    )
+    return episode, result
+
+
+def _episode(rows: dict, env, seed: int, info: dict) -> Episode:
+    """The rollout's rows as an :class:`Episode` (not supervised: source policy or expert)."""
+    return Episode(
         images=np.stack(rows["images"]),
         state=np.stack(rows["state"]),
         action=np.stack(rows["action"]),
@@ -202,17 +235,3 @@ def run_episode(
         stages_completed=int(info["stages_completed"]),
         action_chunk=np.stack(rows["chunk"]),
     )
-    result = EpisodeResult(
-        seed=int(seed),
-        success=bool(info["success"]),
-        stages_completed=int(info["stages_completed"]),
-        n_subgoals=len(layout.subgoals),
-        length=len(episode),
-        failure=str(info.get("failure", "")),
-        cue=layout.cue,
-        replans=executor.replans,
-        latency_ms=[float(x) for x in latency],
-        handover_step=handover_step,
-        reinstalled=bool(info["reinstalled"]) if handover == "removal" else None,
-    )
-    return episode, result

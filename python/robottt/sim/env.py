@@ -214,17 +214,25 @@ class StationEnv:
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
         """Start an episode. ``options``: ``{"cue": ...}`` overrides the cue (reach-cued:
         a pad index; sequence-recall: a list of pad indices; assemble: the pair order)
-        while keeping the seed's layout."""
+        while keeping the seed's layout; ``{"preroll_cue": ...}`` (``video_preroll`` only)
+        makes the pre-roll demonstrate that cue instead of the episode's own, the control
+        of docs/studies.md (the robot is still judged on its own cue)."""
         if seed is not None:
             self._seed = int(seed)
         options = dict(options or {})
-        unknown = set(options) - {"cue"}
+        unknown = set(options) - {"cue", "preroll_cue"}
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; known: ['cue']")
-        layout_rng = np.random.default_rng([self._seed, 0])
-        cue_rng = np.random.default_rng([self._seed, 1])
+            raise ValueError(
+                f"unknown reset options {sorted(unknown)}; known: ['cue', 'preroll_cue']"
+            )
+        if "preroll_cue" in options and not self.video_preroll:
+            raise ValueError("the preroll_cue option needs the video_preroll variant")
         self._event_rng = np.random.default_rng([self._seed, 2])
-        self.layout = self.task.sample(layout_rng, cue_rng, options.get("cue"))
+        self._draw_layout(options)
+        #: Pads touched in the act phase, in order (any arm).
+        self.touched = []
+        #: The cue the pre-roll demonstrated (None without a pre-roll).
+        self.preroll_cue = self.layout.cue if self.video_preroll else None
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
         for i, gid in enumerate(self._pad_geom):
             self.model.geom_pos[gid, :2] = self.layout.pads[i]
@@ -265,6 +273,20 @@ class StationEnv:
         self._set_lights()
         mujoco.mj_forward(self.model, self.data)
         return self._obs(is_first=True), self._info("expert")
+
+    def _draw_layout(self, options: dict) -> None:
+        """The seed's layout and cue (or ``options["cue"]``); with ``preroll_cue`` the
+        pre-roll's layout shows that cue and the episode's own waits in ``_act_layout``."""
+
+        def draw(cue):
+            rngs = (np.random.default_rng([self._seed, 0]), np.random.default_rng([self._seed, 1]))
+            return self.task.sample(*rngs, cue)
+
+        self.layout = draw(options.get("cue"))
+        #: The layout the robot is judged on once a pre-roll of another cue is over.
+        self._act_layout = None
+        if options.get("preroll_cue") is not None:
+            self._act_layout, self.layout = self.layout, draw(options["preroll_cue"])
 
     def _place_parts(self) -> None:
         for i in range(self.task.n_parts):
@@ -380,6 +402,8 @@ class StationEnv:
                 self._inside = {}
                 self._placed = []
                 self._hand = {"pos": np.array([0.0, 0.0, 0.35]), "attached": -1}
+                if self._act_layout is not None:  # the control: judged on the episode's own cue
+                    self.layout, self._act_layout = self._act_layout, None
                 self.phase, self._phase_t = "delay", 0
             elif done and "done_t" not in self._hand:
                 self._hand["done_t"] = self.t
@@ -420,6 +444,8 @@ class StationEnv:
         if self.phase not in ("act", "preroll"):
             self.failed = self.failed or f"touched pad {pad} before the go signal"
             return
+        if self.phase == "act":
+            self.touched.append(int(pad))
         sub = self.current_subgoal()
         if sub is not None and sub.kind == "touch" and sub.pad == pad:
             self.stages_completed += 1

@@ -171,9 +171,11 @@ def record(
     image_size: int = 48,
     writer: Optional[Callable] = None,
     progress: bool = True,
+    seeds: Optional[Sequence[int]] = None,
     **task_kwargs,
 ) -> list[tuple[int, bool, int, str]]:
-    """Record ``episodes`` episodes (seeds ``seed .. seed + episodes - 1``) into ``out``.
+    """Record ``episodes`` episodes (seeds ``seed .. seed + episodes - 1``, or the given
+    ``seeds``, whose number must then be ``episodes``) into ``out``.
 
     ``writer(path, episode)`` writes one file; default ``robottt.episode_log.write_episode``.
     It must be a module-level function when ``workers > 1`` (it is sent to the workers).
@@ -198,9 +200,11 @@ def record(
         raise ValueError(f"bad arguments for task {task!r}: {e}") from None
     writer = writer or default_writer()
     Path(out).mkdir(parents=True, exist_ok=True)
+    seeds = list(seeds) if seeds is not None else [seed + i for i in range(episodes)]
+    if len(seeds) != episodes or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be {episodes} distinct seeds, got {len(seeds)}")
     jobs = [
-        (task, seed + i, variant, tuple(cameras), image_size, task_kwargs, str(out), writer)
-        for i in range(episodes)
+        (task, s, variant, tuple(cameras), image_size, task_kwargs, str(out), writer) for s in seeds
     ]
     results = []
     bar = tqdm(total=episodes, desc=f"record {task} ({variant})", unit="ep", disable=not progress)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Callable, Tuple
 
-from robottt.study import context_scaling, memory_horizon, perturbation
+from robottt.study import context_scaling, memory_horizon, perturbation, video_imitation
 
 #: Evaluation seeds, drawn once here and never used to choose anything; recipes are chosen
 #: on the validation seeds (``--validation``). Both far from the recorder's training seeds.
@@ -84,6 +84,17 @@ STUDIES = {
         ("reinstalled",),
         lambda s: 240,  # the perturbed expert's episodes: 232-253 steps
         lambda s: 32,  # cue 22 + wait 10
+    ),
+    "video-imitation": Study(
+        "video-imitation",
+        "Does one video of an unseen configuration condition the policy? sequence-recall, "
+        "k = 3 at 4 corner pads after a hand's pre-roll; held-out and seen configurations, "
+        "and the other-video control.",
+        video_imitation,
+        "configurations",
+        ("stages_completed_mean",),
+        lambda s: 155,  # the expert's episodes with the pre-roll: 130-177 steps
+        lambda s: 77,  # the pre-roll, watched
     ),
 }
 

@@ -43,7 +43,8 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple:
 
 @dataclass(frozen=True)
 class DataSpec:
-    """``episodes`` scripted-expert episodes of ``task`` from seeds ``seed ..``."""
+    """``episodes`` scripted-expert episodes of ``task`` from seeds ``seed ..`` (or exactly
+    the seeds ``seeds``: a split by configuration)."""
 
     task: str
     task_kwargs: dict
@@ -52,6 +53,7 @@ class DataSpec:
     variant: str = "plain"
     cameras: tuple = ("top",)
     image_size: int = STUDY_PRESET["overrides"]["image_size"]
+    seeds: tuple = ()
 
     def key(self) -> str:
         return content_key({"v": CACHE_VERSION, "data": _plain(self)})
@@ -114,7 +116,9 @@ class Run:
 @dataclass(frozen=True)
 class Cell:
     """One evaluated cell: ``run``'s checkpoint on ``episodes`` held-out seeds from
-    ``seed``; ``chance``: the success rate of a policy that guesses the cue."""
+    ``seed`` (or exactly the seeds ``seeds``); ``chance``: the success rate of a policy that
+    guesses the cue; ``extra``: more ``evaluate`` arguments (handover, preroll); ``fields``:
+    constant fields of the cell's record (e.g. which configurations it evaluates)."""
 
     study: str
     run: Run
@@ -125,9 +129,12 @@ class Cell:
     chance: float
     execute: int = 8
     extra: dict = field(default_factory=dict)
+    seeds: tuple = ()
+    arm: str = ""
+    fields: dict = field(default_factory=dict)
 
     def eval_args(self) -> dict:
-        return {
+        args = {
             "task": self.task,
             "task_kwargs": self.task_kwargs,
             "episodes": self.episodes,
@@ -135,6 +142,14 @@ class Cell:
             "execute": self.execute,
             **self.extra,
         }
+        if self.seeds:
+            args["seeds"] = list(self.seeds)
+        return args
+
+    @property
+    def arm_name(self) -> str:
+        """The record's arm: the run's, unless the cell names its own (a control)."""
+        return self.arm or self.run.arm
 
     def key(self) -> str:
         return content_key({"v": CACHE_VERSION, "run": self.run.key(), "eval": self.eval_args()})
@@ -143,4 +158,8 @@ class Cell:
 def _plain(obj) -> dict:
     d = asdict(obj)
     d["cameras"] = list(d.get("cameras", ()))
+    if not d.get("seeds"):
+        d.pop("seeds", None)  # keys of data sets recorded before explicit seeds stay the same
+    else:
+        d["seeds"] = list(d["seeds"])
     return d

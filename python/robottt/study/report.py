@@ -21,7 +21,7 @@ def record_of(
     lo, hi = wilson(k, n)
     rec = {
         "study": cell.study,
-        "arm": cell.run.arm,
+        "arm": cell.arm_name,
         "mixer": cell.run.mixer,
         "setting": dict(cell.run.setting),
         "train_seed": cell.run.train_seed,
@@ -33,6 +33,7 @@ def record_of(
         "stages_mean": float(res.get("stages_mean", 0.0)),
         "eval_seeds": [cell.seed, cell.seed + n - 1],
         "engine": res.get("engine"),
+        **cell.fields,
     }
     if fields is not None:
         rec.update(fields(cell, res))
@@ -51,12 +52,17 @@ def _fmt(rec: Optional[dict]) -> str:
     )
 
 
+def x_of(rec: dict, x: str):
+    """The value of the study's x for one record: a field of the cell, else of the setting."""
+    return rec[x] if x in rec else rec["setting"][x]
+
+
 def markdown_table(records: Sequence[dict], x: str) -> str:
     """Rows: arm (and train seed), columns: the setting ``x``; each cell success (k/n; CI)."""
-    xs = sorted({r["setting"][x] for r in records})
+    xs = sorted({x_of(r, x) for r in records})
     rows: Dict[tuple, Dict] = {}
     for r in records:
-        rows.setdefault((r["arm"], r["train_seed"]), {})[r["setting"][x]] = r
+        rows.setdefault((r["arm"], r["train_seed"]), {})[x_of(r, x)] = r
     head = "| arm | seed | " + " | ".join(f"{x} = {v}" for v in xs) + " |"
     lines = [head, "|" + "---|" * (len(xs) + 2)]
     for (arm, seed), by_x in rows.items():
@@ -83,16 +89,16 @@ def plot(
     fig = Figure(figsize=(5.2 * len(panels), 4.0))
     FigureCanvasAgg(fig)
     arms = list(dict.fromkeys(r["arm"] for r in records))
-    xs = sorted({r["setting"][x] for r in records})
+    xs = sorted({x_of(r, x) for r in records})
     for i, field in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), i + 1)
         for j, arm in enumerate(arms):
             mine = [r for r in records if r["arm"] == arm]
             seeds = sorted({r["train_seed"] for r in mine})
             main = sorted(
-                (r for r in mine if r["train_seed"] == seeds[0]), key=lambda r: r["setting"][x]
+                (r for r in mine if r["train_seed"] == seeds[0]), key=lambda r: x_of(r, x)
             )
-            pos = [xs.index(r["setting"][x]) + 0.04 * (j - len(arms) / 2) for r in main]
+            pos = [xs.index(x_of(r, x)) + 0.04 * (j - len(arms) / 2) for r in main]
             ys = [r[field] for r in main]
             if field == "success_rate":
                 err = [
@@ -106,7 +112,7 @@ def plot(
             for r in mine:
                 if r["train_seed"] != seeds[0]:
                     ax.plot(
-                        xs.index(r["setting"][x]) + 0.04 * (j - len(arms) / 2),
+                        xs.index(x_of(r, x)) + 0.04 * (j - len(arms) / 2),
                         r[field],
                         "x",
                         color=color,

@@ -93,6 +93,7 @@ def record_data(cache: Path, specs: Sequence[DataSpec], workers: int, progress: 
             cameras=spec.cameras,
             image_size=spec.image_size,
             progress=progress,
+            seeds=list(spec.seeds) or None,
             **spec.task_kwargs,
         )
         summary = {
@@ -291,13 +292,14 @@ def evaluate_cells(cache: Path, cells: Sequence[Cell], workers: int, progress: b
             cell.task,
             episodes=cell.episodes,
             seed=cell.seed,
+            seeds=list(cell.seeds) or None,
             execute=cell.execute,
             # a rollout worker process pays for itself from about 8 episodes on
             workers=max(1, min(workers, cell.episodes // 8)),
             out_dir=None,
             task_kwargs=cell.task_kwargs,
             progress=progress,
-            desc=f"eval {cell.run.arm} {_setting_str(cell.run.setting)} s{cell.run.train_seed}",
+            desc=f"eval {cell.arm_name} {_setting_str(cell.run.setting)} s{cell.run.train_seed}",
             **cell.extra,
         )
         tmp = p.with_suffix(".part")
