@@ -244,3 +244,16 @@ def test_init_starts_from_a_checkpoints_weights_with_a_fresh_optimizer(tmp_path)
         train(_cfg(tmp_path / "other", init=str(tmp_path / "base" / "ckpt.pt"), mixer="none"))
     with pytest.raises(ValueError, match="does not exist"):
         train(_cfg(tmp_path / "missing", init=str(tmp_path / "nope.pt")))
+
+
+def test_resume_of_a_checkpoint_older_than_an_argument_takes_its_default(tmp_path):
+    """A checkpoint whose train_args lack a recipe argument (written before it existed)
+    resumes when the run asks for that argument's default, and is refused otherwise."""
+    train(_cfg(tmp_path / "old", stop_after=1))
+    path = tmp_path / "old" / "ckpt.pt"
+    ckpt = torch.load(path, weights_only=True)
+    del ckpt["train_args"]["samples"]
+    torch.save(ckpt, path)
+    assert train(_cfg(tmp_path / "old", resume=True))["step"] == 4
+    with pytest.raises(ValueError, match="samples: checkpoint 'as_recorded', now 'bc_all'"):
+        train(_cfg(tmp_path / "old", resume=True, samples="bc_all", steps=8))

@@ -17,7 +17,9 @@ from robottt.data.synthetic import (
 )
 from robottt.data.windows import (
     WindowSampler,
+    build_samples,
     chunk_targets,
+    correction_segments,
     dagger_sample,
     normalization_stats,
     validate_normalization,
@@ -109,6 +111,29 @@ def test_dagger_sample_flags():
         dagger_sample(_episode(4, source="policy"))
     with pytest.raises(ValueError, match="unknown sources"):
         dagger_sample(_episode(4), supervise_sources=("oracle",))
+
+
+def test_sample_modes_of_dagger_rollouts():
+    """The DAgger arms' samples from one set of rollouts: distillation keeps the failure as
+    context, BC on corrections cuts each correction out on its own, BC on everything
+    supervises every robot step; rollouts without a correction have nothing to distil."""
+    P, C = SOURCES.index("policy"), SOURCES.index("correction")
+    roll = _episode(9, source=[P, P, C, C, P, P, C, C, C])
+    clean = _episode(4, source="policy")
+    distil = build_samples([roll, clean], "dagger_distill")
+    assert len(distil) == 1 and distil[0].supervise.tolist() == [0, 0, 1, 1, 0, 0, 1, 1, 1]
+    segs = correction_segments(roll)
+    assert [len(x) for x in segs] == [2, 3] and all(x.supervise.all() for x in segs)
+    assert all(x.is_first[0] and not x.is_first[1:].any() for x in segs)
+    np.testing.assert_array_equal(segs[1].action, roll.action[6:9])
+    assert [len(x) for x in build_samples([roll, clean], "bc_corrections")] == [2, 3]
+    everything = build_samples([roll, clean], "bc_all")
+    assert len(everything) == 2 and all(x.supervise.all() for x in everything)
+    assert build_samples([clean], "as_recorded") == [clean]
+    with pytest.raises(ValueError, match="no episode has a correction"):
+        build_samples([clean], "dagger_distill")
+    with pytest.raises(ValueError, match="samples must be one of"):
+        build_samples([roll], "bc_some")
 
 
 def test_window_sampler_pads_and_covers():

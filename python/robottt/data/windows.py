@@ -147,6 +147,66 @@ def dagger_sample(rollout: Episode, supervise_sources: Sequence[str] = ("correct
     )
 
 
+def correction_segments(rollout: Episode) -> list:
+    """BC on corrections: each run of correction steps of a rollout as an episode of its own
+    (``is_first`` at its start, every step supervised), so no failure is in its context."""
+    corr = rollout.source == _SRC_CORRECTION
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], corr.astype(np.int8), [0]])))
+    out = []
+    for a, b in zip(edges[::2], edges[1::2]):
+        n = b - a
+        out.append(
+            Episode(
+                images=rollout.images[a:b],
+                state=rollout.state[a:b],
+                action=rollout.action[a:b],
+                is_first=np.eye(1, n, dtype=bool)[0],
+                context_only=np.zeros(n, dtype=bool),
+                supervise=np.ones(n, dtype=bool),
+                source=rollout.source[a:b],
+                stage=rollout.stage[a:b],
+                instruction=rollout.instruction,
+                camera_names=list(rollout.camera_names),
+                fps=rollout.fps,
+                robot=rollout.robot,
+                task=rollout.task,
+                seed=rollout.seed,
+                success=rollout.success,
+                stages_completed=rollout.stages_completed,
+            )
+        )
+    return out
+
+
+#: How the trainer turns recorded episodes into samples (``TrainConfig.samples``).
+SAMPLE_MODES = ("as_recorded", "dagger_distill", "bc_corrections", "bc_all")
+
+
+def build_samples(episodes: Sequence[Episode], mode: str) -> list:
+    """The training samples of ``episodes`` under ``mode``:
+
+    - ``as_recorded``: each episode with its own flags;
+    - ``dagger_distill``: :func:`dagger_sample` (the policy's steps context, corrections
+      targets, the state carried through both); rollouts without a correction are dropped;
+    - ``bc_corrections``: :func:`correction_segments` of every rollout;
+    - ``bc_all``: every robot step of every rollout supervised (policy and correction).
+    """
+    if mode not in SAMPLE_MODES:
+        raise ValueError(f"samples must be one of {SAMPLE_MODES}, got {mode!r}")
+    if mode == "as_recorded":
+        return list(episodes)
+    corrected = [ep for ep in episodes if (ep.source == _SRC_CORRECTION).any()]
+    if mode == "dagger_distill":
+        out = [dagger_sample(ep) for ep in corrected]
+    elif mode == "bc_corrections":
+        out = [seg for ep in corrected for seg in correction_segments(ep)]
+    else:
+        out = [dagger_sample(ep, supervise_sources=("policy", "correction")) for ep in episodes]
+    if not out:
+        raise ValueError(f"samples={mode!r}: no episode has a correction step; nothing to learn")
+    return out
+
+
 #: Keys of a window and of a batch of windows (numpy; the trainer turns them into tensors).
 WINDOW_KEYS = ("images", "state", "actions", "is_first", "context_only", "supervise", "valid")
 

@@ -89,6 +89,12 @@ def parse_args(argv: Optional[List[str]] = None):
     )
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
     p.add_argument(
+        "--samples",
+        default="as_recorded",
+        choices=("as_recorded", "dagger_distill", "bc_corrections", "bc_all"),
+        help="how recorded episodes become samples (DAgger rollouts: docs/training.md)",
+    )
+    p.add_argument(
         "--init",
         metavar="CKPT",
         help="start from this ckpt.pt's weights, config and normalization (fresh optimizer)",
@@ -145,6 +151,7 @@ def parse_args(argv: Optional[List[str]] = None):
             compile=a.compile,
             resume=a.resume,
             init=a.init,
+            samples=a.samples,
             ckpt_every=a.ckpt_every,
             stop_after=a.stop_after,
             progress=not a.no_progress,

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from robottt.data.episode import Episode
-from robottt.data.windows import WindowSampler, normalization_stats
+from robottt.data.windows import WindowSampler, build_samples, normalization_stats
 from robottt.train import distributed as dist_util
 from robottt.train.batch import n_supervised, to_batch, to_device
 from robottt.train.checkpoint import load_checkpoint, save_checkpoint
@@ -65,6 +65,9 @@ class TrainConfig:
     # math as autograd's, tested equal): docs/training.md, "Speed".
     compile: bool = False
     resume: bool = False
+    # How recorded episodes become samples (robottt.data.windows.SAMPLE_MODES): the DAgger
+    # arms of docs/studies.md train on one set of rollouts in three ways.
+    samples: str = "as_recorded"
     # Start from this checkpoint's weights, config and normalization (a ckpt.pt), with a fresh
     # optimizer and LR plan: fine-tuning, e.g. the delay curriculum of docs/studies.md.
     init: Optional[str] = None
@@ -90,6 +93,10 @@ class TrainConfig:
             problems.append(f"lr must be > 0, got {self.lr}")
         if not self.grad_clip >= 0:
             problems.append(f"grad_clip must be >= 0 (0: off), got {self.grad_clip}")
+        from robottt.data.windows import SAMPLE_MODES
+
+        if self.samples not in SAMPLE_MODES:
+            problems.append(f"samples must be one of {SAMPLE_MODES}, got {self.samples!r}")
         if self.stop_after is not None and self.stop_after < 1:
             problems.append(f"stop_after must be >= 1, got {self.stop_after}")
         self.betas = tuple(self.betas)
@@ -113,6 +120,7 @@ _RESUME_MUST_MATCH = (
     "seed",
     "synthetic",
     "init",
+    "samples",
 )
 
 
@@ -250,7 +258,9 @@ def _load_resume(cfg: TrainConfig, ckpt_path: Path, info) -> Optional[dict]:
     if cfg.resume and resume is None and info.is_main:
         print(f"robottt.train: --resume given but {ckpt_path} does not exist; starting fresh")
     if resume is not None:
-        saved = resume["train_args"]
+        # A checkpoint written before an argument existed ran with that argument's default.
+        defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+        saved = {**defaults, **resume["train_args"]}
         diff = [
             f"{k}: checkpoint {saved.get(k)!r}, now {getattr(cfg, k)!r}"
             for k in _RESUME_MUST_MATCH
@@ -288,8 +298,9 @@ def _load_init(cfg: TrainConfig) -> Optional[dict]:
 def _start_run(cfg: TrainConfig, info, resume, PolicyConfig, RoboTTTPolicy) -> _Run:
     """Data, model config, model, optimizer and RNGs, fresh or restored from ``resume``."""
     preset = PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides})
-    episodes = load_episodes(
-        cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim
+    episodes = build_samples(
+        load_episodes(cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim),
+        cfg.samples,
     )
     init = _load_init(cfg) if resume is None else None
     if resume is not None or init is not None:
