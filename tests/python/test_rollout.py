@@ -177,6 +177,32 @@ def test_handover_at_removal_runs_the_expert_then_the_policy():
         e.close()
 
 
+def test_dagger_rollout_records_the_corrections_and_detect_mode_only_counts():
+    """With the corrector (``dagger``) a wrong policy is taken over: those steps are
+    recorded as ``correction`` and supervised, the rest ``policy``. With ``"detect"`` the
+    same rule only counts: the wrong policy is never taken over and fails."""
+    kw = dict(FAST, layout_seed=3)
+    for mode in (True, "detect"):
+        e = make(
+            "reach-cued", seed=0, cameras=("top",), image_size=32, render=False, dagger=mode, **kw
+        )
+        try:
+            drv = ScriptedDriver(e, wrong=True)
+            ep, res = run_episode(e, drv, 5, execute=1)
+        finally:
+            e.close()
+        corr = ep.source == SOURCES.index("correction")
+        if mode is True:
+            assert res.corrected_steps == corr.sum() > 0 and res.success
+            np.testing.assert_array_equal(ep.supervise, corr)
+            assert (ep.source[~corr] == SOURCES.index("policy")).all()
+        else:
+            assert not corr.any() and not ep.supervise.any()
+            assert res.detections >= 1 and not res.success
+    with pytest.raises(ValueError, match="dagger must be"):
+        make("reach-cued", seed=0, render=False, dagger="sometimes")
+
+
 def test_run_episode_applies_the_adopted_chunk_and_times_every_step(env):
     ticks = iter(range(0, 10_000, 1))
 

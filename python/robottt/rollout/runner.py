@@ -80,6 +80,10 @@ class EpisodeResult:
     #: Pads touched in the act phase, in order, and the cue the video pre-roll showed.
     touched: list = field(default_factory=list)
     preroll_cue: object = None
+    #: With the corrector (``dagger``): steps it took over; in ``"detect"`` mode, how often
+    #: its takeover rule fired (it never takes over there).
+    corrected_steps: int = 0
+    detections: int = 0
 
     def to_dict(self, with_latencies: bool = False) -> dict:
         d = asdict(self)
@@ -157,7 +161,7 @@ def run_episode(
     rows = {k: [] for k in keys}
     latency = []
     src_policy, src_video = SOURCES.index("policy"), SOURCES.index("human_video")
-    src_expert = SOURCES.index("expert")
+    src_expert, src_correction = SOURCES.index("expert"), SOURCES.index("correction")
     expert_acts = handover is not None
     handover_step = None
     while True:
@@ -179,24 +183,37 @@ def run_episode(
             action = executor.offer(chunk)
         stage = info["stage"]
         nobs, _, terminated, truncated, info = env.step(action)
-        rows["images"].append(obs["images"])
-        rows["state"].append(obs["state"])
-        applied = np.asarray(info["applied_action"], dtype=np.float32)
-        rows["action"].append(np.zeros_like(applied) if context_only else applied)
-        rows["chunk"].append(
-            np.zeros((horizon, applied.shape[0]), np.float32) if chunk is None else chunk
-        )
-        rows["is_first"].append(bool(obs["is_first"]))
-        rows["context_only"].append(context_only)
-        rows["source"].append(
-            src_video if context_only else (src_expert if expert_acts else src_policy)
-        )
-        rows["stage"].append(stage)
+        source = src_video if context_only else (src_expert if expert_acts else src_policy)
+        if info.get("source") == "correction":  # the corrector took this step over (dagger)
+            source = src_correction
+        _append_row(rows, obs, info, chunk, horizon, source, stage)
         obs = nobs
         if terminated or truncated:
             break
     episode = _episode(rows, env, seed, info)
-    result = EpisodeResult(
+    return episode, _result(env, episode, info, seed, executor, latency, handover, handover_step)
+
+
+def _append_row(rows: dict, obs: dict, info: dict, chunk, horizon: int, source: int, stage) -> None:
+    """One step's row: the observation, the action applied (none on context-only steps)."""
+    context_only = bool(obs.get("context_only", False))
+    rows["images"].append(obs["images"])
+    rows["state"].append(obs["state"])
+    applied = np.asarray(info["applied_action"], dtype=np.float32)
+    rows["action"].append(np.zeros_like(applied) if context_only else applied)
+    rows["chunk"].append(
+        np.zeros((horizon, applied.shape[0]), np.float32) if chunk is None else chunk
+    )
+    rows["is_first"].append(bool(obs["is_first"]))
+    rows["context_only"].append(context_only)
+    rows["source"].append(source)
+    rows["stage"].append(stage)
+
+
+def _result(env, episode, info, seed, executor, latency, handover, handover_step):
+    """The :class:`EpisodeResult` of a finished episode (``info``: the last step's)."""
+    src_correction = SOURCES.index("correction")
+    return EpisodeResult(
         seed=int(seed),
         success=bool(info["success"]),
         stages_completed=int(info["stages_completed"]),
@@ -210,20 +227,23 @@ def run_episode(
         reinstalled=bool(info["reinstalled"]) if handover == "removal" else None,
         touched=list(env.touched),
         preroll_cue=env.preroll_cue,
+        corrected_steps=int((episode.source == src_correction).sum()),
+        detections=int(info.get("detections", 0)),
     )
-    return episode, result
 
 
 def _episode(rows: dict, env, seed: int, info: dict) -> Episode:
-    """The rollout's rows as an :class:`Episode` (not supervised: source policy or expert)."""
+    """The rollout's rows as an :class:`Episode`: the corrector's steps (a DAgger rollout)
+    are its targets, nothing else is supervised."""
+    source = np.array(rows["source"])
     return Episode(
         images=np.stack(rows["images"]),
         state=np.stack(rows["state"]),
         action=np.stack(rows["action"]),
         is_first=np.array(rows["is_first"]),
         context_only=np.array(rows["context_only"]),
-        supervise=np.zeros(len(rows["state"]), dtype=bool),
-        source=np.array(rows["source"]),
+        supervise=source == SOURCES.index("correction"),
+        source=source,
         stage=np.array(rows["stage"]),
         instruction=env.instruction,
         camera_names=list(env.cameras),

@@ -24,7 +24,7 @@ def make(
     image_size: int = 64,
     video_preroll: bool = False,
     perturb: bool = False,
-    dagger: bool = False,
+    dagger=False,
     render: bool = True,
     **task_kwargs,
 ):

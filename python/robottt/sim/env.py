@@ -118,7 +118,7 @@ class StationEnv:
         image_size: int = 64,
         video_preroll: bool = False,
         perturb: bool = False,
-        dagger: bool = False,
+        dagger=False,
         render: bool = True,
     ) -> None:
         cameras = tuple(cameras)
@@ -133,10 +133,15 @@ class StationEnv:
         self.task = task
         self.cameras = cameras
         self.image_size = int(image_size)
+        if dagger not in (False, True, "detect"):
+            raise ValueError(f'dagger must be False, True or "detect", got {dagger!r}')
+        # "detect": the corrector's takeover rule only counts (``info["detections"]``), it
+        # never takes over: how often a policy that heads wrong recovers on its own.
+        self.dagger_detect = dagger == "detect"
         self.video_preroll, self.perturb, self.dagger = (
             bool(video_preroll),
             bool(perturb),
-            bool(dagger),
+            dagger is True,
         )
         self.instruction = task.preroll_instruction if self.video_preroll else task.instruction
         xml = assets.station_mjcf(
@@ -183,7 +188,7 @@ class StationEnv:
                 self._renderer.scene.flags[f] = 0
         self._seed = int(seed)
         self._expert = Expert()
-        self._corrector = self._expert if self.dagger else None
+        self._corrector = self._expert if (self.dagger or self.dagger_detect) else None
         self.layout: Optional[T.Layout] = None
 
     # --- privileged state, read by the experts -----------------------------------------
@@ -269,6 +274,7 @@ class StationEnv:
         self._remove_at = None
         self._correcting = False
         self._bad = 0
+        self.detections = 0
         self._correct_until_stage = -1
         self._set_lights()
         mujoco.mj_forward(self.model, self.data)
@@ -351,7 +357,7 @@ class StationEnv:
             self._hand_grip = grip
         elif self.phase in ("cue", "delay") and getattr(self.task, "hold_until_go", False):
             a = yam.home_action()  # the interlock: the arms wait at home for the go lamp
-        elif self.dagger:
+        elif self.dagger or self.dagger_detect:
             a, source = self._dagger_filter(a)
         self.last_action = a
         self._apply_ctrl(a)
@@ -568,6 +574,19 @@ class StationEnv:
         expert = self._corrector.act(self)
         if self._correcting:
             return expert, "correction"
+        if self._heading_wrong(a, expert):
+            if self.dagger_detect:
+                self.detections += 1
+                self._bad = 0
+                return a, "policy"
+            self._correcting = True
+            self._correct_until_stage = self.stages_completed
+            return expert, "correction"
+        return a, "policy"
+
+    def _heading_wrong(self, a: np.ndarray, expert: np.ndarray) -> bool:
+        """The corrector's takeover rule: three steps in a row of too little progress toward
+        the expert's goal or too far from the expert's target, or a wrong grasp at once."""
         goal = self._corrector.last_goal
         if goal is not None:
             side, g = goal
@@ -583,12 +602,7 @@ class StationEnv:
             self._bad = self._bad + 1 if bad else 0
             if abs(a[7 * k + 6] - expert[7 * k + 6]) > 0.5:
                 self._bad = 3  # a wrong grasp or release cannot wait
-
-        if self._bad >= 3:
-            self._correcting = True
-            self._correct_until_stage = self.stages_completed
-            return expert, "correction"
-        return a, "policy"
+        return self._bad >= 3
 
     # --- observations -------------------------------------------------------------------
 
@@ -638,6 +652,8 @@ class StationEnv:
             # assemble with perturb: the part taken out (-1: none yet), and whether it is
             # back in its socket now
             "removed_part": int(self.removed_part),
+            # dagger="detect": how often the takeover rule fired (nothing was taken over)
+            "detections": int(self.detections),
             "reinstalled": bool(self.removed_part >= 0 and self.removed_part in self._placed),
         }
 
