@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Callable, Tuple
 
-from robottt.study import context_scaling, memory_horizon, perturbation, video_imitation
+from robottt.study import context_scaling, dagger, memory_horizon, perturbation, video_imitation
 
 #: Evaluation seeds, drawn once here and never used to choose anything; recipes are chosen
 #: on the validation seeds (``--validation``). Both far from the recorder's training seeds.
@@ -95,6 +95,17 @@ STUDIES = {
         ("stages_completed_mean",),
         lambda s: 155,  # the expert's episodes with the pre-roll: 130-177 steps
         lambda s: 77,  # the pre-roll, watched
+    ),
+    "dagger": Study(
+        "dagger",
+        "Does DAgger distillation teach the policy to correct itself? reach-cued, ttt_mlp: "
+        "pi0, its corrected rollouts, four fine-tunes of the same steps, no corrector at "
+        "evaluation.",
+        dagger,
+        "protocol",
+        (),
+        lambda s: 40,  # expert 29 steps; a corrected rollout longer
+        lambda s: 13,  # cue 5 + wait 8
     ),
 }
 

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from robottt.study import COST_MS, EVAL_SEED, STUDIES, VALIDATION_SEED, WATCHED_FACTOR
+from robottt.study.plan import DataSpec
 from robottt.study.report import record_of, write_report
 from robottt.study.stages import (
     _ordered,
@@ -110,9 +111,8 @@ def main(argv=None) -> int:
     try:
         if not a.no_train:
             print("== record", flush=True)
-            record_data(
-                cache, list({r.data.key(): r.data for r in runs}.values()), a.workers, progress
-            )
+            recorded = [r.data for r in runs if isinstance(r.data, DataSpec)]
+            record_data(cache, list({d.key(): d for d in recorded}.values()), a.workers, progress)
             print("== train", flush=True)
             train_runs(cache, runs, a.workers, progress)
         print(f"== evaluate ({split} seeds from {seed0})", flush=True)

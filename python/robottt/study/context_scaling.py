@@ -27,7 +27,7 @@ SIZES = {
         "contexts": (8, 32),
         "arms": ("ttt_mlp", "gdn"),
         "headline": ("ttt_mlp",),
-        "seeds": (0, 1),
+        "seeds": (0,),  # the headline seeds are exercised by memory-horizon's smoke
         "station": {**STATION, "k": 2},
         "train_episodes": 4,
         "steps": 2,

@@ -26,7 +26,7 @@ SIZES = {
     "smoke": {
         "arms": ("ttt_mlp", "none"),
         "headline": ("ttt_mlp",),
-        "seeds": (0, 1),
+        "seeds": (0,),  # the headline seeds are exercised by memory-horizon's smoke
         "station": {**STATION, "on_steps": 2, "off_steps": 1, "delay_steps": 2},
         "train_episodes": 2,
         "steps": 2,

@@ -63,6 +63,36 @@ class DataSpec:
 
 
 @dataclass(frozen=True)
+class RolloutSpec:
+    """A data set of closed-loop rollouts: ``run``'s checkpoint on ``episodes`` seeds from
+    ``seed`` (``task_kwargs`` with ``dagger``: the corrector takes over and its steps are
+    the targets), written as episode logs like a recording."""
+
+    run: "Run"
+    task: str
+    task_kwargs: dict
+    episodes: int
+    seed: int
+    execute: int = 8
+
+    def key(self) -> str:
+        return content_key(
+            {
+                "v": CACHE_VERSION,
+                "rollout": self.run.key(),
+                "task": self.task,
+                "task_kwargs": self.task_kwargs,
+                "episodes": self.episodes,
+                "seed": self.seed,
+                "execute": self.execute,
+            }
+        )
+
+    def __hash__(self) -> int:
+        return hash(self.key())
+
+
+@dataclass(frozen=True)
 class Run:
     """One training run: ``arm`` on ``data`` with ``recipe`` (``TrainConfig`` arguments:
     context, segment, steps, batch_size, lr, warmup, compile), seed ``train_seed``;
@@ -71,7 +101,7 @@ class Run:
     arm: str
     setting: dict
     train_seed: int
-    data: DataSpec
+    data: object  # DataSpec or RolloutSpec
     recipe: dict
     parent: Optional["Run"] = None
 

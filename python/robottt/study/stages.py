@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Dict, List, Sequence
 
-from robottt.study.plan import Cell, DataSpec, Run
+from robottt.study.plan import Cell, DataSpec, RolloutSpec, Run
 
 
 def source_hash() -> str:
@@ -109,11 +109,59 @@ def record_data(cache: Path, specs: Sequence[DataSpec], workers: int, progress: 
     return out
 
 
+def record_rollouts(cache: Path, spec: RolloutSpec, workers: int, progress: bool) -> dict:
+    """``spec``'s rollouts as episode logs in ``data-<key>/`` (its run must be trained)."""
+    from robottt.rollout.evaluate import evaluate
+
+    d = data_dir(cache, spec)
+    marker = d / "complete.json"
+    if marker.exists():
+        return json.loads(marker.read_text())
+    tmp = d.with_name(d.name + ".part")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    res = evaluate(
+        run_dir(cache, spec.run) / "model.safetensors",
+        spec.task,
+        episodes=spec.episodes,
+        seed=spec.seed,
+        execute=spec.execute,
+        workers=max(1, min(workers, spec.episodes // 8)),
+        out_dir=tmp,
+        task_kwargs=spec.task_kwargs,
+        progress=progress,
+        desc=f"rollouts of {spec.run.arm} {_setting_str(spec.run.setting)}",
+    )
+    if res.get("episode_logs") is None:
+        raise RuntimeError(f"rollouts need the episode log: {res.get('episode_log_note')}")
+    if d.exists():
+        shutil.rmtree(d)
+    (tmp / "episodes").rename(d)
+    shutil.rmtree(tmp)
+    rows = res["per_episode"]
+    summary = {
+        "rollout_of": run_dir(cache, spec.run).name,
+        "episodes": len(rows),
+        "successes": sum(r["success"] for r in rows),
+        "with_correction": sum(1 for r in rows if r["corrected_steps"] > 0),
+        "corrected_steps": sum(r["corrected_steps"] for r in rows),
+        "steps": sum(r["length"] for r in rows),
+    }
+    marker.write_text(json.dumps(summary, indent=2))
+    return summary
+
+
 # ---- train -----------------------------------------------------------------------------------
 
 
 def run_dir(cache: Path, run: Run) -> Path:
     return cache / f"run-{run.arm}-{run.key()}"
+
+
+def _ready(cache: Path, run: Run) -> bool:
+    """A run can start: its parent and the run its rollouts come from are trained."""
+    deps = [run.parent] + ([run.data.run] if isinstance(run.data, RolloutSpec) else [])
+    return all(d is None or run_done(cache, d) for d in deps)
 
 
 def run_done(cache: Path, run: Run) -> bool:
@@ -194,6 +242,8 @@ def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -
         return
     if workers == 1:  # one at a time, in this process (no process start per run)
         for run in tqdm(todo, desc="runs", unit="run", disable=not progress):
+            if isinstance(run.data, RolloutSpec):
+                record_rollouts(cache, run.data, workers, progress)
             _train_here(cache, run)
         return
     ctx = mp.get_context("spawn")
@@ -201,9 +251,11 @@ def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -
     total = tqdm(total=len(todo), desc="runs done", unit="run", disable=not progress, position=0)
     slots = list(range(1, workers + 1))
     while todo or active:
-        for run in [r for r in todo if r.parent is None or run_done(cache, r.parent)]:
+        for run in [r for r in todo if _ready(cache, r)]:
             if len(active) >= workers:
                 break
+            if isinstance(run.data, RolloutSpec):  # its data: the rollouts of a trained run
+                record_rollouts(cache, run.data, workers - len(active), progress)
             d = _write_run_json(cache, run)
             proc = ctx.Process(target=_train_worker, args=(str(d), _targs(cache, run, 25)))
             proc.start()
@@ -253,6 +305,8 @@ def _ordered(runs: Sequence[Run]) -> List[Run]:
     def visit(r: Run) -> None:
         if r.parent is not None:
             visit(r.parent)
+        if isinstance(r.data, RolloutSpec):
+            visit(r.data.run)
         if r.key() not in seen:
             seen.add(r.key())
             out.append(r)

@@ -32,7 +32,7 @@ SIZES = {
     "smoke": {
         "arms": ("ttt_mlp", "none"),
         "headline": ("ttt_mlp",),
-        "seeds": (0, 1),
+        "seeds": (0,),  # the headline seeds are exercised by memory-horizon's smoke
         "station": STATION,
         "train_episodes": 2,
         "steps": 2,
