@@ -9,10 +9,13 @@ each longer delay starts from the same arm's run at the delay before it (a curri
 with the state carried over the whole episode in TBPTT segments of ``segment`` steps: from
 D = 128 on, the cue and the act phase are in different segments, with no gradient between
 them (docs/training.md). The headline arms get more training seeds at the longest delay,
-on top of the same parent run.
+on top of the same parent run. ``ttt_mlp_one_segment`` is the diagnostic of the cut:
+``ttt_mlp``'s fine-tune at ``full_bptt_delays`` with the whole episode in one segment.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from robottt.study.plan import Cell, DataSpec, Run
 
@@ -32,6 +35,7 @@ SIZES = {
         "delays": (8, 16),
         "arms": ("ttt_mlp", "none"),
         "kv_delays": (),
+        "full_bptt_delays": (16,),
         "headline": ("ttt_mlp",),
         "seeds": (0, 1),
         "train_episodes": 4,
@@ -46,6 +50,7 @@ SIZES = {
         "delays": (8, 32, 128, 256),
         "arms": ("ttt_mlp", "gdn", "none", "hist1", "ttt_linear"),
         "kv_delays": (8, 32),
+        "full_bptt_delays": (128,),
         "headline": ("ttt_mlp", "gdn"),
         "seeds": (0, 1, 2),
         "train_episodes": 64,
@@ -109,6 +114,11 @@ def plan(size: dict, eval_seed: int, seeds=None) -> list:
                 for s in seeds[1:]:
                     extra = Run(arm, {"delay": d}, s, run.data, run.recipe, parent)
                     cells.append(cell(extra, d))
+            if arm == "ttt_mlp" and d in size["full_bptt_delays"]:
+                # The diagnostic of a cut gradient: the same fine-tune in one segment.
+                whole = dict(run.recipe, segment=run.recipe["context"])
+                diag = Run(arm, {"delay": d}, seeds[0], run.data, whole, parent)
+                cells.append(dataclasses.replace(cell(diag, d), arm="ttt_mlp_one_segment"))
             parent = run
     return cells
 
