@@ -62,7 +62,7 @@ STUDIES = {
         "delay",
         ("touched_any",),
         lambda s: memory_horizon.STATION["cue_steps"] + int(s["delay"]) + 17,
-        lambda s: memory_horizon.STATION["cue_steps"] + int(s["delay"]),
+        lambda s: 0,  # the cue and the wait are acted through
     ),
     "context-scaling": Study(
         "context-scaling",
@@ -105,7 +105,7 @@ STUDIES = {
         "protocol",
         (),
         lambda s: 40,  # expert 29 steps; a corrected rollout longer
-        lambda s: 13,  # cue 5 + wait 8
+        lambda s: 0,  # acted through, as memory-horizon's
     ),
 }
 

@@ -1,7 +1,7 @@
 """``memory-horizon``: how long does each arm keep a cue? (docs/studies.md)
 
 reach-cued at the demo's station (a pad per corner, a 5-step cue with its halo lamp, the
-hold interlock), the cue and the wait watched as context-only steps, then the act phase.
+hold interlock), the cue and the wait acted through (the arms held), then the act phase.
 The delay D between the cue and the go lamp is the setting; chance is 1/4.
 
 Recipe: each arm is trained at the shortest delay from scratch (the demo's recipe), and
@@ -19,12 +19,14 @@ import dataclasses
 
 from robottt.study.plan import Cell, DataSpec, Run
 
+#: The cue and the wait are acted through (the interlock holds the arms; the expert's "hold"
+#: is the target): with them watched, the D = 8 stage did not learn the cue
+#: (docs/experiments/2026-12-studies.md).
 STATION = {
     "n_targets": 4,
     "cue_steps": 5,
     "pad_slots": [3, 0, 11, 8],
     "cue_halo": 0.15,
-    "observe_until_go": True,
 }
 #: Steps after the go lamp that a window reserves (the expert touches in about 16).
 ACT_ALLOWANCE = 24
@@ -55,7 +57,7 @@ SIZES = {
         "seeds": (0, 1, 2),
         "train_episodes": 64,
         "base_steps": 1000,
-        "tune_steps": 250,
+        "tune_steps": 200,
         "batch_size": 8,
         "segment": 64,
         "compile": True,
