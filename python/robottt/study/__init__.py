@@ -73,7 +73,7 @@ STUDIES = {
         ("stage_fraction",),
         # the expert's episodes: 154-213 steps (docs/studies.md)
         lambda s: min(int(s["context"]), 180),
-        lambda s: 52 * min(int(s["context"]), 180) // 180,  # cue 42 + wait 10 of 180
+        lambda s: 0,  # acted through
     ),
     "perturbation": Study(
         "perturbation",
@@ -83,7 +83,7 @@ STUDIES = {
         "perturb",
         ("reinstalled",),
         lambda s: 240,  # the perturbed expert's episodes: 232-253 steps
-        lambda s: 32,  # cue 22 + wait 10
+        lambda s: 0,  # acted through
     ),
     "video-imitation": Study(
         "video-imitation",

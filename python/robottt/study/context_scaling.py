@@ -2,7 +2,7 @@
 (docs/studies.md; the paper's scaling figure at a small fraction of its scale)
 
 sequence-recall with k = 6 at a fixed station (a pad per corner, so each stage is one of
-the demo's reaches), the cue and the wait watched. T is the length over which the state
+the demo's reaches), the cue and the wait acted through. T is the length over which the state
 is carried in training (windows of T steps from anywhere in an episode; at the largest T
 every window starts at step 0 and holds a whole episode), TBPTT segments of
 ``min(segment, T)`` steps. Equal compute: B·T is the same for every T and so is the number
@@ -15,11 +15,12 @@ from __future__ import annotations
 from robottt.sim.tasks import CORNER_SLOTS
 from robottt.study.plan import Cell, DataSpec, Run
 
+#: The cue and the wait acted through, as in memory-horizon (a watched one did not learn
+#: there: docs/experiments/2026-12-studies.md).
 STATION = {
     "k": 6,
     "n_pads": 4,
     "pad_slots": list(CORNER_SLOTS),
-    "observe_until_go": True,
 }
 
 SIZES = {

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 from robottt.study.plan import Cell, DataSpec, Run, wilson
 
+#: The cue and the wait acted through, as in memory-horizon.
 STATION = {
     "k": 2,
     "far_prob": 0.0,
     "layout_seed": 2,
-    "observe_until_go": True,
 }
 #: The longest perturbed expert episode of the station (measured: 232–253 steps) and a margin.
 WINDOW = 288
