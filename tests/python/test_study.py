@@ -83,6 +83,8 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
         assert f"({r['successes']}/{r['episodes']};" in table
         assert f"| `{r['arm']}` | {r['train_seed']} |" in table
     assert (out / "success.png").stat().st_size > 1000
+    if name == "memory-horizon":  # per cue and the touch rate, a table of their own
+        assert "touch any pad" in table and "; touched " in table
     # A rerun trains and evaluates nothing: the same records from the cache.
     capsys.readouterr()
     assert (

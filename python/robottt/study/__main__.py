@@ -137,6 +137,7 @@ def main(argv=None) -> int:
         study.extra_plots,
         missing=len(cells) - len(records),
         provenance={"source": source_hash(), "commit": git_commit(), "cache": str(cache)},
+        extra_markdown=getattr(study.module, "extra_markdown", None),
     )
     print((out / "results.md").read_text())
     print(

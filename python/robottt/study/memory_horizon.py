@@ -137,3 +137,29 @@ def cell_fields(cell: Cell, res: dict) -> dict:
         "per_cue": {c: {"successes": k, "episodes": n} for c, (k, n) in sorted(per_cue.items())},
         "touched_any": touched / max(len(rows), 1),
     }
+
+
+def extra_markdown(records: list) -> str:
+    """Success per cue (cues 0-3) and the rate of episodes that touch any pad, per cell."""
+    xs = sorted({r["setting"]["delay"] for r in records})
+    lines = [
+        "Per cue (successes/episodes for cues 0, 1, 2, 3) and the share of episodes that "
+        "touch any pad:",
+        "",
+        "| arm | seed | " + " | ".join(f"delay = {d}" for d in xs) + " |",
+        "|" + "---|" * (len(xs) + 2),
+    ]
+    rows = {}
+    for r in records:
+        rows.setdefault((r["arm"], r["train_seed"]), {})[r["setting"]["delay"]] = r
+    for (arm, seed), by_d in rows.items():
+        cells = []
+        for d in xs:
+            r = by_d.get(d)
+            if r is None:
+                cells.append("—")
+                continue
+            cues = ", ".join(f"{v['successes']}/{v['episodes']}" for v in r["per_cue"].values())
+            cells.append(f"{cues}; touched {100 * r['touched_any']:.0f}%")
+        lines.append(f"| `{arm}` | {seed} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

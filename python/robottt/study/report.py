@@ -144,6 +144,7 @@ def write_report(
     extra_plots: Sequence[str] = (),
     missing: int = 0,
     provenance: Optional[dict] = None,
+    extra_markdown: Optional[Callable] = None,
 ) -> dict:
     """``results.json``, ``results.md`` and ``success.png`` in ``out``; returns the paths."""
     out.mkdir(parents=True, exist_ok=True)
@@ -158,6 +159,8 @@ def write_report(
     }
     (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
     table = markdown_table(records, x) if records else "(no cell evaluated yet)"
+    if records and extra_markdown is not None:
+        table += "\n\n" + extra_markdown(records)
     note = f"\n\n{missing} cells not trained or evaluated yet.\n" if missing else "\n"
     (out / "results.md").write_text(
         f"# {study} ({size}, {split} seeds)\n\n{question}\n\n{table}{note}"
