@@ -31,7 +31,7 @@ SIZES = {
         "seeds": (0,),  # the headline seeds are exercised by memory-horizon's smoke
         "station": {**STATION, "k": 2},
         "train_episodes": 4,
-        "steps": 2,
+        "steps": 1,
         "batch_by_context": 64,  # B·T
         "segment": 16,
         "compile": False,

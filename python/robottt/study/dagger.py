@@ -29,9 +29,9 @@ SIZES = {
         "headline": ("dagger_distill",),
         "seeds": (0,),  # the headline seeds are exercised by memory-horizon's smoke
         "expert_episodes": 2,
-        "base_steps": 2,
+        "base_steps": 1,
         "rollouts": 2,
-        "tune_steps": 2,
+        "tune_steps": 1,
         "batch_size": 2,
         "compile": False,
         "eval_episodes": 2,

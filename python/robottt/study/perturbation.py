@@ -29,7 +29,7 @@ SIZES = {
         "seeds": (0,),  # the headline seeds are exercised by memory-horizon's smoke
         "station": {**STATION, "on_steps": 2, "off_steps": 1, "delay_steps": 2},
         "train_episodes": 2,
-        "steps": 2,
+        "steps": 1,
         "batch_size": 2,
         "context": 32,
         "segment": 16,

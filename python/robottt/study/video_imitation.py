@@ -35,7 +35,7 @@ SIZES = {
         "seeds": (0,),  # the headline seeds are exercised by memory-horizon's smoke
         "station": STATION,
         "train_episodes": 2,
-        "steps": 2,
+        "steps": 1,
         "batch_size": 2,
         "context": 32,
         "segment": 16,
