@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     cells = study.module.plan(size, seed0, a.seeds)
     default_out = f"studies/{a.name}" + ("" if a.size == "full" else f"-{a.size}")
     out = Path(a.out or default_out) / ("validation" if a.validation else "")
-    cache = Path(a.cache) if a.cache else Path(a.out or default_out) / "cache"
+    cache = (Path(a.cache) if a.cache else Path(a.out or default_out) / "cache").resolve()
     rows = estimate(study, cells)
     core_h = sum(r[4] for r in rows)
     print(
@@ -151,12 +151,17 @@ def _train_info(cache: Path, run) -> dict:
     d = run_dir(cache, run)
     if not run_done(cache, run):
         return {}
+    from robottt.train.metrics import read_jsonl
+
     summary = json.loads((d / "summary.json").read_text())
     meta = json.loads((d / "run.json").read_text()) if (d / "run.json").exists() else {}
+    metrics = read_jsonl(d / "metrics.jsonl") if (d / "metrics.jsonl").exists() else []
     return {
         "steps": summary.get("step"),
         "seconds": summary.get("seconds"),
         "final_loss": summary.get("final_loss"),
+        # the steps that carried a loss, over all optimizer steps (padding and context excluded)
+        "supervised_steps": sum(int(m.get("n_supervised", 0)) for m in metrics),
         "parent_setting": None if run.parent is None else run.parent.setting,
         "commit": meta.get("commit"),
         "dir": d.name,

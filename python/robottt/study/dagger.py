@@ -48,9 +48,9 @@ SIZES = {
         "eval_episodes": 50,
     },
 }
-#: The window holds a whole episode: cue 5 + wait 8 + act (the expert's 16, a rollout's up
-#: to the act limit with the corrector's extra time).
-CONTEXT = 64
+#: The window holds a whole episode, so every window starts at step 0 with the cue: the
+#: longest rollout is cue 5 + wait 8 + act 45 + the corrector's extra 30 = 88 steps.
+CONTEXT = 88
 FINE_TUNES = {
     "pi0_more": "as_recorded",
     "dagger_distill": "dagger_distill",
@@ -106,7 +106,7 @@ def plan(size: dict, eval_seed: int, seeds=None) -> list:
 def cell_fields(cell: Cell, res: dict) -> dict:
     """How often the detector fired, and how many of those episodes still succeeded."""
     rows = res["per_episode"]
-    wrong = [r for r in rows if r["detections"] > 0]
+    wrong = [r for r in rows if r.get("detections", 0) > 0]
     return {
         "headed_wrong": len(wrong),
         "recovered": sum(r["success"] for r in wrong) / len(wrong) if wrong else None,

@@ -143,8 +143,7 @@ def extra_markdown(records: list) -> str:
     """Success per cue (cues 0-3) and the rate of episodes that touch any pad, per cell."""
     xs = sorted({r["setting"]["delay"] for r in records})
     lines = [
-        "Per cue (successes/episodes for cues 0, 1, 2, 3) and the share of episodes that "
-        "touch any pad:",
+        "Per cue (cue: successes/episodes) and the share of episodes that touch any pad:",
         "",
         "| arm | seed | " + " | ".join(f"delay = {d}" for d in xs) + " |",
         "|" + "---|" * (len(xs) + 2),
@@ -159,7 +158,9 @@ def extra_markdown(records: list) -> str:
             if r is None:
                 cells.append("—")
                 continue
-            cues = ", ".join(f"{v['successes']}/{v['episodes']}" for v in r["per_cue"].values())
+            cues = ", ".join(
+                f"{c}: {v['successes']}/{v['episodes']}" for c, v in r["per_cue"].items()
+            )
             cells.append(f"{cues}; touched {100 * r['touched_any']:.0f}%")
         lines.append(f"| `{arm}` | {seed} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

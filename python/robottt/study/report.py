@@ -31,7 +31,8 @@ def record_of(
         "ci95": [lo, hi],
         "chance": cell.chance,
         "stages_mean": float(res.get("stages_mean", 0.0)),
-        "eval_seeds": [cell.seed, cell.seed + n - 1],
+        # [first, last] of a contiguous range, or every seed of an explicit list
+        "eval_seeds": list(cell.seeds) if cell.seeds else [cell.seed, cell.seed + n - 1],
         "engine": res.get("engine"),
         **cell.fields,
     }
@@ -123,7 +124,8 @@ def plot(
         ax.set_xticks(range(len(xs)), [str(v) for v in xs])
         ax.set_xlabel(x)
         ax.set_ylabel(field.replace("_", " "))
-        ax.set_ylim(-0.03, 1.03)
+        if all(r.get(field) is None or 0 <= r[field] <= 1 for r in records):
+            ax.set_ylim(-0.03, 1.03)  # a rate; other panels (stage counts) scale themselves
         ax.grid(alpha=0.3)
         if i == 0:
             ax.legend(fontsize=8)

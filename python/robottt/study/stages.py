@@ -26,12 +26,12 @@ from robottt.study.plan import Cell, DataSpec, RolloutSpec, Run
 
 
 def source_hash() -> str:
-    """sha256 (16 hex) over the sources a trained run depends on (sim, data, model, train)."""
+    """sha256 (16 hex) over the sources a run or an evaluation depends on."""
     import hashlib
 
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    for pkg in ("sim", "data", "model", "train"):
+    for pkg in ("sim", "data", "model", "train", "rollout"):
         for f in sorted((root / pkg).rglob("*.py")):
             h.update(str(f.relative_to(root)).encode())
             h.update(f.read_bytes())
@@ -187,13 +187,17 @@ def _train_worker(out: str, targs: dict) -> None:
 def _write_run_json(cache: Path, run: Run) -> Path:
     d = run_dir(cache, run)
     d.mkdir(parents=True, exist_ok=True)
+    old = json.loads((d / "run.json").read_text()) if (d / "run.json").exists() else {}
+    # every (re)start of the run, in order: a resumed run may span several commits
+    starts = old.get("starts", []) + [{"source": source_hash(), "commit": git_commit()}]
     meta = {
         "arm": run.arm,
         "setting": run.setting,
         "train_seed": run.train_seed,
         "train_args": _targs(cache, run, 0),
-        "source": source_hash(),
-        "commit": git_commit(),
+        "source": starts[0]["source"],
+        "commit": starts[0]["commit"],
+        "starts": starts,
     }
     (d / "run.json").write_text(json.dumps(meta, indent=2))
     return d
@@ -255,7 +259,12 @@ def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -
             if len(active) >= workers:
                 break
             if isinstance(run.data, RolloutSpec):  # its data: the rollouts of a trained run
-                record_rollouts(cache, run.data, workers - len(active), progress)
+                try:
+                    record_rollouts(cache, run.data, max(1, workers - len(active)), progress)
+                except BaseException:
+                    for other, _, _ in active.values():
+                        other.terminate()
+                    raise
             d = _write_run_json(cache, run)
             proc = ctx.Process(target=_train_worker, args=(str(d), _targs(cache, run, 25)))
             proc.start()
@@ -323,6 +332,12 @@ def _setting_str(setting: dict) -> str:
 # ---- evaluate --------------------------------------------------------------------------------
 
 
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def eval_path(cache: Path, cell: Cell) -> Path:
     return cache / f"eval-{cell.key()}.json"
 
@@ -335,12 +350,15 @@ def evaluate_cells(cache: Path, cells: Sequence[Cell], workers: int, progress: b
     out = {}
     for cell in cells:
         p = eval_path(cache, cell)
-        if p.exists():
-            out[cell.key()] = json.loads(p.read_text())
-            continue
         if not run_done(cache, cell.run):
             continue
         ckpt = run_dir(cache, cell.run) / "model.safetensors"
+        sha = _sha256(ckpt)
+        if p.exists():
+            cached = json.loads(p.read_text())
+            if cached.get("checkpoint_sha256") == sha:
+                out[cell.key()] = cached
+                continue  # else the run was trained anew since: evaluate again
         res = evaluate(
             ckpt,
             cell.task,
@@ -356,6 +374,7 @@ def evaluate_cells(cache: Path, cells: Sequence[Cell], workers: int, progress: b
             desc=f"eval {cell.arm_name} {_setting_str(cell.run.setting)} s{cell.run.train_seed}",
             **cell.extra,
         )
+        res["checkpoint_sha256"] = sha
         tmp = p.with_suffix(".part")
         write_results(res, tmp)
         tmp.replace(p)  # a cell's result appears whole or not at all

@@ -169,7 +169,7 @@ def cell_fields(cell: Cell, res: dict) -> dict:
     if cell.extra.get("preroll") == "other":
         followed = 0
         for r in rows:
-            video, own, touched = list(r["preroll_cue"]), list(r["cue"]), r["touched"]
+            video, own, touched = list(r["preroll_cue"] or []), list(r["cue"]), r.get("touched", [])
             left_own = touched != own[: len(touched)]
             if touched and left_own and touched == video[: len(touched)]:
                 followed += 1

@@ -119,9 +119,10 @@ _RESUME_MUST_MATCH = (
     "shared_tau",
     "seed",
     "synthetic",
-    "init",
     "samples",
 )
+# ``init`` is not among them: it only seeds the weights of step 0, which a resumed run
+# takes from its own checkpoint.
 
 
 def load_episodes(
