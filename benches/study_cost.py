@@ -13,30 +13,16 @@ it. Prints the median seconds per optimizer step and per sample-step.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
-from robottt.model import PolicyConfig, RoboTTTPolicy
+from robottt.model import PolicyConfig
 from robottt.study.arms import ARMS, STUDY_PRESET, policy_overrides
-from train_step import make_batch
+from train_step import make_batch, time_variant
 
 
 def time_arm(arm: str, B: int, T: int, steps: int, warmup: int, extra: dict) -> dict:
-    overrides = {**policy_overrides(arm), **extra}
-    cfg = PolicyConfig.preset(STUDY_PRESET["config"], **overrides)
-    torch.manual_seed(0)
-    policy = RoboTTTPolicy(cfg, inner_grad="hand")
-    policy.compile_head()
-    batch = make_batch(cfg, B, T, pad=0)
-    times = []
-    for _ in range(warmup + steps):
-        t0 = time.perf_counter()
-        loss, _, _ = policy(batch)
-        loss.backward()
-        policy.zero_grad(set_to_none=True)
-        times.append(time.perf_counter() - t0)
-    med = statistics.median(times[warmup:])
+    cfg = PolicyConfig.preset(STUDY_PRESET["config"], **{**policy_overrides(arm), **extra})
+    med = time_variant(cfg, make_batch(cfg, B, T, pad=0), "compiled", steps, warmup)["median_s"]
     return {"arm": arm, "step_s": med, "sample_step_ms": 1000.0 * med / (B * T)}
 
 

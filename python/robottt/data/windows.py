@@ -19,6 +19,7 @@ False         True          advances   an expert or correction step: an action t
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Dict, Optional, Sequence
 
 import numpy as np
@@ -156,7 +157,8 @@ def correction_segments(rollout: Episode) -> list:
     for a, b in zip(edges[::2], edges[1::2]):
         n = b - a
         out.append(
-            Episode(
+            dataclasses.replace(
+                rollout,
                 images=rollout.images[a:b],
                 state=rollout.state[a:b],
                 action=rollout.action[a:b],
@@ -165,14 +167,7 @@ def correction_segments(rollout: Episode) -> list:
                 supervise=np.ones(n, dtype=bool),
                 source=rollout.source[a:b],
                 stage=rollout.stage[a:b],
-                instruction=rollout.instruction,
-                camera_names=list(rollout.camera_names),
-                fps=rollout.fps,
-                robot=rollout.robot,
-                task=rollout.task,
-                seed=rollout.seed,
-                success=rollout.success,
-                stages_completed=rollout.stages_completed,
+                action_chunk=None if rollout.action_chunk is None else rollout.action_chunk[a:b],
             )
         )
     return out

@@ -239,13 +239,10 @@ def evaluate(
     what the video pre-roll shows instead of the episode's own configuration. ``seeds``:
     the episode seeds (default ``seed .. seed + episodes - 1``).
     """
-    from robottt.rollout.runner import HANDOVERS, PREROLLS
-
-    if handover is not None and handover not in HANDOVERS:
-        raise ValueError(f"unknown handover {handover!r}; known: {sorted(HANDOVERS)}")
-    if preroll is not None and preroll not in PREROLLS:
-        raise ValueError(f"unknown preroll {preroll!r}; known: {sorted(PREROLLS)}")
+    from robottt.rollout.runner import check_episode_options
     from robottt.sim import TASK_NAMES
+
+    check_episode_options(handover, preroll)  # here, not in every worker
 
     if task not in TASK_NAMES:
         raise ValueError(f"unknown task {task!r}; known: {list(TASK_NAMES)}")

@@ -106,10 +106,9 @@ class EpisodeResult:
 def other_cue(env, seed: int):
     """Another configuration than seed ``seed``'s: the cue a later seed draws (the first of
     seeds ``seed + 7919 j`` whose cue differs), for the other-video control."""
-    own = env.task.sample(np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])).cue
+    own = env.task.draw(seed).cue
     for j in range(1, 1000):
-        s = seed + 7919 * j
-        cue = env.task.sample(np.random.default_rng([s, 0]), np.random.default_rng([s, 1])).cue
+        cue = env.task.draw(seed + 7919 * j).cue
         if list(np.atleast_1d(cue)) != list(np.atleast_1d(own)):
             return cue
     raise ValueError(f"no other configuration found for seed {seed}")
@@ -123,6 +122,13 @@ HANDOVERS = {
     # assemble with perturb: until a placed part has been taken out (docs/studies.md)
     "removal": lambda env: env.removed_part >= 0,
 }
+
+
+def check_episode_options(handover: Optional[str], preroll: Optional[str]) -> None:
+    """Refuse an unknown handover or pre-roll, naming the known ones."""
+    for name, value, known in (("preroll", preroll, PREROLLS), ("handover", handover, HANDOVERS)):
+        if value is not None and value not in known:
+            raise ValueError(f"unknown {name} {value!r}; known: {sorted(known)}")
 
 
 def run_episode(
@@ -147,9 +153,7 @@ def run_episode(
     ``policy``, not supervised) and an :class:`EpisodeResult`. ``clock`` (seconds) times
     each policy call; pass a fake one in tests.
     """
-    for name, value, known in (("preroll", preroll, PREROLLS), ("handover", handover, HANDOVERS)):
-        if value is not None and value not in known:
-            raise ValueError(f"unknown {name} {value!r}; known: {sorted(known)}")
+    check_episode_options(handover, preroll)
     options = {"preroll_cue": PREROLLS[preroll](env, seed)} if preroll is not None else None
     obs, info = env.reset(seed=seed, options=options)
     if hasattr(driver, "seed"):

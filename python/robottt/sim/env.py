@@ -284,15 +284,12 @@ class StationEnv:
         """The seed's layout and cue (or ``options["cue"]``); with ``preroll_cue`` the
         pre-roll's layout shows that cue and the episode's own waits in ``_act_layout``."""
 
-        def draw(cue):
-            rngs = (np.random.default_rng([self._seed, 0]), np.random.default_rng([self._seed, 1]))
-            return self.task.sample(*rngs, cue)
-
-        self.layout = draw(options.get("cue"))
+        self.layout = self.task.draw(self._seed, options.get("cue"))
         #: The layout the robot is judged on once a pre-roll of another cue is over.
         self._act_layout = None
         if options.get("preroll_cue") is not None:
-            self._act_layout, self.layout = self.layout, draw(options["preroll_cue"])
+            self._act_layout = self.layout
+            self.layout = self.task.draw(self._seed, options["preroll_cue"])
 
     def _place_parts(self) -> None:
         for i in range(self.task.n_parts):

@@ -124,6 +124,11 @@ class Task:
     def max_steps(self) -> int:
         return self.cue_steps + self.delay_steps + self.act_steps
 
+    def draw(self, seed: int, cue=None) -> Layout:
+        """Episode seed ``seed``'s layout and cue (or ``cue``), from the streams the station
+        uses for it: ``[seed, 0]`` for the layout, ``[seed, 1]`` for the cue."""
+        return self.sample(np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1]), cue)
+
     def _station_options(self, layout_seed, hold_until_go, observe_until_go) -> None:
         """The options every task has: a fixed station, the interlock, a watched wait."""
         if layout_seed is not None and (

@@ -14,6 +14,7 @@ chance, and ``video_followed`` says how often it did the video's instead.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -78,9 +79,7 @@ def split(station: dict) -> tuple:
 
 def configuration_of(seed: int, station: dict) -> tuple:
     """The configuration episode seed ``seed`` draws (the environment's streams)."""
-    task = TASKS["sequence-recall"](**station)
-    lay = task.sample(np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1]))
-    return tuple(int(c) for c in lay.cue)
+    return tuple(int(c) for c in TASKS["sequence-recall"](**station).draw(seed).cue)
 
 
 def seeds_for(configs, start: int, n: int, station: dict) -> tuple:
@@ -138,20 +137,11 @@ def plan(size: dict, eval_seed: int, seeds=None) -> list:
                         fields={"configurations": which},
                     )
                 )
-            if arm == "ttt_mlp" and s == seeds[0]:
+            if arm == "ttt_mlp" and s == seeds[0]:  # the control: its held-out cell, another video
+                held_out = next(c for c in cells[-2:] if c.fields["configurations"] == "held_out")
                 cells.append(
-                    Cell(
-                        "video-imitation",
-                        run,
-                        "sequence-recall",
-                        task_kwargs,
-                        episodes=n,
-                        seed=eval_seed,
-                        chance=1.0 / n_configs,
-                        seeds=eval_seeds["held_out"],
-                        extra={"preroll": "other"},
-                        arm="ttt_mlp_other_video",
-                        fields={"configurations": "held_out"},
+                    dataclasses.replace(
+                        held_out, extra={"preroll": "other"}, arm="ttt_mlp_other_video"
                     )
                 )
     return cells
