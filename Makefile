@@ -6,7 +6,7 @@ PIP   := $(VENV)/bin/pip
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-rust test-python lint demo bench clean-venv
+.PHONY: setup test test-rust test-python lint demo bench clean-venv lerobot-venv test-lerobot
 
 # Python venv with the trainer, sim and dev extras; the native module built in place.
 $(VENV)/.deps-stamp: pyproject.toml Makefile
@@ -14,7 +14,8 @@ $(VENV)/.deps-stamp: pyproject.toml Makefile
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q "numpy>=1.24" "torch>=2.2" "safetensors>=0.4" "tqdm>=4.60" "matplotlib>=3.7" \
 	  "mcap>=1.1" "mujoco>=3.1" "gymnasium>=0.29" "imageio>=2.30" "pytest>=8" "maturin>=1.9,<2" \
-	  "iceoryx2==0.10.0" "websockets>=13" "msgpack>=1.0" "ruff==0.17.7" "mypy>=1.10"
+	  "iceoryx2==0.10.0" "websockets>=13" "msgpack>=1.0" "ruff==0.17.7" "mypy>=1.10" \
+	  "pyarrow>=14" "av>=12"
 	touch $@
 
 # The wheel's sources: every crate but the daemon's (the bindings do not link it).
@@ -42,6 +43,20 @@ test-python: setup
 
 # Everything: formatting, lints, Rust tests, pytest (slow tests are out of the default run).
 test: setup lint test-rust test-python
+
+# The real `lerobot` package (Python 3.12, about 5 GB) in its own venv, for the slow cases of
+# tests/python/test_lerobot.py: its datasets read here, ours opened by it (docs/lerobot.md).
+LEROBOT_PY ?= $(shell command -v python3.12 || PYENV_VERSION=3.12.1 pyenv which python3.12 2>/dev/null)
+.venv-lerobot/.stamp:
+	@test -n "$(LEROBOT_PY)" || { echo "lerobot needs Python >= 3.12 (python3.12 not found)"; exit 1; }
+	$(LEROBOT_PY) -m venv .venv-lerobot
+	.venv-lerobot/bin/pip install -q "lerobot[dataset]==0.6.1"
+	touch $@
+
+lerobot-venv: .venv-lerobot/.stamp
+
+test-lerobot: setup lerobot-venv
+	$(PY) -m pytest -q -m slow tests/python/test_lerobot.py
 
 # The end-to-end demo (see README).
 demo: setup

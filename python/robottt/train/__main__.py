@@ -20,7 +20,9 @@ def parse_args(argv: Optional[List[str]] = None):
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument(
-        "--data", help="directory of *.mcap episode logs (read with robottt.episode_log)"
+        "--data",
+        help="directory of *.mcap episode logs (robottt.episode_log), or lerobot:PATH, a "
+        "LeRobot v3.0 dataset (docs/lerobot.md)",
     )
     src.add_argument(
         "--synthetic", choices=SYNTHETIC_TASKS, help="generate a synthetic task instead of --data"
@@ -95,6 +97,19 @@ def parse_args(argv: Optional[List[str]] = None):
         help="how recorded episodes become samples (DAgger rollouts: docs/training.md)",
     )
     p.add_argument(
+        "--val-episodes",
+        type=int,
+        default=0,
+        help="hold out the dataset's last N episodes: held-out loss and open-loop action error",
+    )
+    p.add_argument("--val-every", type=int, default=100, help="steps between validations")
+    p.add_argument(
+        "--lerobot-mapping",
+        metavar="FILE",
+        help="TOML/JSON mapping of a LeRobot dataset's features (--data lerobot:PATH; "
+        "docs/lerobot.md)",
+    )
+    p.add_argument(
         "--init",
         metavar="CKPT",
         help="start from this ckpt.pt's weights, config and normalization (fresh optimizer)",
@@ -152,6 +167,9 @@ def parse_args(argv: Optional[List[str]] = None):
             resume=a.resume,
             init=a.init,
             samples=a.samples,
+            val_episodes=a.val_episodes,
+            val_every=a.val_every,
+            lerobot_mapping=a.lerobot_mapping,
             ckpt_every=a.ckpt_every,
             stop_after=a.stop_after,
             progress=not a.no_progress,

@@ -29,8 +29,11 @@ from robottt.train.forcing import sample_forcing
 from robottt.train.metrics import MetricsLog, plot_loss, read_jsonl
 from robottt.train.schedule import lr_at
 from robottt.train.tbptt import train_window
+from robottt.train.validate import ValLog, split_episodes, validate
 
 SYNTHETIC_TASKS = ("cue-memory",)
+#: ``data`` naming a LeRobot v3.0 dataset directory instead of MCAP logs (docs/lerobot.md).
+LEROBOT_PREFIX = "lerobot:"
 
 
 @dataclass
@@ -71,6 +74,12 @@ class TrainConfig:
     # Start from this checkpoint's weights, config and normalization (a ckpt.pt), with a fresh
     # optimizer and LR plan: fine-tuning, e.g. the delay curriculum of docs/studies.md.
     init: Optional[str] = None
+    # Hold out the dataset's last N episodes: validation loss and open-loop action error every
+    # val_every steps (robottt.train.validate), for data without a simulator.
+    val_episodes: int = 0
+    val_every: int = 100
+    # A LeRobot dataset's mapping (robottt.data.lerobot.mapping), for data = "lerobot:PATH".
+    lerobot_mapping: Optional[str] = None
     ckpt_every: int = 200
     stop_after: Optional[int] = None
     progress: bool = True
@@ -79,7 +88,16 @@ class TrainConfig:
     def __post_init__(self) -> None:
         problems = []
         if (self.data is None) == (self.synthetic is None):
-            problems.append("give exactly one of data (a directory of *.mcap) and synthetic")
+            problems.append(
+                "give exactly one of data (a directory of *.mcap, or lerobot:PATH) and synthetic"
+            )
+        if self.lerobot_mapping is not None and not str(self.data or "").startswith("lerobot:"):
+            problems.append("lerobot_mapping is for data = lerobot:PATH")
+        if self.val_episodes < 0 or self.val_every < 1:
+            problems.append(
+                f"val_episodes must be >= 0 and val_every >= 1, got {self.val_episodes}, "
+                f"{self.val_every}"
+            )
         if self.synthetic is not None and self.synthetic not in SYNTHETIC_TASKS:
             problems.append(f"synthetic must be one of {SYNTHETIC_TASKS}, got {self.synthetic!r}")
         for name in ("context", "segment", "steps", "batch_size", "synthetic_episodes", "threads"):
@@ -120,6 +138,7 @@ _RESUME_MUST_MATCH = (
     "seed",
     "synthetic",
     "samples",
+    "val_episodes",
 )
 # ``init`` is not among them: it only seeds the weights of step 0, which a resumed run
 # takes from its own checkpoint.
@@ -143,6 +162,18 @@ def load_episodes(
             go_steps=cfg.synthetic_go_steps,
         )
         return episodes
+    if cfg.data.startswith(LEROBOT_PREFIX):
+        from robottt.data.lerobot import Mapping, load_lerobot
+        from robottt.data.lerobot.read import default_cache_dir
+
+        mapping = Mapping.load(cfg.lerobot_mapping) if cfg.lerobot_mapping else None
+        return load_lerobot(
+            cfg.data[len(LEROBOT_PREFIX) :],
+            mapping,
+            image_size=image_size,
+            cache_dir=default_cache_dir(),
+            progress=cfg.progress,
+        )
     from robottt.data.dataset import load_episode_dir
 
     return load_episode_dir(cfg.data)
@@ -229,6 +260,7 @@ class _Run:
     policy_cfg: object
     normalization: dict
     episodes: list
+    val_episodes: list
     sampler: WindowSampler
     data_rng: np.random.Generator
     forcing_gen: torch.Generator
@@ -298,12 +330,19 @@ def _load_init(cfg: TrainConfig) -> Optional[dict]:
 
 def _start_run(cfg: TrainConfig, info, resume, PolicyConfig, RoboTTTPolicy) -> _Run:
     """Data, model config, model, optimizer and RNGs, fresh or restored from ``resume``."""
-    preset = PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides})
-    episodes = build_samples(
-        load_episodes(cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim),
-        cfg.samples,
-    )
     init = _load_init(cfg) if resume is None else None
+    saved = (resume or init or {}).get("config")
+    preset = (
+        PolicyConfig.from_dict(saved)
+        if saved is not None
+        else PolicyConfig.preset(cfg.config, **{"mixer": cfg.mixer, **cfg.config_overrides})
+    )
+    loaded = load_episodes(
+        cfg, preset.image_size, preset.n_cams, preset.state_dim, preset.action_dim
+    )
+    train_eps, val_eps = split_episodes(loaded, cfg.val_episodes)
+    episodes = build_samples(train_eps, cfg.samples)
+    val_episodes = build_samples(val_eps, cfg.samples) if val_eps else []
     if resume is not None or init is not None:
         policy_cfg = PolicyConfig.from_dict((resume or init)["config"])
         normalization = (resume or init)["normalization"]
@@ -329,6 +368,7 @@ def _start_run(cfg: TrainConfig, info, resume, PolicyConfig, RoboTTTPolicy) -> _
         policy_cfg=policy_cfg,
         normalization=normalization,
         episodes=episodes,
+        val_episodes=val_episodes,
         sampler=sampler,
         data_rng=np.random.default_rng(cfg.seed),
         forcing_gen=torch.Generator().manual_seed(cfg.seed + 1),
@@ -414,6 +454,7 @@ def _finish(run: _Run, cfg: TrainConfig, out: Path, ckpt_path: Path, summary: di
             records,
             out / "loss.png",
             title=f"{pc.name} {pc.mixer} T={cfg.context} S={cfg.segment}",
+            val=read_jsonl(out / "val.jsonl") if run.val_episodes else None,
         )
     if cfg.export:
         from robottt.export import export_checkpoint
@@ -442,6 +483,7 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
     rows = slice(info.rank * local_b, (info.rank + 1) * local_b)
     resumed_at = run.step if resume is not None else None
     metrics = MetricsLog(out, resume_step=resumed_at) if info.is_main else None
+    val_log = ValLog(out, resumed_at) if info.is_main and run.val_episodes else None
     end = cfg.steps if cfg.stop_after is None else min(cfg.steps, run.step + cfg.stop_after)
     bar = None
     if cfg.progress and info.is_main:
@@ -450,7 +492,7 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
         bar = tqdm(total=cfg.steps, initial=run.step, desc="train", dynamic_ncols=True)
 
     t_start = time.perf_counter()
-    t_last, last_loss = t_start, float("nan")
+    t_last, last_loss, summary_val = t_start, float("nan"), None
     while run.step < end:
         rec = _optimizer_step(run, cfg, info, tokenize, rows, autocast)
         last_loss = rec["loss"]
@@ -464,6 +506,21 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
                 bar.set_postfix(
                     loss=f"{last_loss:.4f}", lr=f"{rec['lr']:.2e}", steps_s=f"{sps:.2f}"
                 )
+            if val_log is not None and (run.step % cfg.val_every == 0 or run.step == cfg.steps):
+                val = validate(
+                    run.policy,
+                    run.val_episodes,
+                    context=cfg.context,
+                    segment=cfg.segment,
+                    tokenize=tokenize,
+                )
+                val_log.write({"step": run.step, **val})
+                summary_val = val
+                if bar is not None:
+                    bar.write(
+                        f"step {run.step}: val loss {val['val_loss']:.4f}, open-loop action "
+                        f"error {val['val_action_err']:.4f}"
+                    )
             if cfg.ckpt_every and run.step % cfg.ckpt_every == 0 and run.step < end:
                 save_checkpoint(ckpt_path, run.payload(cfg))
     if bar is not None:
@@ -476,6 +533,8 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
         "ckpt": str(ckpt_path),
         "out": str(out),
     }
+    if summary_val is not None:
+        summary["val"] = summary_val
     if info.is_main:
         _finish(run, cfg, out, ckpt_path, summary)
     return summary

@@ -57,14 +57,18 @@ def read_jsonl(path: Union[str, Path]) -> List[Dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def plot_loss(records: List[Dict], path: Union[str, Path], title: str = "") -> None:
-    """Loss (log scale) and learning rate against step, as a PNG (matplotlib Agg, no pyplot)."""
+def plot_loss(
+    records: List[Dict], path: Union[str, Path], title: str = "", val: Optional[List[Dict]] = None
+) -> None:
+    """Loss (log scale) and learning rate against step, as a PNG (matplotlib Agg, no pyplot);
+    with ``val`` records (robottt.train.validate), the held-out loss beside the training
+    loss and, below, the open-loop action error."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7, 4), dpi=100)
+    fig = Figure(figsize=(7, 6.5 if val else 4), dpi=100)
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
+    ax = fig.add_subplot(2 if val else 1, 1, 1)
     steps = [r["step"] for r in records]
     losses = [r["loss"] for r in records]
     ax.plot(steps, losses, lw=1, color="tab:blue", label="train loss")
@@ -75,6 +79,14 @@ def plot_loss(records: List[Dict], path: Union[str, Path], title: str = "") -> N
             for i in range(len(losses))
         ]
         ax.plot(steps, smooth, lw=2, color="tab:orange", label=f"mean of {k}")
+    if val:
+        vs = [r["step"] for r in val]
+        ax.plot(vs, [r["val_loss"] for r in val], "o-", color="tab:red", label="held-out loss")
+        bx = fig.add_subplot(2, 1, 2, sharex=ax)
+        bx.plot(vs, [r["val_action_err"] for r in val], "o-", color="tab:green")
+        bx.set_xlabel("optimizer step")
+        bx.set_ylabel("open-loop |chunk − recorded|")
+        bx.grid(True, alpha=0.3)
     if losses and min(losses) > 0:
         ax.set_yscale("log")
     ax.set_xlabel("optimizer step")
