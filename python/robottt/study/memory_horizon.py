@@ -6,11 +6,14 @@ The delay D between the cue and the go lamp is the setting; chance is 1/4.
 
 Recipe: each arm is trained at the shortest delay from scratch (the demo's recipe), and
 each longer delay starts from the same arm's run at the delay before it (a curriculum),
-with the state carried over the whole episode in TBPTT segments of ``segment`` steps: from
-D = 128 on, the cue and the act phase are in different segments, with no gradient between
-them (docs/training.md). The headline arms get more training seeds at the longest delay,
-on top of the same parent run. ``ttt_mlp_one_segment`` is the diagnostic of the cut:
-``ttt_mlp``'s fine-tune at ``full_bptt_delays`` with the whole episode in one segment.
+with the whole episode in one TBPTT segment. The issue's recipe, segments of at most 64
+steps, was tried first: from D = 128 on the cue and the act phase are then in different
+segments with no gradient between them, and on the validation seeds ``ttt_mlp`` fell to
+3/50 at D = 128 (the one-segment run of the same fine-tune: 43/50; docs/studies.md,
+docs/experiments/2026-12-studies.md). So the chain trains in one segment, and the cut is
+kept as a diagnostic: ``<arm>_seg64``, the same fine-tune in segments of ``segment``
+steps, for ``cut_arms`` at ``cut_delays``. The headline arms get more training seeds at
+the longest delay, on top of the same parent run.
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ SIZES = {
         "delays": (8, 16),
         "arms": ("ttt_mlp", "none"),
         "kv_delays": (),
-        "full_bptt_delays": (16,),
+        "cut_arms": ("ttt_mlp",),
+        "cut_delays": (16,),
         "headline": ("ttt_mlp",),
         "seeds": (0, 1),
         "train_episodes": 4,
@@ -52,7 +56,8 @@ SIZES = {
         "delays": (8, 32, 128, 256),
         "arms": ("ttt_mlp", "gdn", "none", "hist1", "ttt_linear"),
         "kv_delays": (8, 32),
-        "full_bptt_delays": (128,),
+        "cut_arms": ("ttt_mlp", "gdn"),
+        "cut_delays": (128,),
         "headline": ("ttt_mlp", "gdn"),
         "seeds": (0, 1, 2),
         "train_episodes": 64,
@@ -80,7 +85,7 @@ def _recipe(size: dict, delay: int, base: bool) -> dict:
     context = STATION["cue_steps"] + int(delay) + ACT_ALLOWANCE
     return {
         "context": context,
-        "segment": min(size["segment"], context),
+        "segment": context,  # one segment: a cut between cue and act defeats it (docstring)
         "steps": size["base_steps"] if base else size["tune_steps"],
         "batch_size": size["batch_size"],
         "lr": BASE_LR if base else TUNE_LR,
@@ -110,17 +115,21 @@ def plan(size: dict, eval_seed: int, seeds=None) -> list:
         delays = size["kv_delays"] if arm == "kv_attention" else size["delays"]
         parent = None
         for i, d in enumerate(delays):
-            run = Run(arm, {"delay": d}, seeds[0], _data(size, d), _recipe(size, d, i == 0), parent)
+            # The headline arms' runs train first (the issue's comparison at the longest delay).
+            prio = 0 if arm in size["headline"] else 1
+            recipe = _recipe(size, d, i == 0)
+            run = Run(arm, {"delay": d}, seeds[0], _data(size, d), recipe, parent, prio)
             cells.append(cell(run, d))
             if arm in size["headline"] and d == delays[-1]:
                 for s in seeds[1:]:
-                    extra = Run(arm, {"delay": d}, s, run.data, run.recipe, parent)
+                    extra = Run(arm, {"delay": d}, s, run.data, run.recipe, parent, prio)
                     cells.append(cell(extra, d))
-            if arm == "ttt_mlp" and d in size["full_bptt_delays"]:
-                # The diagnostic of a cut gradient: the same fine-tune in one segment.
-                whole = dict(run.recipe, segment=run.recipe["context"])
-                diag = Run(arm, {"delay": d}, seeds[0], run.data, whole, parent)
-                cells.append(dataclasses.replace(cell(diag, d), arm="ttt_mlp_one_segment"))
+            if arm in size["cut_arms"] and d in size["cut_delays"]:
+                # The diagnostic of a cut gradient: the same fine-tune in short segments.
+                cut = dict(run.recipe, segment=size["segment"])
+                diag = Run(arm, {"delay": d}, seeds[0], run.data, cut, parent, prio)
+                name = f"{arm}_seg{size['segment']}"
+                cells.append(dataclasses.replace(cell(diag, d), arm=name))
             parent = run
     return cells
 

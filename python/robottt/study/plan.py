@@ -96,7 +96,8 @@ class RolloutSpec:
 class Run:
     """One training run: ``arm`` on ``data`` with ``recipe`` (``TrainConfig`` arguments:
     context, segment, steps, batch_size, lr, warmup, compile), seed ``train_seed``;
-    ``parent``: the run whose final weights it starts from (``TrainConfig.init``)."""
+    ``parent``: the run whose final weights it starts from (``TrainConfig.init``);
+    ``priority``: runs of a lower value train first (scheduling only, not in the key)."""
 
     arm: str
     setting: dict
@@ -104,6 +105,7 @@ class Run:
     data: object  # DataSpec or RolloutSpec
     recipe: dict
     parent: Optional["Run"] = None
+    priority: int = field(default=1, compare=False)
 
     def __post_init__(self) -> None:
         mixer_of(self.arm)  # an unknown arm fails here, naming the known ones

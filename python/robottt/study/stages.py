@@ -308,21 +308,25 @@ def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -
 
 
 def _ordered(runs: Sequence[Run]) -> List[Run]:
-    """Every run and its ancestors, parents first, each once."""
-    seen, out = set(), []
+    """Every run and its ancestors, each once: by ``priority``, then shallowest first
+    (parents before children; among runs as deep, the plan's order): every arm's curve
+    advances a setting at a time, so a recipe that fails at a setting shows before the
+    longer runs built on it."""
+    seen, out = {}, []
 
-    def visit(r: Run) -> None:
-        if r.parent is not None:
-            visit(r.parent)
-        if isinstance(r.data, RolloutSpec):
-            visit(r.data.run)
+    def visit(r: Run) -> int:
+        deps = ([r.parent] if r.parent is not None else []) + (
+            [r.data.run] if isinstance(r.data, RolloutSpec) else []
+        )
+        depth = 1 + max((visit(d) for d in deps), default=-1)
         if r.key() not in seen:
-            seen.add(r.key())
-            out.append(r)
+            seen[r.key()] = depth
+            out.append((r.priority, depth, len(out), r))
+        return seen[r.key()]
 
     for r in runs:
         visit(r)
-    return out
+    return [r for *_, r in sorted(out, key=lambda x: x[:3])]
 
 
 def _setting_str(setting: dict) -> str:
