@@ -60,7 +60,9 @@ def _video_cache(path: Path, size: int, mode: str, cache_dir: Optional[Path]):
     ).hexdigest()[:24]
     frames_p, stamps_p = cache_dir / f"{key}.frames.npy", cache_dir / f"{key}.stamps.npy"
     if frames_p.is_file() and stamps_p.is_file():
-        return np.load(frames_p, mmap_mode="r"), np.load(stamps_p)
+        return np.load(frames_p, mmap_mode="r", allow_pickle=False), np.load(
+            stamps_p, allow_pickle=False
+        )
     frames, stamps = decode_video(path, size, mode)
     cache_dir.mkdir(parents=True, exist_ok=True)
     for p, a in ((frames_p, frames), (stamps_p, stamps)):
