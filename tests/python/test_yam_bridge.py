@@ -313,6 +313,7 @@ class StubFollower:
 
     def start_command(self, q):
         self.commands.append(np.array(q))
+        return True
 
     def finish_command(self, timeout_s):
         pass
@@ -432,7 +433,7 @@ def test_speed_limit_and_a_follower_error_on_stub_arms():
     followers["right"].fail = FollowerError("follower right: get_observations failed (boom)")
     n_left = len(followers["left"].commands)
     ep = bridge.run_episode(seed=0, steps=4)
-    assert ep["status"].startswith("stopped: no good reading")  # an episode needs both arms
+    assert ep["status"].startswith("stopped: could not start")  # an episode needs both arms
     assert len(followers["left"].commands) == n_left
 
 

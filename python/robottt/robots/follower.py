@@ -174,13 +174,16 @@ class PortalPeer:
         """One blocking call with a deadline (``timeout_s``)."""
         return self._wait(method, self._send(method, *args), timeout_s)
 
-    def start_call(self, method: str, *args) -> None:
-        """Sends ``method(*args)``; an error is kept for :meth:`finish_call`."""
+    def start_call(self, method: str, *args) -> bool:
+        """Sends ``method(*args)``; whether it went out (if not, the error is kept for
+        :meth:`finish_call`)."""
         self._started[method], self._start_error[method] = None, None
         try:
             self._started[method] = self._send(method, *args)
         except FollowerError as e:
             self._start_error[method] = e
+            return False
+        return True
 
     def finish_call(self, method: str, timeout_s: float):
         """The answer to the call :meth:`start_call` sent, awaited up to ``timeout_s``."""
@@ -235,9 +238,10 @@ class Follower(PortalPeer):
             return parse_joint_pos(value, where)
         return parse_observations(value, where)
 
-    def start_command(self, q) -> None:
-        """Sends ``command_joint_pos(q)`` (q: 7 floats, rad and gripper units)."""
-        self.start_call("command_joint_pos", np.asarray(q, dtype=np.float64))
+    def start_command(self, q) -> bool:
+        """Sends ``command_joint_pos(q)`` (q: 7 floats, rad and gripper units); whether it
+        went out."""
+        return self.start_call("command_joint_pos", np.asarray(q, dtype=np.float64))
 
     def finish_command(self, timeout_s: float) -> None:
         """Waits for the follower's acknowledgement of the last command."""

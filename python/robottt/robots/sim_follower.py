@@ -117,7 +117,8 @@ class SimStation:
         self.commands = {s: 0 for s in SIDES}
         self.damped = {s: 0 for s in SIDES}
         self.late_steps = 0
-        #: One dict per finished episode: seed, success, stages_completed, length, failure.
+        #: One dict per finished episode: seed, success, stages_completed, length, failure
+        #: (None when it did not fail).
         self.results: list = []
         self._frozen = {s: False for s in SIDES}
         self._frozen_since: Dict[str, Optional[float]] = {s: None for s in SIDES}
@@ -355,7 +356,8 @@ class SimStation:
                         "success": bool(info["success"]),
                         "stages_completed": int(info["stages_completed"]),
                         "length": int(env.t),
-                        "failure": str(info.get("failure", "")),
+                        # portal 3.8.3 cannot send an empty string: no failure is None
+                        "failure": str(info.get("failure", "")) or None,
                     }
                 )
             self._cond.notify_all()

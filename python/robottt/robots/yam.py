@@ -425,14 +425,15 @@ class DaemonPolicy:
         self.client.reset(seed=seed)
 
     def step(self, obs: dict, timeout_s: float) -> Answer:
-        from robottt.client import DaemonError
+        from robottt.client import DaemonTimeout
 
         self.client.timeout = max(timeout_s, 1e-4)
         try:
             reply = self.client.send(obs)
-        except DaemonError as e:  # DaemonTimeout and malformed answers alike
-            kind = "deadline_miss" if "within" in str(e) else "policy_error"
-            return Answer(None, kind, str(e))
+        except DaemonTimeout as e:
+            return Answer(None, "deadline_miss", str(e))
+        except Exception as e:  # a malformed answer, an observation the client refuses
+            return Answer(None, "policy_error", f"{type(e).__name__}: {e}")
         if reply.ok:
             return Answer(np.asarray(reply.chunk, dtype=np.float32))
         return Answer(None, "daemon_hold", reply.reason_name)
@@ -525,7 +526,9 @@ class Tick:
     chunk: Optional[np.ndarray] = None
     commands: Dict[str, Optional[np.ndarray]] = field(default_factory=dict)
     sent_at: Dict[str, float] = field(default_factory=dict)
-    work_s: float = 0.0
+    sense_s: float = 0.0  # tick start → both readings and every frame in
+    policy_s: float = 0.0  # the policy's step
+    work_s: float = 0.0  # tick start → both commands sent
 
 
 class Bridge:
@@ -558,6 +561,7 @@ class Bridge:
         self.episodes: List[dict] = []
         self._period_log: Dict[str, List[float]] = {s: [] for s in SIDES}
         self._work: List[float] = []
+        self._phases: Dict[str, List[float]] = {"sense": [], "policy": []}
         self._clamped = {s: 0 for s in SIDES}
         self._sent = {s: 0 for s in SIDES}
         self._policy_steps = 0
@@ -591,7 +595,7 @@ class Bridge:
         key = (kind, where)
         if now - self._last_log.get(key, -math.inf) >= 1.0:  # at most one line per second each
             more = self._suppressed.pop(key, 0)
-            tail = f" (+{more} more like it in the last second)" if more else ""
+            tail = f" (+{more} more like it since the last line)" if more else ""
             log.warning(
                 "step %d: %s%s: %s%s", step, kind, f" [{where}]" if where else "", detail, tail
             )
@@ -609,7 +613,10 @@ class Bridge:
         for side in SIDES:
             self.followers[side].start_read()
         for cam in self.cameras if cameras else ():
-            cam.start()
+            try:
+                cam.start()
+            except CameraError:  # reported by the read that follows
+                pass
         timeout = self.cfg.read_timeout_ms * 1e-3
         out: Dict[str, Optional[np.ndarray]] = {}
         for side in SIDES:
@@ -649,6 +656,7 @@ class Bridge:
         """Reads are in: the cameras, the policy, the chunk row; or a hold and why."""
         tick = Tick(step, t0)
         images = self._grab(step, t0)
+        tick.sense_s = self.clock() - t0
         if any(q is None for q in readings.values()):
             tick.hold = "follower"
             return tick
@@ -663,8 +671,12 @@ class Bridge:
             "context_only": False,
         }
         deadline = self.cfg.policy_deadline_ms * 1e-3
-        answer = self.policy.step(obs, deadline - (self.clock() - t0))
+        t_policy = self.clock()
+        answer = self.policy.step(obs, deadline - (t_policy - t0))
+        tick.policy_s = self.clock() - t_policy
         late = self.clock() - t0 > deadline
+        self._phases["sense"].append(tick.sense_s)
+        self._phases["policy"].append(tick.policy_s)
         self._policy_steps += 1
         ep["first"] = False
         if answer.chunk is not None and late:
@@ -708,12 +720,13 @@ class Bridge:
             self._clamped[side] += int(changed and tick.action is not None)
             ep["last_cmd"][side] = cmd
             tick.commands[side] = cmd
-            self.followers[side].start_command(cmd)
+            sent = self.followers[side].start_command(cmd)
             now = self.clock()
-            tick.sent_at[side] = now
-            ep["unacked"][side] = now
-            self._sent[side] += 1
-            self._period_log[side].append(now)
+            ep["unacked"][side] = now  # settled next tick: an ack, or the error of not sending
+            if sent:
+                tick.sent_at[side] = now
+                self._sent[side] += 1
+                self._period_log[side].append(now)
 
     def _liveness(self, step: int, now: float, readings: dict, ep: dict) -> Optional[str]:
         """Updates which followers are lost or back; why the episode must stop, or None."""
@@ -742,7 +755,8 @@ class Bridge:
 
     def _begin(self, seed: int) -> Optional[dict]:
         """The episode's start: both arms read (within ``connect_timeout_s``), the policy
-        reset and seeded; None (and an event) when an arm gives no good reading."""
+        reset and seeded; None (and events) when an arm gives no good reading or the
+        policy cannot start an episode."""
         end = self.clock() + self.cfg.connect_timeout_s
         readings: Dict[str, Optional[np.ndarray]] = {s: None for s in SIDES}
         while True:
@@ -754,7 +768,11 @@ class Bridge:
             if self.clock() >= end:
                 return None
             self.sleep(self.cfg.period_s)
-        self.policy.begin_episode(seed)
+        try:
+            self.policy.begin_episode(seed)
+        except Exception as e:  # the daemon not answering a reset: no episode, no crash
+            self._event(-1, "policy_error", f"episode start: {type(e).__name__}: {e}")
+            return None
         return {
             "first": True,
             "executor": ChunkExecutor(self.cfg.policy.execute, self.policy.horizon),
@@ -782,7 +800,7 @@ class Bridge:
         ep = self._begin(seed)
         status, n = "done", 0
         if ep is None:
-            status = "stopped: no good reading from both arms at the start"
+            status = "stopped: could not start (no good reading from both arms, or the policy)"
         period, t_start = self.cfg.period_s, self.clock()
         slot = 0
         try:
@@ -855,7 +873,9 @@ class Bridge:
 
     def summary(self) -> dict:
         """Everything counted so far: ticks, holds, events by kind, clamped commands, the
-        period between successive commands (ms) and its jitter against 1/``rate_hz``."""
+        period between successive commands (ms) and its jitter against 1/``rate_hz``, and
+        the time (ms) each tick took to its commands (``tick_work_ms``: the end-to-end step),
+        to sense (readings and frames in) and in the policy (ticks that reached it)."""
         period_ms = self.cfg.period_s * 1e3
         jitter, periods = [], []
         for side in SIDES:
@@ -874,6 +894,8 @@ class Bridge:
             "command_period_ms": _stats(periods_all),
             "command_jitter_ms": _stats(jitter_all),
             "tick_work_ms": _stats(np.asarray(self._work) * 1e3),
+            "sense_ms": _stats(np.asarray(self._phases["sense"]) * 1e3),
+            "policy_ms": _stats(np.asarray(self._phases["policy"]) * 1e3),
             "missed_deadlines": self.counts["overrun"] + self.counts["deadline_miss"],
         }
 
@@ -935,7 +957,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s: %(message)s")
     try:
         cfg = BridgeConfig.load(a.config)
-        bridge = build(cfg)
+        bridge = build(cfg, keep_ticks=False)  # hours of ticks need not stay in memory
     except BridgeError as e:
         print(f"robottt.robots.yam: {e}", file=sys.stderr)
         return 2
@@ -949,7 +971,7 @@ def main(argv=None) -> int:
     try:
         for i in range(cfg.episodes if a.episodes is None else a.episodes):
             if i and cfg.pause_s > 0:
-                time.sleep(cfg.pause_s)  # the operator resets the scene; the arms hold
+                bridge.sleep(cfg.pause_s)  # the operator resets the scene; the arms hold
             ep = bridge.run_episode(seed + i, steps=a.steps)
             if ep["status"] == "interrupted" or ep["status"].startswith("stopped: follower"):
                 break
