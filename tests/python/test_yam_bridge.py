@@ -355,6 +355,9 @@ class ScriptedPolicy:
         if what == "slow":
             self.clock.sleep(0.040)
             return yam.Answer(chunk)
+        if isinstance(what, float):  # a chunk after ``what`` seconds
+            self.clock.sleep(what)
+            return yam.Answer(chunk)
         if what == "ok":
             return yam.Answer(chunk)
         return yam.Answer(None, what, f"scripted {what}")
@@ -420,6 +423,19 @@ def test_holds_deadline_misses_and_chunk_rows_on_stub_arms():
     s = bridge.summary()
     assert s["holds"] == 3 and s["missed_deadlines"] == 2 and s["ticks"] == len(script)
     assert s["commands_sent"] == {"left": len(script), "right": len(script)}
+
+
+def test_a_command_phase_evens_the_command_period():
+    script = [0.0, 0.012, 0.003, 0.015, 0.0, 0.009]
+    periods = {}
+    for phase in (0.0, 18.0):
+        bridge, *_ = stub_bridge(list(script), command_phase_ms=phase)
+        bridge.run_episode(seed=0, steps=len(script))
+        sent = np.array([t.sent_at["left"] for t in bridge.ticks])
+        periods[phase] = np.diff(sent) * 1e3
+        assert bridge.summary()["missed_deadlines"] == 0
+    assert np.ptp(periods[0.0]) > 10  # sent as soon as ready: the policy's time shows
+    np.testing.assert_allclose(periods[18.0], 1e3 / 30)  # at a fixed phase: none of it
 
 
 def test_speed_limit_and_a_follower_error_on_stub_arms():
