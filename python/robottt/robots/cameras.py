@@ -201,7 +201,7 @@ class FilesCamera(Camera):
         self._i += 1
         try:
             if f.suffix.lower() == ".npy":
-                frame = np.load(f)
+                frame = np.load(f, allow_pickle=False)  # a frame file is data, never code
             else:
                 import imageio.v3 as iio
 
