@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -640,21 +641,25 @@ def test_main_runs_a_config_file(tmp_path, capsys):
 # ---- through the daemon ---------------------------------------------------------------
 
 
-def serve_binary():
-    """robottt-serve if built (tests/python/test_serve.py builds it); else None."""
+def serve_binary() -> Path:
+    """robottt-serve: ``$ROBOTTT_SERVE_BIN``, else built (debug profile) as test_serve.py does
+    (a no-op when that test ran first)."""
     env = os.environ.get("ROBOTTT_SERVE_BIN")
-    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
-    for p in filter(None, [env, target / "debug" / "robottt-serve"]):
-        if Path(p).is_file():
-            return Path(p)
-    return None
+    if env:
+        return Path(env)
+    cargo = shutil.which("cargo")
+    if cargo is None:
+        pytest.skip("cargo is not installed: cannot build robottt-serve")
+    cmd = [cargo, "build", "-q", "-p", "robottt-serve", "--bin", "robottt-serve"]
+    subprocess.run(cmd, cwd=ROOT, check=True)
+    exe = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "robottt-serve"
+    assert exe.is_file(), f"cargo build did not produce {exe}"
+    return exe
 
 
 def test_an_episode_through_the_daemon(ckpt):
     pytest.importorskip("iceoryx2")
     exe = serve_binary()
-    if exe is None:
-        pytest.skip("robottt-serve is not built (tests/python/test_serve.py builds it)")
     robot = f"pytest-yam-{uuid.uuid4().hex[:8]}"
     proc = subprocess.Popen(
         [
