@@ -2,7 +2,7 @@
 name the problem, the decode cache, the trainer on imported data, and no network at all.
 
 The cases with the real ``lerobot`` package are marked slow: they need its own venv
-(``make lerobot-venv``: Python 3.12, ``lerobot[dataset]``), built once."""
+(``make lerobot-venv``: Python 3.12, ``lerobot[dataset]``), which they build once."""
 
 import json
 import os
@@ -394,8 +394,8 @@ def test_trainer_reads_lerobot_and_validates_on_held_out_episodes(station_episod
 
 
 def _lerobot(*args) -> subprocess.CompletedProcess:
-    if not LEROBOT_PY.exists():
-        pytest.fail(f"no {LEROBOT_PY}: build it with `make lerobot-venv`")
+    if not LEROBOT_PY.exists():  # built once (Python 3.12, lerobot[dataset]; about 4 GB)
+        subprocess.run(["make", "-s", "lerobot-venv"], cwd=ROOT, check=True, timeout=3600)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
     env.pop("PYTHONPATH", None)
     peer = Path(__file__).with_name("lerobot_peer.py")
