@@ -28,6 +28,7 @@ setup: $(VENV)/.engine-stamp
 # Rust and Python held to one standard: formatters, linters with warnings as errors, and
 # the native module's stubs checked against the built module.
 lint: setup
+	@date +'%T lint'
 	cargo fmt --all --check
 	cargo clippy --all-targets -q -- -D warnings
 	PYO3_PYTHON=$(CURDIR)/$(PY) cargo clippy -p py-robottt --all-targets -q -- -D warnings
@@ -36,10 +37,13 @@ lint: setup
 	MYPYPATH=python $(PY) -m mypy.stubtest robottt._engine
 
 test-rust:
+	@date +'%T test-rust'
 	cargo test -q
 
+# --durations: the slowest cases, to keep the suite inside its budget (README).
 test-python: setup
-	$(PY) -m pytest -q tests/python
+	@date +'%T test-python'
+	$(PY) -m pytest -q --durations=25 tests/python
 
 # Everything: formatting, lints, Rust tests, pytest (slow tests are out of the default run).
 test: setup lint test-rust test-python
