@@ -47,6 +47,7 @@ test-python: setup
 
 # Everything: formatting, lints, Rust tests, pytest (slow tests are out of the default run).
 test: setup lint test-rust test-python
+	@date +'%T test done'
 
 # The real `lerobot` package (Python 3.12, about 5 GB) in its own venv, for the slow cases of
 # tests/python/test_lerobot.py: its datasets read here, ours opened by it (docs/lerobot.md).
