@@ -5,8 +5,9 @@
 
 Builds (once, under benches/out/) a dataset of ``episodes × steps`` timesteps with ``cams``
 cameras at ``size × size`` in LeRobot's own codec (AV1, 4:2:0, a key frame every 2), from
-procedural frames (moving discs on a gradient; decoding cost does not depend on what is
-drawn as much as on the size and codec). Then, per training resolution, loads it with an
+procedural frames (moving discs on a gradient, ``--noise σ`` adds sensor noise: decoding
+cost grows with what is left to code, and clean drawings compress far better than camera
+frames). Then, per training resolution, loads it with an
 empty cache: the videos decoded once each and scaled, the tables read, the episodes built.
 Prints timesteps per second; nothing else may run on the machine meanwhile.
 """
@@ -29,8 +30,8 @@ OUT = Path(__file__).resolve().parent / "out"
 class _Procedural:
     """A lazy sequence of episodes: each built when asked, so the set never sits in memory."""
 
-    def __init__(self, episodes: int, steps: int, cams: int, size: int):
-        self.n, self.steps, self.cams, self.size = episodes, steps, cams, size
+    def __init__(self, episodes: int, steps: int, cams: int, size: int, noise: float = 0.0):
+        self.n, self.steps, self.cams, self.size, self.noise = episodes, steps, cams, size, noise
         yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
         self.base = np.stack([xx, yy, 0.5 * (xx + yy)], -1)
 
@@ -53,7 +54,9 @@ class _Procedural:
                 path = centers[c, k] + 0.15 * np.hstack([np.sin(t / 20 + k), np.cos(t / 25 + k)])
                 d = np.linalg.norm(grid[None] - path[:, None, None], axis=-1)
                 img[..., k] = np.where(d < 0.08, 1.0, img[..., k])
-            images[:, c] = (img * 255).astype(np.uint8)
+            if self.noise:  # sensor noise: real frames do not compress like clean drawings
+                img += rng.normal(0, self.noise / 255, img.shape).astype(np.float32)
+            images[:, c] = (np.clip(img, 0, 1) * 255).astype(np.uint8)
         q = np.sin(t / 30 + np.arange(14)).astype(np.float32) * 0.5
         q[:, [6, 13]] = 0.5
         return Episode(
@@ -75,13 +78,13 @@ def build(args) -> Path:
     from robottt.data.lerobot import export_episodes
 
     name = f"lerobot-bench-{args.episodes}x{args.steps}x{args.cams}-{args.size}-{args.codec}"
+    name += f"-noise{args.noise:g}" if args.noise else ""
     root = OUT / name
     if (root / "meta" / "info.json").is_file():
         return root
     t0 = time.perf_counter()
-    export_episodes(
-        _Procedural(args.episodes, args.steps, args.cams, args.size), root, codec=args.codec
-    )
+    frames = _Procedural(args.episodes, args.steps, args.cams, args.size, args.noise)
+    export_episodes(frames, root, codec=args.codec)
     print(f"built {root} in {time.perf_counter() - t0:.0f} s")
     return root
 
@@ -97,6 +100,7 @@ def main() -> None:
     ap.add_argument("--codec", default="av1")
     ap.add_argument("--image-size", type=int, nargs="+", default=[64, 128])
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--noise", type=float, default=0.0, help="sensor noise σ (0–255 scale)")
     ap.add_argument("--build-only", action="store_true", help="make the dataset, time nothing")
     args = ap.parse_args()
     root = build(args)

@@ -475,3 +475,22 @@ def test_what_we_export_is_opened_by_lerobot(station_episodes, tmp_path):
     np.testing.assert_array_equal(theirs, np.concatenate([e.images[:, 0] for e in ours]))
     assert set(got["task"]) == {station_episodes[0].instruction}
     shutil.rmtree(tmp_path / "ours")
+
+
+def test_av1_with_episodes_shorter_than_its_look_ahead(station_episodes, tmp_path):
+    """SVT-AV1 writes nothing for its first frames: a short episode must not trip the
+    file-size check of the rollover (a regression)."""
+    ep = station_episodes[0]
+    short = Episode(
+        **{
+            **ep.__dict__,
+            **{k: getattr(ep, k)[:5] for k in ("images", "state", "action", "is_first")},
+            **{k: getattr(ep, k)[:5] for k in ("context_only", "supervise", "source", "stage")},
+            "action_chunk": ep.action_chunk[:5],
+            "stamp_ns": ep.stamp_ns[:5],
+        }
+    )
+    export_episodes([short, short], tmp_path / "ds", codec="av1", progress=False)
+    back = load_lerobot(tmp_path / "ds", progress=False)
+    assert [len(e) for e in back] == [5, 5]
+    assert _psnr(back[0].images, short.images) > 25

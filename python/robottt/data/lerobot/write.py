@@ -161,6 +161,11 @@ def _arrow_table(cols: dict, feats: dict):
     return pa.Table.from_arrays(arrays, names=names)
 
 
+def _size(path: Path) -> int:
+    # An encoder with look-ahead may not have written a byte yet (the file appears later).
+    return path.stat().st_size if path.exists() else 0
+
+
 class _Rolling:
     """A sequence of files of one kind that starts a new file once ``limit_mb`` is reached."""
 
@@ -277,12 +282,12 @@ def export_episodes(  # noqa: PLR0915 - one pass over episodes writing four kind
             )
             start += len(ep)
             # A file is closed once it reached its size; the next episode starts the next one.
-            if data.open[1].stat().st_size >= data.limit:
+            if _size(data.open[1]) >= data.limit:
                 data.open[0].close()
                 data.open = None
                 data.roll(chunks_size)
             for v in videos.values():
-                if v.open.path.stat().st_size >= v.limit:
+                if _size(v.open.path) >= v.limit:
                     v.open.close()
                     v.open = None
                     v.roll(chunks_size)
