@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from machine import cpu_model
 
 OUT = Path(__file__).resolve().parent / "out"
 
@@ -106,14 +106,7 @@ def main() -> None:
     root = build(args)
     if args.build_only:
         return
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     rows = []
     for size in args.image_size:
         cache = Path(tempfile.mkdtemp(prefix="lerobot-cache-"))

@@ -18,15 +18,6 @@ import json
 from pathlib import Path
 
 OUT = Path(__file__).resolve().parent / "out"
-VALIDATION_SEED = 200_000
-
-
-def _wilson(k: int, n: int, z: float = 1.96) -> list:
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / d
-    return [max(0.0, c - h), min(1.0, c + h)]
 
 
 def main() -> None:
@@ -34,6 +25,8 @@ def main() -> None:
     from robottt.data.lerobot import export_episodes
     from robottt.rollout.evaluate import evaluate
     from robottt.rollout.probe import memory_probe
+    from robottt.study import VALIDATION_SEED
+    from robottt.study.plan import wilson
     from robottt.train.loop import TrainConfig, train
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -72,7 +65,7 @@ def main() -> None:
         rows[name] = {
             "successes": k,
             "episodes": n,
-            "ci95": _wilson(k, n),
+            "ci95": list(wilson(k, n)),
             "probe_hits": probe["hits"],
             "probe_n": probe["n"],
             "final_loss": json.loads((ckpt.parent / "summary.json").read_text())["final_loss"],

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -37,21 +36,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "python"))
 
+from machine import cpu_model  # noqa: E402
 from robottt.robots import yam  # noqa: E402
 from robottt.robots.follower import PortalPeer  # noqa: E402
 from robottt.robots.sim_follower import free_port  # noqa: E402
 
 JITTER_TARGET_MS = 5.0
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def start_station(a, ports: dict, image_size: int, task_kwargs: dict, once: bool):

@@ -87,41 +87,18 @@ def inet_sockets(pid: int) -> list:
 
 def test_the_daemon_opens_no_network_socket_unless_asked(tmp_path):
     """robottt-serve talks to its robot over shared memory: no AF_INET socket at all."""
-    import shutil
-    import subprocess
-    import time
-
     pytest.importorskip("torch")
     pytest.importorskip("iceoryx2")
+    from robottt.rollout.serve import ServeProcess, serve_binary
     from test_serve import write_checkpoint
 
-    cargo = shutil.which("cargo")
-    if cargo is None:
-        pytest.skip("cargo is not installed: cannot build robottt-serve")
-    cmd = [cargo, "build", "-q", "-p", "robottt-serve", "--bin", "robottt-serve"]
-    subprocess.run(cmd, cwd=ROOT, check=True)
-    exe = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "robottt-serve"
     ckpt = tmp_path / "policy.safetensors"
     write_checkpoint(ckpt, action_std=0.1)
-    robot = f"pytest-sec-{os.getpid()}"
-    proc = subprocess.Popen(
-        [str(exe), "--robot", robot, "--checkpoint", str(ckpt), "--log-dir", str(tmp_path)],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    daemon = ServeProcess(serve_binary(quiet=True), ckpt, f"pytest-sec-{os.getpid()}", tmp_path)
     try:
-        line, end = "", time.monotonic() + 60
-        while "ready" not in line and time.monotonic() < end:
-            line = proc.stderr.readline()
-            assert line or proc.poll() is None, "robottt-serve exited"
-        assert "ready" in line
-        assert inet_sockets(proc.pid) == []
+        assert inet_sockets(daemon.proc.pid) == []
     finally:
-        proc.terminate()
-        proc.wait(30)
-        proc.stderr.close()
+        daemon.stop()
 
 
 CHILD = """

@@ -11,11 +11,7 @@ its own thread at 30 Hz.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -641,52 +637,14 @@ def test_main_runs_a_config_file(tmp_path, capsys):
 # ---- through the daemon ---------------------------------------------------------------
 
 
-def serve_binary() -> Path:
-    """robottt-serve: ``$ROBOTTT_SERVE_BIN``, else built (debug profile) as test_serve.py does
-    (a no-op when that test ran first)."""
-    env = os.environ.get("ROBOTTT_SERVE_BIN")
-    if env:
-        return Path(env)
-    cargo = shutil.which("cargo")
-    if cargo is None:
-        pytest.skip("cargo is not installed: cannot build robottt-serve")
-    cmd = [cargo, "build", "-q", "-p", "robottt-serve", "--bin", "robottt-serve"]
-    subprocess.run(cmd, cwd=ROOT, check=True)
-    exe = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "robottt-serve"
-    assert exe.is_file(), f"cargo build did not produce {exe}"
-    return exe
-
-
 def test_an_episode_through_the_daemon(ckpt):
     pytest.importorskip("iceoryx2")
-    exe = serve_binary()
+    from robottt.rollout.serve import ServeProcess, serve_binary
+
     robot = f"pytest-yam-{uuid.uuid4().hex[:8]}"
-    proc = subprocess.Popen(
-        [
-            str(exe),
-            "--robot",
-            robot,
-            "--checkpoint",
-            str(ckpt),
-            "--stats-every-s",
-            "0",
-            "--max-velocity",
-            "10",
-            "--max-gripper-step",
-            "1",
-            "--stale-ms",
-            "0",
-        ],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    guard = ("--max-velocity", "10", "--max-gripper-step", "1", "--stale-ms", "0")
+    daemon = ServeProcess(serve_binary(quiet=True), ckpt, robot, extra_args=guard)
     try:
-        line, end = "", time.monotonic() + 60
-        while "ready" not in line and time.monotonic() < end:
-            line = proc.stderr.readline()
-            assert line or proc.poll() is None, "robottt-serve exited"
         clock = FakeClock()
         with station(lockstep=True) as st:
             policy = {"kind": "daemon", "checkpoint": str(ckpt), "robot": robot, "execute": 4}
@@ -703,6 +661,4 @@ def test_an_episode_through_the_daemon(ckpt):
             assert ep["steps"] == st.step_count > 0 and st.violations == []
             assert all(t.chunk is not None and t.chunk.shape == (8, 14) for t in bridge.ticks)
     finally:
-        proc.terminate()
-        proc.wait(30)
-        proc.stderr.close()
+        daemon.stop()

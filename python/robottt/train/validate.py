@@ -52,21 +52,17 @@ def val_loss(
     tokenize,
 ) -> float:
     """Mean flow-matching loss over the supervised steps of ``windows`` fixed held-out windows."""
-    from robottt.train.batch import time_slice, to_batch, to_device
-    from robottt.train.forcing import sample_forcing
+    from robottt.train.batch import time_slice, to_device
+    from robottt.train.loop import draw_batch  # the training batch, drawn from our own RNGs
 
     cfg = policy.cfg
     sampler = WindowSampler(
         list(episodes), min(context, max(len(e) for e in episodes)), cfg.horizon
     )
-    rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
-    win = sampler.sample(windows, rng)
-    tau, noise = sample_forcing(
-        windows, sampler.context, cfg.horizon, cfg.action_dim, shared=False, generator=gen
+    batch = draw_batch(
+        sampler, windows, cfg, np.random.default_rng(seed), gen, tokenize, shared_tau=False
     )
-    batch = to_batch(win, max_lang_tokens=cfg.max_lang_tokens, tokenize=tokenize)
-    batch["tau"], batch["noise"] = tau, noise
     batch = to_device(batch, policy.device)
     state = policy.initial_state(windows)
     total, n = 0.0, 0

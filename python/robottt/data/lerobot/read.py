@@ -261,7 +261,8 @@ def _episode(info, m, r, tables, decoded, cams, size, state_sel, action_sel) -> 
             ep_rows, "robottt.action_chunk", feats["robottt.action_chunk"]["shape"], where
         )
         chunk = flat.reshape(t, int(horizon), -1).astype(np.float32)
-    meta = ((info.extra or {}).get("episodes") or [{}] * (i + 1))[i] if info.extra else {}
+    ours = (info.extra or {}).get("episodes") or []  # meta/robottt.json's, per episode
+    meta = ours[i] if i < len(ours) else {}
     task_index = int(column_array(ep_rows, "task_index", [1], where)[0])
     if not 0 <= task_index < len(info.tasks):
         raise LeRobotFormatError(f"{where}: task_index {task_index} not in meta/tasks.parquet")
