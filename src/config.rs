@@ -31,6 +31,28 @@ default_fn! {
     d_ln_eps: f32 = 1e-6;
 }
 
+/// The largest value of each size field a config may hold (`PolicyConfig::problems`,
+/// docs/checkpoint.md "Validation when loading"): far above the presets, low enough that
+/// no shape product overflows and that a field no tensor depends on (K, the layer
+/// counts) cannot make a load loop or allocate without end.
+pub const SIZE_LIMITS: [(&str, usize); 15] = [
+    ("d_model", 8192),
+    ("n_heads", 128),
+    ("vl_layers", 128),
+    ("dit_blocks", 128),
+    ("n_registers", 1024),
+    ("horizon", 1024),
+    ("num_inference_steps", 1024),
+    ("n_cams", 16),
+    ("image_size", 4096),
+    ("patch_size", 4096),
+    ("state_dim", 256),
+    ("action_dim", 256),
+    ("max_lang_tokens", 65536),
+    ("mlp_ratio", 64),
+    ("hist_frames", 64),
+];
+
 /// Which denoising evaluation's update becomes the next step's state (docs/model.md,
 /// "When the state advances").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -212,6 +234,11 @@ impl PolicyConfig {
                 p.push(format!("{f} must be a positive integer, got 0"));
             }
         }
+        for ((f, v), (_, max)) in self.sizes().into_iter().zip(SIZE_LIMITS) {
+            if v > max {
+                p.push(format!("{f} must be at most {max}, got {v}"));
+            }
+        }
         if p.is_empty() {
             if !self.d_model.is_multiple_of(self.n_heads) {
                 p.push(format!(
@@ -255,6 +282,27 @@ impl PolicyConfig {
             ));
         }
         p
+    }
+
+    /// The size fields, in the order of [`SIZE_LIMITS`].
+    fn sizes(&self) -> [(&'static str, usize); 15] {
+        [
+            ("d_model", self.d_model),
+            ("n_heads", self.n_heads),
+            ("vl_layers", self.vl_layers),
+            ("dit_blocks", self.dit_blocks),
+            ("n_registers", self.n_registers),
+            ("horizon", self.horizon),
+            ("num_inference_steps", self.num_inference_steps),
+            ("n_cams", self.n_cams),
+            ("image_size", self.image_size),
+            ("patch_size", self.patch_size),
+            ("state_dim", self.state_dim),
+            ("action_dim", self.action_dim),
+            ("max_lang_tokens", self.max_lang_tokens),
+            ("mlp_ratio", self.mlp_ratio),
+            ("hist_frames", self.hist_frames),
+        ]
     }
 
     /// Head width d = D / nh.

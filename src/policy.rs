@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use flow_head::sampler::sample;
 use flow_head::{EvalScratch, FlowHead, NoiseRng, TimeCond, euler_taus};
 use ttt_core::bytes::ByteReader;
+use ttt_core::weights::check_specs;
 use ttt_core::{
     AttentionScratch, FastWeightState, KvCache, Matrix, Pending, SafetensorsFile, WeightSource,
     Weights,
@@ -235,6 +236,25 @@ impl Policy {
         let mut problems: Vec<String> = cfg.problems();
         problems.extend(meta.normalization.problems(&cfg));
         if !problems.is_empty() {
+            return Err(checkpoint_error(origin, problems));
+        }
+        // Names, shapes and dtypes first, from the stored shapes alone: building with a
+        // missing or misshapen tensor allocates zeros of the config's shape, which a
+        // file's header must not choose (docs/reliability.md, "Fuzzing").
+        let specs = crate::checkpoint::tensor_specs(&cfg)?;
+        let known: std::collections::HashSet<&str> =
+            specs.iter().map(|(n, _)| n.as_str()).collect();
+        let unexpected: Vec<String> = source
+            .names()
+            .into_iter()
+            .filter(|n| !known.contains(n.as_str()))
+            .map(|n| format!("unexpected tensor `{n}` (not part of this config)"))
+            .collect();
+        if !check_specs(&source, &specs, false).is_empty() || !unexpected.is_empty() {
+            // Every problem at once: the values of the tensors that do fit too.
+            let issues = check_specs(&source, &specs, true);
+            problems.extend(issues.iter().map(ToString::to_string));
+            problems.extend(unexpected);
             return Err(checkpoint_error(origin, problems));
         }
         let w = Weights::new(source);

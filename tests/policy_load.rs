@@ -290,3 +290,56 @@ fn steps_snapshots_and_observation_errors() {
     let e = b.restore(&a.state()).unwrap_err();
     assert!(matches!(e, Error::State(_)), "{e}");
 }
+
+/// Fuzzing regression (docs/reliability.md, "Fuzzing"): a header whose config asks for
+/// huge sizes is refused from the metadata and the stored shapes, before anything of the
+/// config's size is allocated (it used to allocate zero placeholders of the config's
+/// shapes for every missing tensor: 768 GiB for `d_model = 2^32`).
+#[test]
+fn huge_configs_are_refused_before_allocating() {
+    let dir = TempDir::new("huge");
+    let cfg = tiny(MixerKind::KvAttention);
+    let tensors = random_tensors(&cfg, 1).unwrap();
+    let with = |c: PolicyConfig, name: &str| -> String {
+        let mut m = meta(&cfg);
+        m.config = c;
+        let p = dir.file(name);
+        write_checkpoint(&p, &tensors, &m).unwrap();
+        let started = std::time::Instant::now();
+        let msg = load_err(&p).to_string();
+        assert!(started.elapsed().as_secs() < 5, "{msg}");
+        msg
+    };
+    // Over the bound: named, whatever the tensors.
+    let msg = with(
+        PolicyConfig {
+            d_model: 1 << 32,
+            num_inference_steps: 1 << 40,
+            vl_layers: usize::MAX,
+            ..cfg.clone()
+        },
+        "over.safetensors",
+    );
+    for needle in [
+        "d_model must be at most 8192",
+        "num_inference_steps must be at most 1024",
+        "vl_layers must be at most 128",
+    ] {
+        assert!(msg.contains(needle), "`{needle}` not in: {msg}");
+    }
+    // Within the bounds but far larger than the file: every tensor is named misshapen
+    // (4 GiB of placeholders for each FFN weight before).
+    let msg = with(
+        PolicyConfig {
+            d_model: 4096,
+            mlp_ratio: 64,
+            ..cfg.clone()
+        },
+        "large.safetensors",
+    );
+    assert!(
+        msg.contains("`vl.layers.0.ffn.fc1.weight` has shape [64, 32], expected [262144, 4096]")
+            || msg.contains("expected [262144, 4096]"),
+        "{msg}"
+    );
+}

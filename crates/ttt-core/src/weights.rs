@@ -42,6 +42,58 @@ pub trait WeightSource {
     fn fetch(&self, name: &str) -> Option<Fetched>;
     /// All tensor names (for reporting unused tensors).
     fn names(&self) -> Vec<String>;
+    /// Shape and dtype name stored under `name`, without copying its values (sources
+    /// that index their tensors override it; the default fetches).
+    fn stored(&self, name: &str) -> Option<(Vec<usize>, String)> {
+        self.fetch(name).map(|f| match f {
+            Fetched::F32 { shape, .. } => (shape, "F32".to_owned()),
+            Fetched::OtherDtype { shape, dtype } => (shape, dtype),
+        })
+    }
+}
+
+/// Every problem of `specs` in `source`, in spec order: a tensor missing, stored with
+/// another dtype than F32 or another shape, from the stored shapes alone; with `values`,
+/// also the NaN/Inf count of each tensor whose shape matches (read from the source, so
+/// bounded by what it holds). Checked before any zero placeholder of an expected shape is
+/// allocated, so a file's header cannot make a load allocate what the file does not
+/// hold (docs/reliability.md, "Fuzzing").
+pub fn check_specs<S: WeightSource + ?Sized>(
+    source: &S,
+    specs: &[(String, Vec<usize>)],
+    values: bool,
+) -> Vec<LoadIssue> {
+    let mut issues = Vec::new();
+    for (name, shape) in specs {
+        match source.stored(name) {
+            None => issues.push(LoadIssue::Missing {
+                name: name.clone(),
+                expected: shape.clone(),
+            }),
+            Some((_, dtype)) if dtype != "F32" => issues.push(LoadIssue::WrongDtype {
+                name: name.clone(),
+                found: dtype,
+            }),
+            Some((found, _)) if &found != shape => issues.push(LoadIssue::WrongShape {
+                name: name.clone(),
+                expected: shape.clone(),
+                found,
+            }),
+            Some(_) if values => {
+                if let Some(Fetched::F32 { data, .. }) = source.fetch(name) {
+                    let count = data.iter().filter(|v| !v.is_finite()).count();
+                    if count > 0 {
+                        issues.push(LoadIssue::NonFinite {
+                            name: name.clone(),
+                            count,
+                        });
+                    }
+                }
+            }
+            Some(_) => {}
+        }
+    }
+    issues
 }
 
 /// An in-memory source, for tests and programmatic models.
@@ -94,6 +146,12 @@ impl WeightSource for MapSource {
         let mut v: Vec<String> = self.tensors.keys().cloned().collect();
         v.sort();
         v
+    }
+
+    fn stored(&self, name: &str) -> Option<(Vec<usize>, String)> {
+        self.tensors
+            .get(name)
+            .map(|(shape, _)| (shape.clone(), "F32".to_owned()))
     }
 }
 
@@ -189,6 +247,12 @@ impl WeightSource for SafetensorsFile {
         let mut v: Vec<String> = self.index.keys().cloned().collect();
         v.sort();
         v
+    }
+
+    fn stored(&self, name: &str) -> Option<(Vec<usize>, String)> {
+        self.index
+            .get(name)
+            .map(|(dtype, shape, _)| (shape.clone(), format!("{dtype:?}")))
     }
 }
 
@@ -409,6 +473,30 @@ mod tests {
         assert!(
             text.contains("a.b") && text.contains("a.missing") && text.contains("a.nan"),
             "{text}"
+        );
+    }
+
+    #[test]
+    fn check_specs_reads_shapes_only() {
+        let mut m = MapSource::new();
+        m.insert("a", &[2, 3], vec![0.0; 6]).unwrap();
+        m.insert("b", &[4], vec![f32::NAN; 4]).unwrap();
+        let specs = vec![
+            ("a".to_string(), vec![2, 3]),
+            ("b".to_string(), vec![4]),
+            ("c".to_string(), vec![1 << 40, 1 << 20]),
+            ("a".to_string(), vec![3, 2]),
+        ];
+        // A huge missing shape is only named, never allocated.
+        let issues = check_specs(&m, &specs, false);
+        assert!(
+            matches!(&issues[..], [LoadIssue::Missing { name: c, .. }, LoadIssue::WrongShape { name: a, .. }] if c == "c" && a == "a"),
+            "{issues:?}"
+        );
+        let issues = check_specs(&m, &specs, true);
+        assert!(
+            matches!(&issues[1], LoadIssue::NonFinite { name, count: 4 } if name == "b"),
+            "{issues:?}"
         );
     }
 
