@@ -847,3 +847,88 @@ print(n, m, k, ",".join(names))
     );
     assert_eq!(fields[3], "robottt.episode,robottt.episode");
 }
+
+/// `buf`'s records written again by the mcap crate, each message header passed through
+/// `edit` first (a crafted file the episode writer would refuse to write).
+fn rewritten(buf: &[u8], mut edit: impl FnMut(&mut mcap::records::MessageHeader)) -> Vec<u8> {
+    use mcap::records::Record;
+    use mcap::sans_io::{LinearReadEvent, LinearReader};
+    let mut out = Cursor::new(Vec::new());
+    let mut w = mcap::Writer::new(&mut out).unwrap();
+    let (mut schemas, mut channels) = (BTreeMap::new(), BTreeMap::new());
+    let (mut r, mut src) = (LinearReader::new(), buf);
+    while let Some(ev) = r.next_event() {
+        match ev.unwrap() {
+            LinearReadEvent::ReadRequest(n) => {
+                let k = n.min(src.len());
+                r.insert(k).copy_from_slice(&src[..k]);
+                r.notify_read(k);
+                src = &src[k..];
+            }
+            LinearReadEvent::Record { opcode, data } => {
+                match mcap::parse_record(opcode, data).unwrap() {
+                    Record::Metadata(m) => w.write_metadata(&m).unwrap(),
+                    Record::Schema { header, data } => {
+                        let id = w.add_schema(&header.name, &header.encoding, &data).unwrap();
+                        schemas.insert(header.id, id);
+                    }
+                    Record::Channel(c) => {
+                        let s = schemas[&c.schema_id];
+                        let id = w
+                            .add_channel(s, &c.topic, &c.message_encoding, &c.metadata)
+                            .unwrap();
+                        channels.insert(c.id, id);
+                    }
+                    Record::Message { mut header, data } => {
+                        header.channel_id = channels[&header.channel_id];
+                        edit(&mut header);
+                        w.write_to_known_channel(&header, &data).unwrap();
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    w.finish().unwrap();
+    drop(w);
+    out.into_inner()
+}
+
+/// Fuzzing regression (docs/reliability.md, "Fuzzing"): a step whose time is before the
+/// previous step's is damage. The reader used to return it, and `recover` then failed
+/// half-way, its writer refusing the step, instead of keeping the steps before it.
+#[test]
+fn a_step_back_in_time_is_corrupt_and_recover_keeps_the_steps_before() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ep.mcap");
+    let steps = synthetic(8, 3);
+    write_file(&path, &steps, &Outcome::default());
+    let bad = rewritten(&std::fs::read(&path).unwrap(), |h| {
+        if h.sequence == 6 {
+            h.log_time = 0;
+            h.publish_time = 0;
+        }
+    });
+    let mut r = EpisodeReader::new(Cursor::new(&bad)).unwrap();
+    let mut n = 0;
+    let err = loop {
+        match r.next_step() {
+            Ok(Some(_)) => n += 1,
+            Ok(None) => panic!("a step back in time was read"),
+            Err(e) => break e,
+        }
+    };
+    assert_eq!(n, 6);
+    assert!(
+        matches!(&err, Error::Corrupt { steps_read: 6, reason } if reason.contains("before the previous step")),
+        "{err}"
+    );
+    let bad_path = dir.path().join("bad.mcap");
+    std::fs::write(&bad_path, &bad).unwrap();
+    let fixed = dir.path().join("fixed.mcap");
+    let rep = recover(&bad_path, &fixed).unwrap();
+    assert_eq!(rep.steps, 6);
+    assert!(rep.problem.unwrap().contains("before the previous step"));
+    let d = read_episode(&fixed).unwrap();
+    assert_eq!((d.len, d.truncated()), (6, false));
+}

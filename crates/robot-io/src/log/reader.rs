@@ -8,10 +8,11 @@
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{BufReader, ErrorKind, Read, Seek, SeekFrom};
+use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::Path;
 
 use mcap::McapError;
-use mcap::records::Record;
+use mcap::records::{Record, op};
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use super::limits::MAX_RECORD;
@@ -110,6 +111,8 @@ pub struct EpisodeReader<R: Read + Seek = BufReader<File>> {
     counts: BTreeMap<u16, (String, u64)>,
     pending: Option<Partial>,
     steps_read: u64,
+    /// Time of the last complete step (steps never go back in time).
+    last_stamp: Option<u64>,
     in_summary: bool,
     /// The file ends with the MCAP end magic (its writer closed it).
     closed: bool,
@@ -148,24 +151,158 @@ fn ends_with_magic<R: Read + Seek>(source: &mut R) -> std::io::Result<bool> {
     Ok(closed)
 }
 
-fn pump<R: Read>(source: &mut R, linear: &mut LinearReader) -> std::result::Result<Ev, McapError> {
-    loop {
-        let Some(event) = linear.next_event() else {
-            return Ok(Ev::End);
+/// Why the next record could not be had.
+enum PumpError {
+    /// The MCAP reader's error (a cut is `UnexpectedEof`).
+    Mcap(McapError),
+    /// A whole record that is malformed: a length prefix inside it points past its end,
+    /// or the MCAP library panicked on it.
+    Malformed(String),
+}
+
+impl From<McapError> for PumpError {
+    fn from(e: McapError) -> Self {
+        Self::Mcap(e)
+    }
+}
+
+/// A cursor over a record body that checks length prefixes (see [`check_lengths`]).
+struct Lengths<'a> {
+    data: &'a [u8],
+    pos: usize,
+}
+
+impl Lengths<'_> {
+    fn skip(&mut self, n: usize) -> std::result::Result<(), String> {
+        match self.pos.checked_add(n).filter(|e| *e <= self.data.len()) {
+            Some(end) => {
+                self.pos = end;
+                Ok(())
+            }
+            None => Err(format!(
+                "a field of {n} bytes at byte {} of a {}-byte record",
+                self.pos,
+                self.data.len()
+            )),
+        }
+    }
+
+    fn u32_len(&mut self) -> std::result::Result<usize, String> {
+        let at = self.pos;
+        self.skip(4)?;
+        let b = &self.data[at..at + 4];
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    }
+
+    /// A `u32`-length-prefixed string or byte array.
+    fn prefixed(&mut self) -> std::result::Result<(), String> {
+        let n = self.u32_len()?;
+        self.skip(n)
+    }
+
+    /// A map of strings: its `u32` byte length, then every key and value inside it.
+    fn string_map(&mut self) -> std::result::Result<(), String> {
+        let n = self.u32_len()?;
+        let end = self.pos;
+        self.skip(n)?;
+        let mut inner = Lengths {
+            data: &self.data[end..end + n],
+            pos: 0,
         };
-        match event? {
+        while inner.pos < inner.data.len() {
+            inner.prefixed()?;
+            inner.prefixed()?;
+        }
+        Ok(())
+    }
+}
+
+/// Checks that every length prefix inside a record the reader parses fits in the record:
+/// the mcap crate allocates a string or a map from its prefix before reading it, so a
+/// 4 GiB claim in a tiny record was a 4 GiB allocation (found by fuzzing,
+/// docs/reliability.md "Fuzzing").
+fn check_lengths(opcode: u8, data: &[u8]) -> std::result::Result<(), String> {
+    let mut r = Lengths { data, pos: 0 };
+    match opcode {
+        op::SCHEMA => {
+            r.skip(2)?;
+            r.prefixed()?;
+            r.prefixed()?;
+            r.prefixed()
+        }
+        op::CHANNEL => {
+            r.skip(4)?;
+            r.prefixed()?;
+            r.prefixed()?;
+            r.string_map()
+        }
+        op::METADATA => {
+            r.prefixed()?;
+            r.string_map()
+        }
+        _ => Ok(()),
+    }
+}
+
+/// The text of a caught panic.
+fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic".into())
+}
+
+/// The next record of the episode. Only the records the reader uses are parsed (after
+/// [`check_lengths`]); the others (indexes, statistics, attachments) are skipped
+/// unparsed. A panic of the mcap crate on crafted bytes is contained here and reported
+/// as a malformed record (docs/reliability.md "Fuzzing").
+fn pump<R: Read>(source: &mut R, linear: &mut LinearReader) -> std::result::Result<Ev, PumpError> {
+    loop {
+        let lin = &mut *linear;
+        // Moved in, so the closure is FnOnce and the event may borrow the reader.
+        let next = catch_unwind(AssertUnwindSafe(move || {
+            let lin = lin;
+            lin.next_event()
+        }));
+        let event = match next {
+            Ok(Some(event)) => event?,
+            Ok(None) => return Ok(Ev::End),
+            Err(p) => {
+                return Err(PumpError::Malformed(format!(
+                    "the MCAP reader failed: {}",
+                    panic_text(p.as_ref())
+                )));
+            }
+        };
+        match event {
             LinearReadEvent::ReadRequest(need) => {
                 let n = loop {
                     match source.read(linear.insert(need)) {
                         Ok(n) => break n,
                         Err(e) if e.kind() == ErrorKind::Interrupted => continue,
-                        Err(e) => return Err(McapError::Io(e)),
+                        Err(e) => return Err(McapError::Io(e).into()),
                     }
                 };
                 linear.notify_read(n);
             }
             LinearReadEvent::Record { opcode, data } => {
-                return Ok(match mcap::parse_record(opcode, data)? {
+                if !matches!(
+                    opcode,
+                    op::METADATA | op::SCHEMA | op::CHANNEL | op::MESSAGE | op::DATA_END
+                ) {
+                    return Ok(Ev::Other);
+                }
+                check_lengths(opcode, data).map_err(|reason| {
+                    PumpError::Malformed(format!("record {opcode:#04x}: {reason}"))
+                })?;
+                let parsed = catch_unwind(AssertUnwindSafe(|| mcap::parse_record(opcode, data)))
+                    .map_err(|p| {
+                        PumpError::Malformed(format!(
+                            "record {opcode:#04x}: the MCAP parser failed: {}",
+                            panic_text(p.as_ref())
+                        ))
+                    })?;
+                return Ok(match parsed? {
                     Record::Metadata(m) => Ev::Metadata(m.name, m.metadata),
                     Record::Schema { header, .. } => Ev::Schema {
                         id: header.id,
@@ -215,16 +352,21 @@ impl<R: Read + Seek> EpisodeReader<R> {
                         "the file has no {META_RECORD:?} metadata record"
                     )));
                 }
-                Err(McapError::UnexpectedEof) => {
+                Err(PumpError::Mcap(McapError::UnexpectedEof)) => {
                     return Err(Error::NotAnEpisodeLog(format!(
                         "the file ends before its {META_RECORD:?} metadata record (truncated header)"
                     )));
                 }
-                Err(McapError::BadMagic) => {
+                Err(PumpError::Mcap(McapError::BadMagic)) => {
                     return Err(Error::NotAnEpisodeLog("bad magic: not an MCAP file".into()));
                 }
-                Err(e) => {
+                Err(PumpError::Mcap(e)) => {
                     return Err(Error::NotAnEpisodeLog(format!("corrupt MCAP header: {e}")));
+                }
+                Err(PumpError::Malformed(reason)) => {
+                    return Err(Error::NotAnEpisodeLog(format!(
+                        "corrupt MCAP header: {reason}"
+                    )));
                 }
             }
         };
@@ -239,6 +381,7 @@ impl<R: Read + Seek> EpisodeReader<R> {
             counts: BTreeMap::new(),
             pending: None,
             steps_read: 0,
+            last_stamp: None,
             in_summary: false,
             closed,
             done: false,
@@ -326,6 +469,15 @@ impl<R: Read + Seek> EpisodeReader<R> {
                 return Err(Error::Decode(format!(
                     "step {} is incomplete: the next message belongs to step {seq}",
                     p.index
+                )));
+            }
+            // A step before the previous one in time is damage: the writer refuses it,
+            // so `recover` could not copy it (found by fuzzing, docs/reliability.md).
+            None if self.last_stamp.is_some_and(|t| h.log_time < t) => {
+                return Err(Error::Decode(format!(
+                    "step {seq} at {} ns is before the previous step's {} ns",
+                    h.log_time,
+                    self.last_stamp.unwrap_or(0)
                 )));
             }
             None if seq == self.steps_read => Partial {
@@ -423,6 +575,7 @@ impl<R: Read + Seek> EpisodeReader<R> {
             Route::Step => {
                 let step = finish_step(&mut p, data, seq, m)?;
                 self.steps_read += 1;
+                self.last_stamp = Some(step.stamp_ns);
                 return Ok(Some(step));
             }
         }
@@ -504,10 +657,11 @@ impl<R: Read + Seek> EpisodeReader<R> {
         while !self.done {
             let ev = match pump(&mut self.source, &mut self.linear) {
                 Ok(ev) => ev,
-                Err(e) => {
+                Err(PumpError::Mcap(e)) => {
                     self.on_read_error(e)?;
                     return Ok(None);
                 }
+                Err(PumpError::Malformed(reason)) => return Err(self.corrupt(reason)),
             };
             if self.in_summary && !matches!(ev, Ev::End) {
                 continue;

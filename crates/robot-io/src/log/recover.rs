@@ -51,7 +51,7 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
                         rgb,
                     })
                     .collect();
-                writer.write_step(&super::StepRecord {
+                let written = writer.write_step(&super::StepRecord {
                     stamp_ns: step.stamp_ns,
                     state: &step.state,
                     images: &images,
@@ -61,7 +61,17 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
                     source: step.source,
                     stage: step.stage,
                     latency_ns: step.latency_ns,
-                })?;
+                });
+                match written {
+                    Ok(()) => {}
+                    // A step the writer refuses (and so did not write) is damage too: the
+                    // steps before it are kept, as for any other.
+                    Err(e @ Error::InvalidInput(_)) => {
+                        problem = Some(format!("step {} cannot be copied: {e}", step.index));
+                        break;
+                    }
+                    Err(e) => return Err(e),
+                }
             }
             Ok(None) => break,
             Err(e) => {
