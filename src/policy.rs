@@ -439,7 +439,8 @@ impl Policy {
             }
         }
         self.rt.history_valid = true;
-        self.rt.steps += 1;
+        // A restored count may be anything (found by fuzzing, docs/reliability.md).
+        self.rt.steps = self.rt.steps.saturating_add(1);
         Ok(())
     }
 

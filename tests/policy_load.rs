@@ -343,3 +343,28 @@ fn huge_configs_are_refused_before_allocating() {
         "{msg}"
     );
 }
+
+/// Fuzzing regression (docs/reliability.md): a snapshot's step counters are whatever
+/// the file says; a step after restoring `u64::MAX` used to overflow them (a panic in a
+/// debug build). They saturate now.
+#[test]
+fn a_restored_step_count_of_u64_max_saturates() {
+    let cfg = tiny(MixerKind::TttLinear);
+    let mut p = robottt::checkpoint::random_policy(&cfg, 3).unwrap();
+    let images = vec![0u8; cfg.frame_len()];
+    let state = vec![0.0f32; cfg.state_dim];
+    let obs = Observation {
+        images: TensorRef::new(&images, &[cfg.n_cams, cfg.image_size, cfg.image_size, 3]),
+        state: TensorRef::vector(&state),
+        instruction: "go",
+        is_first: false,
+        noise: None,
+    };
+    p.step(&obs).unwrap();
+    let mut snap = p.state();
+    // Policy steps: after the magic (8 bytes) and the version (4).
+    snap[12..20].copy_from_slice(&u64::MAX.to_le_bytes());
+    p.restore(&snap).unwrap();
+    p.step(&obs).unwrap();
+    assert_eq!(p.context_len(), u64::MAX);
+}

@@ -354,7 +354,8 @@ impl MixerState {
             }
         }
         pending.ready = false;
-        self.steps += 1;
+        // A restored count may be anything (found by fuzzing, docs/reliability.md).
+        self.steps = self.steps.saturating_add(1);
         Ok(())
     }
 
@@ -590,6 +591,16 @@ impl FastWeightState {
             parsed.push((steps, tensors));
         }
         r.finish()?;
+        for (li, (layer, (_, tensors))) in self.layers.iter().zip(&parsed).enumerate() {
+            // Keys and values are read together: one length for both (found by fuzzing,
+            // docs/reliability.md).
+            if layer.kv.is_some() && tensors[0].1 != tensors[1].1 {
+                return Err(Error::State(format!(
+                    "layer {li}: k_cache {:?} and v_cache {:?} differ in shape",
+                    tensors[0].1, tensors[1].1
+                )));
+            }
+        }
         for (layer, (steps, tensors)) in self.layers.iter_mut().zip(parsed) {
             layer.steps = steps;
             if let Some(kv) = &mut layer.kv {
@@ -608,6 +619,46 @@ impl FastWeightState {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Fuzzing regressions (docs/reliability.md): a snapshot whose `v_cache` holds fewer
+    /// tokens than its `k_cache` panicked in `load_compact`; a restored step count of
+    /// `u64::MAX` overflowed at the next commit.
+    #[test]
+    fn restore_refuses_mismatched_kv_and_a_huge_step_count_saturates() {
+        let fresh = || FastWeightState::new(vec![MixerState::kv_cache(2, 3, 4)]);
+        let mut s = fresh();
+        let (k, v) = (
+            Matrix::from_fn(2, 6, |i, j| (i * 6 + j) as f32),
+            Matrix::zeros(2, 6),
+        );
+        s.layers[0].kv.as_mut().unwrap().append(&k, &v).unwrap();
+        let snap = s.snapshot();
+        // The v_cache's token count (its second dim) one smaller, its data one token shorter.
+        let v_at = snap.windows(7).rposition(|w| w == b"v_cache").unwrap() + 7;
+        let mut bad = snap[..v_at].to_vec();
+        bad.extend_from_slice(&3u32.to_le_bytes());
+        for d in [2u64, 1, 3] {
+            bad.extend_from_slice(&d.to_le_bytes());
+        }
+        bad.extend_from_slice(&[0u8; 2 * 3 * 4]);
+        let mut t = fresh();
+        let e = t.restore(&bad).unwrap_err().to_string();
+        assert!(e.contains("differ in shape"), "{e}");
+        assert_eq!(t, fresh(), "a refused snapshot leaves the state as it was");
+
+        let mut huge = snap.clone();
+        // steps u64 of layer 0: after magic, version, layer count, kind.
+        huge[20..28].copy_from_slice(&u64::MAX.to_le_bytes());
+        let mut t = fresh();
+        t.restore(&huge).unwrap();
+        let mut p = Pending::new();
+        p.kind = MixerKind::KvAttention;
+        p.ready = true;
+        p.k_new = Matrix::zeros(1, 6);
+        p.v_new = Matrix::zeros(1, 6);
+        t.layers[0].commit(&mut p).unwrap();
+        assert_eq!(t.layers[0].steps(), u64::MAX);
+    }
 
     #[test]
     fn kv_store_grows_keeps_tokens_and_round_trips() {
