@@ -6,7 +6,7 @@ PIP   := $(VENV)/bin/pip
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-rust test-python lint demo bench clean-venv lerobot-venv test-lerobot
+.PHONY: setup test test-rust test-python lint demo bench clean-venv lerobot-venv test-lerobot fuzz
 
 # Python venv with the trainer, sim and dev extras; the native module built in place.
 $(VENV)/.deps-stamp: pyproject.toml Makefile
@@ -66,6 +66,18 @@ test-lerobot: setup lerobot-venv
 # The end-to-end demo (see README).
 demo: setup
 	$(PY) -m robottt.demo
+
+# Fuzzing (docs/reliability.md): every decoder of outside bytes, in release, one target after
+# the other, each for FUZZ_CASES cases or FUZZ_SECONDS seconds, whichever comes first; the
+# short runs are #[test]s of crates/robottt-fuzz, part of test-rust. Failing cases and the
+# table rows land in $(CARGO_TARGET_DIR)/fuzz/.
+FUZZ_CASES   ?= 1000000
+FUZZ_SECONDS ?= 600
+FUZZ_SEED    ?= 1
+fuzz:
+	cargo build --release -q -p robottt-fuzz
+	$(CARGO_TARGET_DIR)/release/robottt-fuzz run --cases $(FUZZ_CASES) --seconds $(FUZZ_SECONDS) \
+	  --seed $(FUZZ_SEED) --out $(CARGO_TARGET_DIR)/fuzz --table $(CARGO_TARGET_DIR)/fuzz/table.md
 
 # Benchmarks (docs/benchmarks.md): the layer and step benches, then latency against context
 # length with its report (table, plot, PyTorch comparison) in benches/out/.

@@ -1,0 +1,42 @@
+//! The targets: one per decoder of outside bytes (docs/reliability.md, "Targets").
+//!
+//! To add a decoder (the daemon's openpi msgpack endpoint is the next one): a module
+//! here with a [`Target`] whose seeds are valid messages made with the encoder, whose
+//! `fields` map a message's lengths and counts, and whose `run` decodes one message and
+//! says how far it got; then one line in [`NAMES`] and [`make`], and one `#[test]` in
+//! `tests/short.rs`.
+
+pub mod checkpoint;
+pub mod config;
+pub mod mcap;
+pub mod payload;
+pub mod snapshot;
+
+use crate::engine::Target;
+use crate::error::{Error, Result};
+
+/// Every target, in the order `make fuzz` runs them.
+pub const NAMES: [&str; 7] = [
+    "checkpoint",
+    "mcap",
+    "recover",
+    "snapshot",
+    "observation",
+    "control",
+    "config",
+];
+
+/// The target called `name`.
+pub fn make(name: &str) -> Result<Box<dyn Target>> {
+    Ok(match name {
+        "checkpoint" => Box::new(checkpoint::Checkpoint::new()?),
+        "mcap" => Box::new(mcap::Reader::new()),
+        "recover" => Box::new(mcap::Recover::new()?),
+        "snapshot" => Box::new(snapshot::Snapshot::new()),
+        "observation" => Box::new(payload::ObservationTarget::new()?),
+        "control" => Box::new(payload::Control),
+        "config" => Box::new(config::Config),
+        // "openpi" => the msgpack decoder of robottt-serve's openpi endpoint (see above).
+        other => return Err(Error::UnknownTarget(other.into(), NAMES.join(", "))),
+    })
+}
