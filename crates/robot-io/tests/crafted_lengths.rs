@@ -1,6 +1,7 @@
 //! Fuzzing regressions of the episode-log reader (docs/reliability.md, "Fuzzing"): a
 //! length prefix inside a record is checked against the record before the mcap crate
-//! allocates from it. A counting allocator measures the largest single request.
+//! allocates from it, and a record's length is buffered only as its bytes arrive. A
+//! counting allocator measures the largest single request.
 #![allow(clippy::unwrap_used)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -86,6 +87,23 @@ fn a_huge_string_length_in_the_metadata_record_is_not_allocated() {
     LARGEST.store(0, Ordering::Relaxed);
     let e = EpisodeReader::new(Cursor::new(&bad)).err().unwrap();
     assert!(matches!(e, Error::NotAnEpisodeLog(_)), "{e}");
+    let largest = LARGEST.load(Ordering::Relaxed);
+    assert!(largest < 16 << 20, "largest allocation {largest} bytes");
+}
+
+#[test]
+fn a_record_longer_than_the_file_is_not_buffered_whole() {
+    let mut bad = log();
+    let at = find(&bad, 0x0C);
+    // The metadata record claims 200 MiB (under the 256 MiB record limit); the file ends.
+    bad[at + 1..at + 9].copy_from_slice(&(200u64 << 20).to_le_bytes());
+    bad.truncate(at + 200);
+    LARGEST.store(0, Ordering::Relaxed);
+    let e = EpisodeReader::new(Cursor::new(&bad)).err().unwrap();
+    assert!(
+        matches!(e, Error::NotAnEpisodeLog(ref m) if m.contains("truncated")),
+        "{e}"
+    );
     let largest = LARGEST.load(Ordering::Relaxed);
     assert!(largest < 16 << 20, "largest allocation {largest} bytes");
 }

@@ -495,7 +495,7 @@ mod tests {
         );
         let issues = check_specs(&m, &specs, true);
         assert!(
-            matches!(&issues[1], LoadIssue::NonFinite { name, count: 4 } if name == "b"),
+            matches!(&issues[0], LoadIssue::NonFinite { name, count: 4 } if name == "b"),
             "{issues:?}"
         );
     }

@@ -23,6 +23,9 @@ use super::{
 };
 use crate::error::{Error, Result};
 
+/// Most bytes given to the MCAP reader per read request.
+const READ_PIECE: usize = 1 << 20;
+
 /// Most schemas plus channels a log may declare (ours has at most 6 + MAX_CAMERAS).
 const MAX_DECLARATIONS: usize = 256;
 
@@ -276,8 +279,12 @@ fn pump<R: Read>(source: &mut R, linear: &mut LinearReader) -> std::result::Resu
         };
         match event {
             LinearReadEvent::ReadRequest(need) => {
+                // In pieces: a record's claimed length is then buffered only as its bytes
+                // arrive, not zero-filled up front (a 5 KB file claiming a 256 MiB record
+                // cost a 256 MiB buffer; found by fuzzing, docs/reliability.md).
+                let piece = need.min(READ_PIECE);
                 let n = loop {
-                    match source.read(linear.insert(need)) {
+                    match source.read(linear.insert(piece)) {
                         Ok(n) => break n,
                         Err(e) if e.kind() == ErrorKind::Interrupted => continue,
                         Err(e) => return Err(McapError::Io(e).into()),
