@@ -258,14 +258,29 @@ fn last_panic() -> String {
         .unwrap_or_else(|_| "panic (message lost)".into())
 }
 
-/// An outcome class: the depth and the detail with digits folded out, cut to 80 bytes.
-fn class(o: &Outcome) -> String {
-    let mut s = String::with_capacity(96);
-    s.push_str(o.depth);
-    s.push('|');
-    for c in o.detail.chars().take(80) {
-        s.push(if c.is_ascii_digit() { '#' } else { c });
+/// Words with a digit in them (numbers, hex CRCs, `0x0c`) folded to `#`, so that an
+/// outcome class names a kind of result, not a value.
+fn fold(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for word in text.split_inclusive(|c: char| !c.is_ascii_alphanumeric()) {
+        let (body, sep) = match word.char_indices().last() {
+            Some((i, c)) if !c.is_ascii_alphanumeric() => (&word[..i], &word[i..]),
+            _ => (word, ""),
+        };
+        if body.bytes().any(|b| b.is_ascii_digit()) {
+            out.push('#');
+        } else {
+            out.push_str(body);
+        }
+        out.push_str(sep);
     }
+    out
+}
+
+/// An outcome class: the depth and the detail folded, cut to 64 characters.
+fn class(o: &Outcome) -> String {
+    let detail: String = o.detail.chars().take(64).collect();
+    let mut s = format!("{}|{}", o.depth, fold(&detail));
     if let Some(n) = o.note {
         s.push('|');
         s.push_str(n);
@@ -368,6 +383,8 @@ fn next_input(t: &dyn Target, corpus: &[Vec<u8>], seeds: usize, i: u64, rng: &mu
 struct State {
     n_seeds: usize,
     corpus: Vec<Vec<u8>>,
+    /// Depth label of each corpus entry (seeds: as they ran).
+    depths: Vec<&'static str>,
     /// Outcome classes seen.
     seen: HashSet<String>,
     /// Failure messages saved (digits folded).
@@ -396,12 +413,21 @@ impl State {
                     r.violations += 1;
                     ("violation", v)
                 });
-                if self.seen.insert(class(&out)) && (i as usize) >= self.n_seeds {
+                let new_class = self.seen.insert(class(&out));
+                if (i as usize) < self.n_seeds {
+                    self.depths[i as usize] = out.depth;
+                } else if new_class {
                     if self.corpus.len() < o.max_corpus {
                         self.corpus.push(input.clone());
+                        self.depths.push(out.depth);
                     } else {
+                        // A full corpus keeps its deeper inputs: a new class replaces a
+                        // random entry no deeper than itself (labels sort by depth).
                         let k = self.n_seeds + rng.below(self.corpus.len() - self.n_seeds);
-                        self.corpus[k] = input.clone();
+                        if out.depth >= self.depths[k] {
+                            self.corpus[k] = input.clone();
+                            self.depths[k] = out.depth;
+                        }
                     }
                 }
                 failure
@@ -415,11 +441,7 @@ impl State {
         let Some((kind, message)) = failure else {
             return;
         };
-        let key: String = message
-            .chars()
-            .map(|c| if c.is_ascii_digit() { '#' } else { c })
-            .collect();
-        if r.failures.len() < 20 && self.saved.insert(key) {
+        if r.failures.len() < 20 && self.saved.insert(fold(&message)) {
             let file = save(&o.out_dir, r.target, o.seed, i, &message, &input).ok();
             r.failures.push(Failure {
                 index: i,
@@ -475,6 +497,7 @@ pub fn campaign(t: &mut dyn Target, o: &Options) -> Result<Report> {
     };
     let mut st = State {
         n_seeds: seeds.len(),
+        depths: vec![""; seeds.len()],
         corpus: seeds,
         seen: HashSet::new(),
         saved: HashSet::new(),
@@ -531,4 +554,19 @@ pub fn replay(t: &mut dyn Target, input: &[u8]) -> Result<Outcome, String> {
     alloc::end_campaign();
     std::panic::set_hook(hook);
     r.map_err(|_| LAST_PANIC.lock().map(|s| s.clone()).unwrap_or_default())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classes_fold_values_not_kinds() {
+        assert_eq!(
+            fold("record 0x0c: a field of 12 bytes, CRC 1A2B3C4D (robottt.episode)"),
+            "record #: a field of # bytes, CRC # (robottt.episode)"
+        );
+        assert_eq!(fold("step 3 at 1000 ns"), "step # at # ns");
+        assert_eq!(fold(""), "");
+    }
 }
