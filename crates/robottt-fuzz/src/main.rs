@@ -46,6 +46,9 @@ enum Command {
         /// Per-case time limit, seconds (a case over it is a hang).
         #[arg(long, default_value_t = 5.0)]
         case_limit: f64,
+        /// Largest single allocation of a case, MiB (live growth: twice it).
+        #[arg(long, default_value_t = 288)]
+        alloc_mib: usize,
         /// Folder of failing cases.
         #[arg(long, default_value = "target/fuzz")]
         out: PathBuf,
@@ -108,6 +111,7 @@ fn main() -> ExitCode {
             seconds,
             seed,
             case_limit,
+            alloc_mib,
             out,
             table,
         } => {
@@ -118,6 +122,10 @@ fn main() -> ExitCode {
             };
             let mut opts = Options::new(seed, cases, Duration::from_secs_f64(seconds));
             opts.case_limit = Duration::from_secs_f64(case_limit);
+            opts.bounds = robottt_fuzz::alloc::Bounds {
+                single: alloc_mib << 20,
+                live: 2 * (alloc_mib << 20),
+            };
             opts.out_dir = out;
             run_all(&names, &opts, table.as_ref())
         }
