@@ -9,13 +9,16 @@ export MUJOCO_GL ?= egl
 .PHONY: setup test test-rust test-python lint demo bench clean-venv lerobot-venv test-lerobot
 
 # Python venv with the trainer, sim and dev extras; the native module built in place.
+# openpi-client (the real client of tests/python/test_openpi_endpoint.py) goes in without
+# its dependencies: its numpy<2 pin is stale (it runs on numpy 2); the others are listed.
 $(VENV)/.deps-stamp: pyproject.toml Makefile
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q "numpy>=1.24" "torch>=2.2" "safetensors>=0.4" "tqdm>=4.60" "matplotlib>=3.7" \
 	  "mcap>=1.1" "mujoco>=3.1" "gymnasium>=0.29" "imageio>=2.30" "pytest>=8" "maturin>=1.9,<2" \
 	  "iceoryx2==0.10.0" "websockets>=13" "msgpack>=1.0" "ruff==0.17.7" "mypy>=1.10" \
-	  "pyarrow>=14" "av>=12"
+	  "pyarrow>=14" "av>=12" "dm-tree>=0.1.8"
+	$(PIP) install -q --no-deps "openpi-client==0.1.2"
 	touch $@
 
 # The wheel's sources: every crate but the daemon's (the bindings do not link it).

@@ -2,12 +2,17 @@
 //! keys (`--max-velocity` on the command line is `max_velocity` in the file). A value on
 //! the command line wins over the file; a value in neither takes its default.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use clap::Parser;
 use serde::Deserialize;
 
 use crate::error::{Error, Result};
+use crate::openpi::{
+    DEFAULT_MAX_CONNECTIONS, DEFAULT_MAX_MESSAGE_MIB, MAX_CONNECTIONS, MAX_MESSAGE_MIB,
+    OpenpiConfig,
+};
 
 /// Default robot name (service names `robottt/<robot>/...`).
 pub const DEFAULT_ROBOT: &str = "yam-bimanual";
@@ -106,6 +111,19 @@ pub struct Cli {
     /// Null policy: chunk length H [default: 16].
     #[arg(long, value_name = "N")]
     pub null_horizon: Option<u32>,
+    /// Also serve openpi clients (openpi-client's WebsocketClientPolicy) on HOST:PORT, an
+    /// IP address (a bare PORT: 127.0.0.1; :0 picks a free port); off by default. The
+    /// camera map (`openpi_cameras`) and `openpi_reset_pose` are config-file keys. See
+    /// docs/robots.md "openpi clients".
+    #[arg(long, value_name = "HOST:PORT")]
+    pub openpi_listen: Option<String>,
+    /// Concurrent openpi connections, each its own episode; one more is refused (HTTP
+    /// 503) [default: 1].
+    #[arg(long, value_name = "N")]
+    pub openpi_max_connections: Option<usize>,
+    /// Largest openpi websocket message, MiB [default: 64].
+    #[arg(long, value_name = "MIB")]
+    pub openpi_max_message_mib: Option<usize>,
 }
 
 /// The TOML file: the same options as [`Cli`] (except `config`).
@@ -131,6 +149,15 @@ pub struct FileConfig {
     null_image_size: Option<u32>,
     null_state_dim: Option<u32>,
     null_horizon: Option<u32>,
+    openpi_listen: Option<String>,
+    openpi_max_connections: Option<usize>,
+    openpi_max_message_mib: Option<usize>,
+    /// openpi camera name → the checkpoint's camera name (file only).
+    openpi_cameras: Option<BTreeMap<String, String>>,
+    /// openpi camera names sent by the client and not used (file only).
+    openpi_ignore_cameras: Option<Vec<String>>,
+    /// `reset_pose` of the metadata, the action layout's values (file only).
+    openpi_reset_pose: Option<Vec<f64>>,
 }
 
 /// What serves the observations.
@@ -182,6 +209,8 @@ pub struct ServeConfig {
     pub log_queue: usize,
     /// Spin before each sleep, ns; 0 = none.
     pub spin_ns: u64,
+    /// The openpi endpoint; `None` = off.
+    pub openpi: Option<OpenpiConfig>,
 }
 
 fn positive(what: &str, v: f64) -> Result<f64> {
@@ -318,8 +347,64 @@ impl ServeConfig {
             fps,
             log_queue,
             spin_ns: spin_us * 1_000,
+            openpi: openpi(cli, file)?,
         })
     }
+}
+
+/// The openpi endpoint's options: all of them need `openpi_listen`.
+fn openpi(cli: &Cli, file: &FileConfig) -> Result<Option<OpenpiConfig>> {
+    let listen = cli
+        .openpi_listen
+        .clone()
+        .or_else(|| file.openpi_listen.clone());
+    let max_connections = cli.openpi_max_connections.or(file.openpi_max_connections);
+    let max_mib = cli.openpi_max_message_mib.or(file.openpi_max_message_mib);
+    let Some(listen) = listen else {
+        let given = [
+            ("openpi_max_connections", max_connections.is_some()),
+            ("openpi_max_message_mib", max_mib.is_some()),
+            ("openpi_cameras", file.openpi_cameras.is_some()),
+            (
+                "openpi_ignore_cameras",
+                file.openpi_ignore_cameras.is_some(),
+            ),
+            ("openpi_reset_pose", file.openpi_reset_pose.is_some()),
+        ];
+        if let Some((name, _)) = given.iter().find(|(_, g)| *g) {
+            return Err(Error::Config(format!(
+                "{name} is given but the openpi endpoint is off (no openpi_listen)"
+            )));
+        }
+        return Ok(None);
+    };
+    let max_connections = max_connections.unwrap_or(DEFAULT_MAX_CONNECTIONS);
+    if !(1..=MAX_CONNECTIONS).contains(&max_connections) {
+        return Err(Error::Config(format!(
+            "openpi_max_connections must be 1..={MAX_CONNECTIONS}, got {max_connections}"
+        )));
+    }
+    let max_mib = max_mib.unwrap_or(DEFAULT_MAX_MESSAGE_MIB);
+    if !(1..=MAX_MESSAGE_MIB).contains(&max_mib) {
+        return Err(Error::Config(format!(
+            "openpi_max_message_mib must be 1..={MAX_MESSAGE_MIB}, got {max_mib}"
+        )));
+    }
+    if let Some(p) = &file.openpi_reset_pose
+        && p.iter().any(|v| !v.is_finite())
+    {
+        return Err(Error::Config(format!(
+            "openpi_reset_pose must be finite numbers, got {p:?}"
+        )));
+    }
+    Ok(Some(OpenpiConfig {
+        listen: OpenpiConfig::parse_listen(&listen)?,
+        max_connections,
+        max_message_bytes: max_mib << 20,
+        cameras: file.openpi_cameras.clone().unwrap_or_default(),
+        ignore_cameras: file.openpi_ignore_cameras.clone().unwrap_or_default(),
+        reset_pose: file.openpi_reset_pose.clone(),
+    }))
 }
 
 #[cfg(test)]
@@ -377,6 +462,36 @@ mod tests {
             ServeConfig::merge(&cli(&["--policy", "null", "--stats-every-s", "0"]), &none).unwrap();
         assert_eq!(c.stats_every_s, None);
         assert!(matches!(c.policy, PolicyChoice::Null { n_cams: 3, .. }));
+    }
+
+    #[test]
+    fn openpi_options_need_the_listen_address() {
+        let file: FileConfig = toml::from_str(
+            "policy = \"null\"\nopenpi_max_connections = 2\n\
+             [openpi_cameras]\ncam_high = \"cam0\"\n",
+        )
+        .unwrap();
+        let e = ServeConfig::merge(&cli(&[]), &file)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("openpi_max_connections is given"), "{e}");
+        let c = ServeConfig::merge(&cli(&["--openpi-listen", "8000"]), &file).unwrap();
+        let o = c.openpi.unwrap();
+        assert_eq!(o.listen.to_string(), "127.0.0.1:8000");
+        assert_eq!((o.max_connections, o.max_message_bytes), (2, 64 << 20));
+        assert_eq!(o.cameras["cam_high"], "cam0");
+        let none = FileConfig::default();
+        let err = |args: &[&str]| {
+            let mut v = vec!["--policy", "null", "--openpi-listen", "127.0.0.1:0"];
+            v.extend_from_slice(args);
+            ServeConfig::merge(&cli(&v), &none).unwrap_err().to_string()
+        };
+        assert!(err(&["--openpi-max-connections", "0"]).contains("openpi_max_connections"));
+        assert!(err(&["--openpi-max-message-mib", "0"]).contains("openpi_max_message_mib"));
+        let e = ServeConfig::merge(&cli(&["--policy", "null", "--openpi-listen", "x"]), &none);
+        assert!(e.unwrap_err().to_string().contains("HOST:PORT"));
+        let off = ServeConfig::merge(&cli(&["--policy", "null"]), &none).unwrap();
+        assert_eq!(off.openpi, None);
     }
 
     #[test]

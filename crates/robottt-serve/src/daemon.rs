@@ -123,6 +123,17 @@ impl<C: Clock> Daemon<C> {
         self.last_error.take()
     }
 
+    /// The instruction of the steps.
+    pub fn instruction(&self) -> &str {
+        self.engine.instruction()
+    }
+
+    /// Sets the instruction of the following steps (logged in the next episode file's
+    /// metadata): an openpi episode's prompt.
+    pub fn set_instruction(&mut self, text: &str) {
+        self.engine.set_instruction(text);
+    }
+
     /// The clock.
     pub fn clock(&self) -> &C {
         &self.clock
@@ -296,6 +307,7 @@ impl<C: Clock> Daemon<C> {
                     is_first: h.is_first(),
                     context_only: true,
                     seed: self.engine.episode_seed(),
+                    instruction: Some(self.engine.instruction().to_owned()),
                     ..StepLog::default()
                 };
                 self.log(step);
@@ -351,6 +363,7 @@ impl<C: Clock> Daemon<C> {
                 context_only: false,
                 latency_ns: Some(latency),
                 seed: self.engine.episode_seed(),
+                instruction: Some(self.engine.instruction().to_owned()),
             };
             self.log(step);
         } else {

@@ -23,7 +23,9 @@ pub struct Shape {
     pub camera_names: Vec<String>,
 }
 
-/// A policy or the null policy.
+/// A policy or the null policy. `Clone` copies the weights with the state: the engine
+/// keeps both in one `Policy` (see [`Engine::fork`]).
+#[derive(Clone)]
 pub enum Engine {
     /// A checkpoint.
     Policy {
@@ -44,6 +46,8 @@ pub enum Engine {
         shape: Shape,
         /// Steps since the last reset.
         context_len: u64,
+        /// The instruction (logged; the null policy does not read it).
+        instruction: String,
     },
 }
 
@@ -68,6 +72,26 @@ impl Engine {
         Engine::Null {
             shape,
             context_len: 0,
+            instruction: String::new(),
+        }
+    }
+
+    /// The same weights at an episode's start (W0, the default seed): a copy, since the
+    /// engine keeps weights and state together. One per openpi connection.
+    pub fn fork(&self) -> Result<Self> {
+        let mut e = self.clone();
+        e.reset(None)?;
+        Ok(e)
+    }
+
+    /// Sets the instruction of the following steps (an openpi episode's prompt).
+    pub fn set_instruction(&mut self, text: &str) {
+        match self {
+            Engine::Policy { instruction, .. } | Engine::Null { instruction, .. } => {
+                if instruction != text {
+                    text.clone_into(instruction);
+                }
+            }
         }
     }
 
@@ -79,11 +103,10 @@ impl Engine {
         }
     }
 
-    /// The instruction (empty for the null policy).
+    /// The instruction (empty for the null policy unless set).
     pub fn instruction(&self) -> &str {
         match self {
-            Engine::Policy { instruction, .. } => instruction,
-            Engine::Null { .. } => "",
+            Engine::Policy { instruction, .. } | Engine::Null { instruction, .. } => instruction,
         }
     }
 
@@ -139,7 +162,9 @@ impl Engine {
                 };
                 Ok(policy.step_into(&obs, out)?)
             }
-            Engine::Null { shape, context_len } => {
+            Engine::Null {
+                shape, context_len, ..
+            } => {
                 if is_first {
                     *context_len = 0;
                 }

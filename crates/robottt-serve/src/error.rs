@@ -44,6 +44,27 @@ pub enum Error {
     /// The log thread could not start, or panicked.
     #[error("episode log thread: {0}")]
     LogThread(String),
+    /// A msgpack frame that cannot be read: truncated, a reserved marker, a length past
+    /// the bytes left, too deep or too many values, bytes after the value.
+    #[error("msgpack, byte {at}: {reason}")]
+    Msgpack {
+        /// Offset of the problem in the frame.
+        at: usize,
+        /// What is wrong.
+        reason: String,
+    },
+    /// An openpi observation that cannot be served (docs/robots.md "openpi clients"):
+    /// a missing or unknown key, a wrong type, shape or dtype, a non-finite state.
+    #[error("observation: {0}")]
+    Request(String),
+    /// The openpi endpoint's sockets: bind, accept, handshake, websocket frames.
+    #[error("openpi endpoint: {what}: {reason}")]
+    Net {
+        /// What was being done.
+        what: &'static str,
+        /// The OS or protocol error.
+        reason: String,
+    },
     /// An iceoryx2 operation of the serving loop (WaitSet, listener, publisher) failed.
     #[error("iceoryx2: {what}: {reason}")]
     Ipc {
@@ -58,6 +79,14 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
+    /// An [`Error::Net`] from any displayable error.
+    pub fn net(what: &'static str, e: impl std::fmt::Display) -> Self {
+        Self::Net {
+            what,
+            reason: e.to_string(),
+        }
+    }
+
     /// A [`Error::File`] from an I/O error.
     pub fn file(action: &'static str, path: impl Into<PathBuf>, e: impl std::fmt::Display) -> Self {
         Self::File {

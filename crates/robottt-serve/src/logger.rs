@@ -40,6 +40,9 @@ pub struct StepLog {
     /// The episode's noise seed (its reset's, else `--seed`), written to the metadata of
     /// the file this step opens; `None`: the run's (`LogTarget::meta.seed`).
     pub seed: Option<u64>,
+    /// The episode's instruction (an openpi client's prompt), written to the metadata of
+    /// the file this step opens; `None`: the run's.
+    pub instruction: Option<String>,
 }
 
 enum Msg {
@@ -222,10 +225,15 @@ fn write(w: &mut EpisodeWriter, s: &StepLog, meta: &EpisodeMeta) -> robot_io::Re
     })
 }
 
-fn open_file(target: &LogTarget, episode: u64, seed: Option<u64>, counters: &LogCounters) -> Open {
+fn open_file(target: &LogTarget, step: &StepLog, counters: &LogCounters) -> Open {
+    let episode = step.episode;
     let path = target.path(episode);
     let meta = EpisodeMeta {
-        seed: seed.unwrap_or(target.meta.seed),
+        seed: step.seed.unwrap_or(target.meta.seed),
+        instruction: step
+            .instruction
+            .clone()
+            .unwrap_or_else(|| target.meta.instruction.clone()),
         ..target.meta.clone()
     };
     let writer = match EpisodeWriter::create(&path, &meta) {
@@ -254,7 +262,7 @@ fn run(
             Msg::Step(step) => {
                 if open.as_ref().map(|o| o.episode) != Some(step.episode) {
                     finish(&mut open, &counters);
-                    open = Some(open_file(&target, step.episode, step.seed, &counters));
+                    open = Some(open_file(&target, &step, &counters));
                 }
                 let ok = match open
                     .as_mut()
@@ -348,6 +356,7 @@ mod tests {
             context_only: false,
             latency_ns: Some(77),
             seed: if episode == 1 { Some(9) } else { None },
+            instruction: (episode == 1).then(|| "stack".to_string()),
         }
     }
 
@@ -391,6 +400,10 @@ mod tests {
         assert_eq!(ep1.len, 4);
         // Each file's metadata has its episode's seed, else the run's.
         assert_eq!((ep0.meta.seed, ep1.meta.seed), (0, 9));
+        assert_eq!(
+            (&*ep0.meta.instruction, &*ep1.meta.instruction),
+            ("", "stack")
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -17,8 +17,9 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let mut report = |line: &str| eprintln!("robottt-serve: {line}");
-    match robottt_serve::run::serve(&cfg, &mut report) {
+    let report: robottt_serve::run::Report =
+        std::sync::Arc::new(|line: &str| eprintln!("robottt-serve: {line}"));
+    match robottt_serve::run::serve(&cfg, &report) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("robottt-serve: error: {e}");

@@ -11,6 +11,7 @@
 //! to other tasks) for up to the budget after every answer; `--spin-us 0` sleeps at
 //! once, as before.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder, ipc};
@@ -29,11 +30,25 @@ use crate::daemon::Daemon;
 use crate::engine::{Engine, Shape};
 use crate::error::{Error, Result};
 use crate::logger::{LogTarget, Logger, run_name};
+use crate::openpi::server::{Factory, Server};
+use crate::openpi::{CameraMap, OpenpiConfig, ServerInfo, YAM_READY_POSE, metadata};
 use crate::stats::fmt_ns;
 use robot_io::clock::SystemMonotonic;
 
-/// Loads the policy (or the null policy), the URDF limits and the log thread.
-pub fn build<C: Clock>(cfg: &ServeConfig, clock: C) -> Result<Daemon<C>> {
+pub use crate::openpi::server::Report;
+
+/// What a daemon serves with, loaded once: the engine, the guard, the log metadata.
+pub struct Loaded {
+    /// The policy (or the null policy).
+    pub engine: Engine,
+    /// URDF limits and step limits.
+    pub guard: ActionGuard,
+    /// Every episode file's metadata (its seed and instruction per episode).
+    pub meta: EpisodeMeta,
+}
+
+/// Loads the policy (or the null policy) and the URDF limits.
+pub fn load(cfg: &ServeConfig) -> Result<Loaded> {
     let model = RobotModel::from_urdf_file(&cfg.urdf)
         .map_err(|e| Error::Config(format!("robot model {}: {e}", cfg.urdf.display())))?;
     let layout = ActionLayout::yam_bimanual(&model).map_err(|e| {
@@ -71,30 +86,121 @@ pub fn build<C: Clock>(cfg: &ServeConfig, clock: C) -> Result<Daemon<C>> {
         .collect();
     let guard = ActionGuard::new(layout, max_step)?;
     let shape = engine.shape();
+    let meta = EpisodeMeta {
+        robot: cfg.robot.clone(),
+        task: cfg.task.clone(),
+        instruction: engine.instruction().to_owned(),
+        seed: cfg.seed,
+        fps: cfg.fps,
+        camera_names: shape.camera_names.clone(),
+        image_height: shape.spec.height,
+        image_width: shape.spec.width,
+        state_dim: shape.spec.state_dim,
+        action_dim: shape.action_dim as u32,
+        action_horizon: shape.horizon as u32,
+    };
+    Ok(Loaded {
+        engine,
+        guard,
+        meta,
+    })
+}
+
+/// The iceoryx2 path's daemon over `loaded`, with its log thread.
+pub fn daemon<C: Clock>(cfg: &ServeConfig, loaded: Loaded, clock: C) -> Result<Daemon<C>> {
     let logger = match &cfg.log_dir {
         Some(dir) => Some(Logger::start(
             LogTarget {
                 dir: dir.clone(),
                 run: run_name(&cfg.robot),
-                meta: EpisodeMeta {
-                    robot: cfg.robot.clone(),
-                    task: cfg.task.clone(),
-                    instruction: engine.instruction().to_owned(),
-                    seed: cfg.seed,
-                    fps: cfg.fps,
-                    camera_names: shape.camera_names.clone(),
-                    image_height: shape.spec.height,
-                    image_width: shape.spec.width,
-                    state_dim: shape.spec.state_dim,
-                    action_dim: shape.action_dim as u32,
-                    action_horizon: shape.horizon as u32,
-                },
+                meta: loaded.meta,
             },
             cfg.log_queue,
         )?),
         None => None,
     };
-    Daemon::new(engine, guard, clock, cfg.stale_ns, logger)
+    Daemon::new(loaded.engine, loaded.guard, clock, cfg.stale_ns, logger)
+}
+
+/// Loads the policy (or the null policy), the URDF limits and the log thread.
+pub fn build<C: Clock>(cfg: &ServeConfig, clock: C) -> Result<Daemon<C>> {
+    daemon(cfg, load(cfg)?, clock)
+}
+
+/// Starts the openpi endpoint over a copy of `loaded`'s policy (its sessions copy it
+/// again, one per connection) after checking the camera map and the reset pose.
+pub fn openpi_server(
+    cfg: &ServeConfig,
+    o: &OpenpiConfig,
+    loaded: &Loaded,
+    report: Report,
+) -> Result<Server<SystemMonotonic>> {
+    let shape = loaded.engine.shape();
+    let map = CameraMap::new(&o.cameras, &o.ignore_cameras, &shape.camera_names)?;
+    let layout = loaded.guard.layout();
+    let reset_pose = o
+        .reset_pose
+        .clone()
+        .unwrap_or_else(|| YAM_READY_POSE.to_vec());
+    if reset_pose.len() != layout.len() {
+        return Err(Error::Config(format!(
+            "openpi_reset_pose has {} values, the action layout {}",
+            reset_pose.len(),
+            layout.len()
+        )));
+    }
+    if let Some(i) =
+        (0..layout.len()).find(|&i| !(layout.lower[i]..=layout.upper[i]).contains(&reset_pose[i]))
+    {
+        return Err(Error::Config(format!(
+            "openpi_reset_pose: {} = {} is outside its limits [{}, {}]",
+            layout.name(i),
+            reset_pose[i],
+            layout.lower[i],
+            layout.upper[i]
+        )));
+    }
+    let info = ServerInfo {
+        robot: cfg.robot.clone(),
+        fps: cfg.fps,
+        policy: loaded.engine.kind(),
+        format_version: matches!(cfg.policy, PolicyChoice::Checkpoint(_))
+            .then_some(robottt::checkpoint::FORMAT_VERSION),
+        instruction: loaded.engine.instruction().to_owned(),
+        max_connections: o.max_connections,
+        reset_pose,
+    };
+    let factory = Factory {
+        template: loaded.engine.fork()?,
+        guard: loaded.guard.clone(),
+        clock: SystemMonotonic,
+        metadata: metadata(&info, &shape, &map),
+        instruction: info.instruction.clone(),
+        log: cfg.log_dir.as_ref().map(|dir| {
+            (
+                LogTarget {
+                    dir: dir.clone(),
+                    run: run_name(&cfg.robot),
+                    meta: loaded.meta.clone(),
+                },
+                cfg.log_queue,
+            )
+        }),
+        map: Arc::new(map),
+    };
+    let describe = factory.map.describe(&shape.camera_names);
+    let server = Server::start(o, factory, Arc::clone(&report))?;
+    let addr = server.local_addr();
+    report(&format!(
+        "openpi: listening on ws://{addr} (max {} connection(s); cameras {describe}){}",
+        o.max_connections,
+        if addr.ip().is_loopback() {
+            ""
+        } else {
+            "; not loopback: any host that reaches it can drive the robot"
+        }
+    ));
+    Ok(server)
 }
 
 /// The one-line stats report.
@@ -160,7 +266,7 @@ fn drain<C: Clock>(
     observations: &ObservationReceiver,
     control: &ControlServer,
     publish: &mut crate::daemon::Publish<'_>,
-    report: &mut dyn FnMut(&str),
+    report: &Report,
 ) {
     // Drop the wake-ups first, then take every sample: one that arrives after the
     // drain wakes the next wait.
@@ -193,10 +299,16 @@ fn drain<C: Clock>(
     }
 }
 
-/// Serves until SIGINT/SIGTERM; `report` receives every line for stderr.
-pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<()> {
+/// Serves until SIGINT/SIGTERM; `report` receives every line for stderr (from the
+/// openpi endpoint's threads too).
+pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
     let clock = SystemMonotonic;
-    let mut daemon = build(cfg, clock)?;
+    let loaded = load(cfg)?;
+    let openpi = match &cfg.openpi {
+        Some(o) => Some(openpi_server(cfg, o, &loaded, Arc::clone(report))?),
+        None => None,
+    };
+    let mut daemon = daemon(cfg, loaded, clock)?;
     let cleaned = cleanup_stale_nodes()?;
     if cleaned > 0 {
         report(&format!(
@@ -262,6 +374,9 @@ pub fn serve(cfg: &ServeConfig, report: &mut dyn FnMut(&str)) -> Result<()> {
         }
     }
     report(&format!("stopping: {}", stats_line(&mut daemon)));
+    if let Some(server) = openpi {
+        server.stop();
+    }
     let logging = daemon.logger().is_some();
     daemon.shutdown()?;
     report(if logging {
