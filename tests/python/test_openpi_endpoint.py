@@ -85,7 +85,8 @@ MID = ((LOWER + UPPER) / 2).astype(np.float32)
 
 def guard(chunk: np.ndarray, previous: np.ndarray) -> np.ndarray:
     """robot-io's ActionGuard.apply_chunk in numpy, in its f64 arithmetic: each row moves
-    at most MAX_STEP from the row before (row 0 from ``previous``), then the limits."""
+    at most MAX_STEP from the row before (row 0 from ``previous``: for an openpi client the
+    observed state), then the limits."""
     out = np.empty_like(chunk)
     prev = previous.astype(np.float64)
     for h in range(chunk.shape[0]):
@@ -176,7 +177,8 @@ def policy_images(obs: dict) -> np.ndarray:
 
 
 class Reference:
-    """The in-process engine with the daemon's seed and guard, one episode at a time."""
+    """The in-process engine with the daemon's seed and guard (row 0 from the observed
+    state, as the openpi endpoint guards it), one episode at a time."""
 
     def __init__(self, path: Path):
         self.eng = engine.Policy.load(str(path))
@@ -184,7 +186,7 @@ class Reference:
 
     def start(self) -> None:
         self.eng.set_seed(SEED)
-        self.first, self.prev = True, None
+        self.first = True
 
     def step(self, obs: dict, images=None) -> tuple[np.ndarray, np.ndarray]:
         state = obs["state"].astype(np.float32)
@@ -196,9 +198,8 @@ class Reference:
                 "is_first": self.first,
             }
         )
-        out = guard(raw, state if self.prev is None else self.prev)
-        self.first, self.prev = False, out[0]
-        return raw, out
+        self.first = False
+        return raw, guard(raw, state)
 
     def observe(self, obs: dict) -> None:
         self.eng.observe_context(

@@ -45,6 +45,8 @@ pub struct Daemon<C: Clock> {
     episode_steps: u64,
     last_seq: Option<u64>,
     last_applied: Option<Vec<f32>>,
+    /// Guard row 0 from the observed state rather than the last applied command.
+    guard_from_state: bool,
     action_seq: u64,
     counters: Counters,
     raw: Vec<f32>,
@@ -89,6 +91,7 @@ impl<C: Clock> Daemon<C> {
             episode_steps: 0,
             last_seq: None,
             last_applied: None,
+            guard_from_state: false,
             action_seq: 0,
             counters: Counters::default(),
             raw: vec![0.0; n],
@@ -132,6 +135,14 @@ impl<C: Clock> Daemon<C> {
     /// metadata): an openpi episode's prompt.
     pub fn set_instruction(&mut self, text: &str) {
         self.engine.set_instruction(text);
+    }
+
+    /// Guards each chunk's row 0 from the observed state (where the robot is) instead of
+    /// the last applied command: for clients that execute a chunk open loop between
+    /// requests (openpi's), whose last command is not the last chunk's row 0
+    /// (docs/robots.md "openpi clients").
+    pub fn set_guard_from_state(&mut self, on: bool) {
+        self.guard_from_state = on;
     }
 
     /// The clock.
@@ -327,8 +338,12 @@ impl<C: Clock> Daemon<C> {
         }
         self.guarded.copy_from_slice(&self.raw);
         let a = self.shape.action_dim;
-        let from_state = (state.len() == a).then_some(state);
-        let previous = self.last_applied.as_deref().or(from_state);
+        let from_state = (state.len() == a && state.iter().all(|v| v.is_finite())).then_some(state);
+        let previous = if self.guard_from_state {
+            from_state.or(self.last_applied.as_deref())
+        } else {
+            self.last_applied.as_deref().or(from_state)
+        };
         match self.guard.apply_chunk(&mut self.guarded, previous) {
             Ok(report) if !report.is_clean() => {
                 self.counters.clamped_steps += 1;
@@ -674,6 +689,23 @@ mod tests {
         );
         let v: serde_json::Value = serde_json::from_str(&s).unwrap();
         assert_eq!(v["ok"], u64::MAX);
+    }
+
+    #[test]
+    fn row_0_is_guarded_from_the_state_when_asked() {
+        let mut d = daemon(None);
+        let (_, chunk) = answer(&mut d, &obs(1, 0, FLAG_IS_FIRST), 12);
+        assert_eq!(chunk[..14], [0.5; 14]);
+        // The null policy answers the state; 0.8 is 0.3 away from the last command (0.5):
+        // limited to 0.1 from it by default, free from the state when asked.
+        let mut far = obs(2, 0, 0);
+        far.state[..14].fill(0.8);
+        let (_, chunk) = answer(&mut d, &far, 12);
+        assert!((chunk[0] - 0.6).abs() < 1e-6, "{}", chunk[0]);
+        d.set_guard_from_state(true);
+        far.seq = 3;
+        let (_, chunk) = answer(&mut d, &far, 12);
+        assert_eq!(chunk[0], 0.8);
     }
 
     #[test]

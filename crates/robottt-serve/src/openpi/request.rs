@@ -168,7 +168,7 @@ pub struct Session<C: Clock> {
     reply: Writer,
     seq: u64,
     next_first: bool,
-    prev_total_ns: Option<u64>,
+    prev_written: Option<(u64, u64)>,
     totals: LatencyWindow,
 }
 
@@ -186,7 +186,7 @@ impl<C: Clock> Session<C> {
             reply: Writer::default(),
             seq: 0,
             next_first: true,
-            prev_total_ns: None,
+            prev_written: None,
             totals: LatencyWindow::default(),
         }
     }
@@ -201,10 +201,11 @@ impl<C: Clock> Session<C> {
         self.totals.quantiles([0.5, 0.99])
     }
 
-    /// Records the time from the frame's arrival to its reply written, ns (sent as
-    /// `server_timing.prev_total_ms` with the next reply).
-    pub fn written(&mut self, total_ns: u64) {
-        self.prev_total_ns = Some(total_ns);
+    /// Records the time from the frame's arrival to its reply written, ns, wall and the
+    /// thread's CPU (sent as `server_timing.prev_total_ms` and `prev_cpu_ms` with the next
+    /// reply).
+    pub fn written(&mut self, total_ns: u64, cpu_ns: u64) {
+        self.prev_written = Some((total_ns, cpu_ns));
         self.totals.push(total_ns);
     }
 
@@ -282,7 +283,9 @@ impl<C: Clock> Session<C> {
             } else {
                 0
             };
+        let t_step = self.daemon.clock().now_ns();
         let answer = self.step(&header, t_in);
+        let t_done = self.daemon.clock().now_ns();
         let answer = answer.ok_or_else(|| bad("the daemon gave no answer".into()))?;
         let acted = answer.status == STATUS_OK;
         if !acted && answer.reason != Reason::Ok.code() {
@@ -294,7 +297,6 @@ impl<C: Clock> Session<C> {
             )));
         }
         self.next_first = false;
-        let now = self.daemon.clock().now_ns();
         let w = &mut self.reply;
         w.buf.clear();
         w.map(if acted { 3 } else { 2 });
@@ -302,15 +304,19 @@ impl<C: Clock> Session<C> {
             w.str("actions")
                 .ndarray_f32(&[shape.horizon, shape.action_dim], &self.chunk);
         }
+        // policy: the daemon's step (validate, policy, guard, log queue); server: from the
+        // frame's arrival (decode and images too) to the end of that step.
         w.str("policy_timing")
             .map(1)
             .str("infer_ms")
-            .f64(answer.latency_ns as f64 / 1e6);
+            .f64(t_done.saturating_sub(t_step) as f64 / 1e6);
         w.str("server_timing")
-            .map(if self.prev_total_ns.is_some() { 2 } else { 1 });
-        w.str("infer_ms").f64(now.saturating_sub(t_in) as f64 / 1e6);
-        if let Some(p) = self.prev_total_ns {
-            w.str("prev_total_ms").f64(p as f64 / 1e6);
+            .map(if self.prev_written.is_some() { 3 } else { 1 });
+        w.str("infer_ms")
+            .f64(t_done.saturating_sub(t_in) as f64 / 1e6);
+        if let Some((wall, cpu)) = self.prev_written {
+            w.str("prev_total_ms").f64(wall as f64 / 1e6);
+            w.str("prev_cpu_ms").f64(cpu as f64 / 1e6);
         }
         Ok(&self.reply.buf)
     }
@@ -438,7 +444,7 @@ mod tests {
         // cam_left_wrist (fill 2) feeds cam0, cam_high (fill 1) cam1; cam_low is ignored.
         assert!(s.payload[..48].iter().all(|v| *v == 2));
         assert!(s.payload[48..].iter().all(|v| *v == 1));
-        s.written(5_000);
+        s.written(5_000, 4_000);
         let reply = s.handle(&obs(&q, &CAMS, &[]), 2_000).unwrap().to_vec();
         let v = msgpack::decode(&reply).unwrap();
         let timing = v.as_map().unwrap()[2].1.clone();

@@ -81,7 +81,9 @@ impl<C: Clock + Clone> Factory<C> {
             )?),
             None => None,
         };
-        let daemon = Daemon::new(engine, self.guard.clone(), self.clock.clone(), None, logger)?;
+        let mut daemon = Daemon::new(engine, self.guard.clone(), self.clock.clone(), None, logger)?;
+        // The client executes chunks open loop: its last command is not the last row 0.
+        daemon.set_guard_from_state(true);
         Ok(Session::new(
             daemon,
             Arc::clone(&self.map),
@@ -338,6 +340,24 @@ fn read_head(stream: &mut TcpStream) -> Result<(Head, Vec<u8>), String> {
     }
 }
 
+/// CPU time of the calling thread, ns (`CLOCK_THREAD_CPUTIME_ID`): a request's own cost,
+/// which a loaded machine's preemption does not inflate as it does the wall time.
+pub fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; the clock exists on Linux (a failure
+    // leaves ts at 0).
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    let secs = u64::try_from(ts.tv_sec).unwrap_or(0);
+    let nanos = u64::try_from(ts.tv_nsec).unwrap_or(0);
+    secs.saturating_mul(1_000_000_000).saturating_add(nanos)
+}
+
 /// Frees a connection slot when the connection ends, however it ends.
 struct Slot<'a>(&'a AtomicUsize);
 
@@ -572,6 +592,7 @@ fn request_loop<C: Clock + Clone + Send + Sync + 'static>(
             }
         };
         let t_in = clock.now_ns();
+        let cpu_in = thread_cpu_ns();
         let reply = match session.handle(&frame, t_in) {
             Ok(r) => Message::binary(r.to_vec()),
             Err(e) => {
@@ -583,7 +604,10 @@ fn request_loop<C: Clock + Clone + Send + Sync + 'static>(
         if let Err(e) = ws.send(reply) {
             return format!("lost while replying ({e})");
         }
-        session.written(clock.now_ns().saturating_sub(t_in));
+        session.written(
+            clock.now_ns().saturating_sub(t_in),
+            thread_cpu_ns().saturating_sub(cpu_in),
+        );
     }
 }
 
