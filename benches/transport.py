@@ -9,9 +9,16 @@ out, a 16 x 14 float32 chunk back, one request at a time, from a Python client.
   ``robottt.client.RobotClient`` (images copied once into shared memory; event wake-ups).
 - ``websocket``: ``benches/ws_peer.py`` (websockets + msgpack with numpy arrays, as the
   openpi policy server) on 127.0.0.1, driven by its synchronous websockets client.
+- ``openpi``: the real ``openpi_client`` (``WebsocketClientPolicy.infer``, ALOHA-style
+  observations: the same 3 cameras, keyed by name, 14-D state, prompt) against
+  ``robottt-serve --policy null --openpi-listen`` (HWC images, and CHW as the ALOHA
+  convention sends them) and against ``benches/ws_peer.py``; each server's own time per
+  request (its message in -> its reply written, measured inside it and sent back as
+  ``server_timing.prev_total_ms``) and the client's floor (``msgpack_numpy`` pack of the
+  observation + unpack of a reply, no network). ``--no-openpi`` skips it.
 
     .venv/bin/python benches/transport.py [--n 5000] [--warmup 500] [--spin-us 0,200]
-        [--rust-n 20000] [--no-rust-client] [--json out.json]
+        [--rust-n 20000] [--no-rust-client] [--openpi-n N] [--no-openpi] [--json out.json]
 
 The same command also runs ``cargo bench -p robottt-serve --bench transport`` (the Rust client,
 robot-io's ``Sender``/``Receiver``) with the same spin budgets, right after the Python
@@ -267,6 +274,172 @@ def bench_websocket(n: int, warmup: int) -> dict:
     return ws
 
 
+OPENPI_CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+
+
+def openpi_observations(n: int, chw: bool, seed: int = 0) -> list:
+    """ALOHA-style observations of the transport bench's sizes (3 x 224 x 224 rgb8, 14-D)."""
+    rng = np.random.default_rng(seed)
+    shape = (3, SIDE, SIDE) if chw else (SIDE, SIDE, 3)
+    frames = [
+        {c: rng.integers(0, 256, shape, dtype=np.uint8) for c in OPENPI_CAMERAS} for _ in range(4)
+    ]
+    state = np.linspace(0.1, 0.5, STATE_DIM, dtype=np.float32)
+    return [{"state": state, "images": frames[i % 4], "prompt": "bench"} for i in range(n)]
+
+
+def start_serve_openpi(tmp: Path) -> tuple:
+    """``robottt-serve --policy null --openpi-listen 127.0.0.1:0``; (process, port)."""
+    cfg = tmp / "openpi.toml"
+    cfg.write_text(
+        "[openpi_cameras]\n" + "".join(f'{c} = "cam{i}"\n' for i, c in enumerate(OPENPI_CAMERAS))
+    )
+    args = ["--policy", "null", "--robot", f"bench-openpi-{uuid.uuid4().hex[:8]}"]
+    args += ["--null-cameras", str(N_CAMS), "--null-image-size", str(SIDE)]
+    args += ["--null-state-dim", str(STATE_DIM), "--null-horizon", str(HORIZON)]
+    args += ["--stats-every-s", "0", "--max-velocity", "10", "--max-gripper-step", "1"]
+    args += ["--openpi-listen", "127.0.0.1:0", "--config", str(cfg)]
+    proc = subprocess.Popen(
+        [str(serve_binary()), *args],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 60
+    lines: list[str] = []
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        lines.append(line)
+        m = re.search(r"openpi: listening on ws://127\.0\.0\.1:(\d+)", line)
+        if m:
+            # Keep reading stderr so the daemon never blocks on a full pipe.
+            threading.Thread(target=lambda: proc.stderr.read(), daemon=True).start()
+            return proc, int(m[1])
+        if not line and proc.poll() is not None:
+            break
+    proc.kill()
+    raise SystemExit("robottt-serve --openpi-listen did not start:\n" + "".join(lines))
+
+
+def start_ws_peer() -> tuple:
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "benches" / "ws_peer.py"), "--port", "0"]
+        + ["--horizon", str(HORIZON), "--action-dim", str(ACTION_DIM)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    line = proc.stdout.readline()
+    m = re.match(r"listening 127\.0\.0\.1:(\d+)", line)
+    if not m:
+        proc.kill()
+        raise SystemExit(f"ws_peer did not start: {line!r}")
+    return proc, int(m.group(1))
+
+
+def drive_openpi(proc, port: int, obs: list, warmup: int) -> tuple[dict, dict]:
+    """The real openpi client's round trips; (round trip, the server's own time)."""
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    client = WebsocketClientPolicy(host="127.0.0.1", port=port)
+    rtt, server, server_cpu_ns = [], [], []
+    try:
+        for i, o in enumerate(obs):
+            if i == warmup:
+                own0, server0 = cpu_s(os.getpid()), cpu_s(proc.pid)
+            t0 = time.perf_counter_ns()
+            r = client.infer(o)
+            t1 = time.perf_counter_ns()
+            if r["actions"].shape != (HORIZON, ACTION_DIM):
+                raise SystemExit(f"bad answer: {r['actions'].shape}")
+            if i >= warmup:
+                rtt.append(t1 - t0)
+            if i > warmup:  # prev_total_ms: the request before this one
+                server.append(r["server_timing"]["prev_total_ms"] * 1e6)
+                server_cpu_ns.append(r["server_timing"]["prev_cpu_ms"] * 1e6)
+        own, server_cpu = cpu_s(os.getpid()) - own0, cpu_s(proc.pid) - server0
+    finally:
+        client._ws.close()  # openpi-client 0.1.2 has no close of its own
+    out = percentiles(np.array(rtt))
+    out["cpu_us_per_rtt"] = (own + server_cpu) / len(rtt) * 1e6
+    # The server process's CPU per request (its receive path too): what load does not inflate.
+    srv = percentiles(np.array(server))
+    srv["cpu_us_per_rtt"] = server_cpu / len(rtt) * 1e6
+    srv["thread_cpu"] = percentiles(np.array(server_cpu_ns))
+    return out, srv
+
+
+def openpi_client_floor(obs: list) -> dict:
+    """The openpi client's own work per request without a network: msgpack_numpy's pack of
+    the observation and unpack of a reply of the endpoint's shape."""
+    from openpi_client import msgpack_numpy
+
+    packer = msgpack_numpy.Packer()
+    reply = msgpack_numpy.packb(
+        {
+            "actions": np.zeros((HORIZON, ACTION_DIM), np.float32),
+            "policy_timing": {"infer_ms": 0.01},
+            "server_timing": {"infer_ms": 0.01, "prev_total_ms": 0.01},
+        }
+    )
+    ns = []
+    for o in obs:
+        t0 = time.perf_counter_ns()
+        packer.pack(o)
+        msgpack_numpy.unpackb(reply)
+        ns.append(time.perf_counter_ns() - t0)
+    return percentiles(np.array(ns))
+
+
+def bench_openpi(n: int, warmup: int) -> dict:
+    """The openpi endpoint (HWC, CHW) and the openpi-style Python server, one after the
+    other, with the real openpi client; then the client's floor."""
+    import tempfile
+
+    out = {}
+    runs = (("robottt_hwc", False, True), ("robottt_chw", True, True), ("python", False, False))
+    for name, chw, ours in runs:
+        obs = openpi_observations(n + warmup, chw)
+        with tempfile.TemporaryDirectory() as tmp:
+            proc, port = start_serve_openpi(Path(tmp)) if ours else start_ws_peer()
+            try:
+                rtt, server = drive_openpi(proc, port, obs, warmup)
+            finally:
+                proc.terminate()
+                proc.wait(30)
+        out[name] = {"round_trip": rtt, "server": server}
+    out["client_floor"] = openpi_client_floor(openpi_observations(n, False)[:n])
+    py, rs = out["python"], out["robottt_hwc"]
+    out["ratio"] = {
+        f"{what}_{q}": py[what][f"{q}_us"] / rs[what][f"{q}_us"]
+        for what in ("server", "round_trip")
+        for q in ("p50", "p99")
+    }
+    out["ratio"]["server_cpu"] = py["server"]["cpu_us_per_rtt"] / rs["server"]["cpu_us_per_rtt"]
+    out["ratio"]["server_thread_cpu_p50"] = (
+        py["server"]["thread_cpu"]["p50_us"] / rs["server"]["thread_cpu"]["p50_us"]
+    )
+    return out
+
+
+def openpi_rows(op: dict) -> list:
+    rows = []
+    for key, name in (
+        ("robottt_hwc", "openpi endpoint (robottt-serve), HWC images"),
+        ("robottt_chw", "openpi endpoint (robottt-serve), CHW images"),
+        ("python", "openpi-style Python server (ws_peer)"),
+    ):
+        rows += [
+            (name, op[key]["round_trip"]),
+            ("  server: message in -> reply written", op[key]["server"]),
+            ("    the same, the server thread's CPU time", op[key]["server"]["thread_cpu"]),
+        ]
+    rows.append(("openpi client floor (pack obs + unpack reply)", op["client_floor"]))
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5000, help="timed round trips per transport")
@@ -286,6 +459,8 @@ def main(argv=None) -> int:
         help="skip the Rust client (crates/robottt-serve/benches/transport.rs, "
         "built with cargo bench)",
     )
+    p.add_argument("--openpi-n", type=int, help="timed requests per openpi server (default: --n)")
+    p.add_argument("--no-openpi", action="store_true", help="skip the openpi endpoint's rows")
     p.add_argument("--json", type=Path, help="also write the figures here")
     a = p.parse_args(argv)
     spins = [v.strip() for v in a.spin_us.split(",")]
@@ -296,6 +471,7 @@ def main(argv=None) -> int:
         runs[s] = bench_iceoryx2(a.n, a.warmup, int(d), int(c or d))
     ws = bench_websocket(a.n, a.warmup)
     rust = {} if a.no_rust_client else bench_rust_client(a.rust_n, spins)
+    op = None if a.no_openpi else bench_openpi(a.openpi_n or a.n, a.warmup)
     rows = []
     for s, r in rust.items():
         rows.append((f"iceoryx2 (Rust client), spin {s} us", r))
@@ -305,12 +481,15 @@ def main(argv=None) -> int:
             ("  daemon receive->publish", daemon),
         ]
     rows.append(("websocket+msgpack (openpi-style, loopback)", ws))
+    if op:
+        rows += openpi_rows(op)
     print(
         f"transport round trip, 3 x {SIDE}x{SIDE} rgb8 + {STATE_DIM}-D state -> "
         f"{HORIZON}x{ACTION_DIM} f32, "
         f"null policy, n={a.n}, load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
     )
     print(f"{'':46s} {'p50':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s} {'cpu/rtt':>9s}  (us)")
+    # (cpu/rtt: both processes; on a "server:" row, the server process alone)
     for name, r in rows:
         cpu = f"{r['cpu_us_per_rtt']:9.1f}" if "cpu_us_per_rtt" in r else f"{'':9s}"
         print(
@@ -332,6 +511,16 @@ def main(argv=None) -> int:
             f"p99 {rust_ratio[s]['p99']:.1f}x; p99 {r['p99_us']:.1f} us "
             f"({'meets' if r['p99_us'] <= 100 else 'misses'} the 100 us target)"
         )
+    if op:
+        r = op["ratio"]
+        print(
+            f"openpi-style Python server / openpi endpoint: own time per request p50 "
+            f"{r['server_p50']:.1f}x, p99 {r['server_p99']:.1f}x (target >= 5x); round trip "
+            f"p50 {r['round_trip_p50']:.1f}x, p99 {r['round_trip_p99']:.1f}x (target >= 2x); "
+            f"own thread CPU per request p50 {r['server_thread_cpu_p50']:.1f}x, server "
+            f"process CPU per request {r['server_cpu']:.1f}x; "
+            f"the client's own floor p50 {op['client_floor']['p50_us']:.1f} us"
+        )
     if a.json:
         out = {
             "load_average": load,
@@ -343,6 +532,7 @@ def main(argv=None) -> int:
             "iceoryx2_rust_client": {
                 s: {"round_trip": r, "ratio": rust_ratio[s]} for s, r in rust.items()
             },
+            "openpi": op,
         }
         a.json.write_text(json.dumps(out, indent=2))
     return 0

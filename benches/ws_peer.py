@@ -1,11 +1,17 @@
 """An openpi-style policy server for the transport bench: websockets + msgpack with numpy
-arrays, on loopback only.
+arrays, on loopback only, the shape of openpi's ``WebsocketPolicyServer``.
 
-The server answers each observation (a msgpack map with numpy arrays packed as
-``{"__ndarray__": True, "data": bytes, "dtype": str, "shape": list}``) with the null
+On connect it sends ``msgpack({})`` (openpi's default metadata); then it answers each
+observation (a msgpack map with numpy arrays packed as ``{b"__ndarray__": True, b"data":
+bytes, b"dtype": str, b"shape": list}``, as ``openpi_client.msgpack_numpy``) with the null
 policy's chunk: the state repeated over the horizon when it has the action's dimension,
-else zeros — the same answer ``robottt-serve --policy null`` gives. The client side
-(:class:`WsClient`) is what a robot process would run.
+else zeros — the same answer ``robottt-serve --policy null`` gives — and openpi's
+``server_timing``: ``infer_ms``, and ``prev_total_ms`` / ``prev_cpu_ms``, here the previous
+request's wall and thread CPU time from its message in to its reply written (as
+robottt-serve's openpi endpoint measures them), so that benches/transport.py compares the
+two servers' own time. The client side
+(:class:`WsClient`) is what a robot process would run; ``openpi_client``'s
+``WebsocketClientPolicy`` works against it too.
 
     python benches/ws_peer.py --port 0    # prints "listening 127.0.0.1:<port>"
 """
@@ -15,6 +21,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+import time
 
 import msgpack
 import numpy as np
@@ -40,7 +47,7 @@ def _pack_default(obj):
 
 def _unpack_hook(obj):
     if b"__ndarray__" in obj:
-        return np.frombuffer(obj[b"data"], dtype=np.dtype(obj[b"dtype"])).reshape(obj[b"shape"])
+        return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=obj[b"shape"])
     return obj
 
 
@@ -49,11 +56,12 @@ def packb(obj) -> bytes:
 
 
 def unpackb(data: bytes):
-    return msgpack.unpackb(data, object_hook=_unpack_hook, raw=True)
+    # str keys as str, bin marker keys as bytes: openpi_client.msgpack_numpy.unpackb.
+    return msgpack.unpackb(data, object_hook=_unpack_hook)
 
 
 def null_policy(obs: dict, horizon: int, action_dim: int) -> dict:
-    state = np.asarray(obs[b"state"], dtype=np.float32)
+    state = np.asarray(obs["state"], dtype=np.float32)
     if state.size == action_dim:
         chunk = np.repeat(state.reshape(1, -1), horizon, axis=0)
     else:
@@ -65,9 +73,19 @@ async def serve(port: int, horizon: int, action_dim: int) -> None:
     from websockets.asyncio.server import serve as ws_serve
 
     async def handler(ws):
+        await ws.send(packb({}))
+        prev_total = None
         async for message in ws:
+            t_in, cpu_in = time.perf_counter(), time.thread_time()
             obs = unpackb(message)
-            await ws.send(packb(null_policy(obs, horizon, action_dim)))
+            t_infer = time.perf_counter()
+            action = null_policy(obs, horizon, action_dim)
+            timing = {"infer_ms": (time.perf_counter() - t_infer) * 1e3}
+            if prev_total is not None:
+                timing["prev_total_ms"], timing["prev_cpu_ms"] = (v * 1e3 for v in prev_total)
+            action["server_timing"] = timing
+            await ws.send(packb(action))
+            prev_total = (time.perf_counter() - t_in, time.thread_time() - cpu_in)
 
     async with ws_serve(handler, HOST, port, compression=None, max_size=None) as server:
         bound = server.sockets[0].getsockname()[1]
@@ -82,10 +100,11 @@ class WsClient:
         from websockets.sync.client import connect
 
         self._ws = connect(f"ws://{HOST}:{port}", compression=None, max_size=None)
+        self.metadata = unpackb(self._ws.recv())
 
     def infer(self, obs: dict) -> np.ndarray:
         self._ws.send(packb(obs))
-        return unpackb(self._ws.recv())[b"actions"]
+        return unpackb(self._ws.recv())["actions"]
 
     def close(self) -> None:
         self._ws.close()
