@@ -34,6 +34,8 @@ pub const DEFAULT_FPS: f64 = 30.0;
 pub const DEFAULT_SPIN_US: u64 = 200;
 /// The largest spin accepted, µs (a tenth of a second of a burnt core per answer).
 pub const MAX_SPIN_US: u64 = 100_000;
+/// Largest log queue, steps (about 2 min at 30 Hz): each queued step holds its images.
+pub const MAX_LOG_QUEUE: usize = 4096;
 /// The URDF shipped with the repository.
 pub const SHIPPED_URDF: &str = "assets/yam_bimanual.urdf";
 
@@ -91,7 +93,7 @@ pub struct Cli {
     /// Control rate written to the log metadata, Hz [default: 30].
     #[arg(long, value_name = "HZ")]
     pub fps: Option<f64>,
-    /// Steps the log queue holds before records are dropped [default: 64].
+    /// Steps the log queue holds before records are dropped, 1 to 4096 [default: 64].
     #[arg(long, value_name = "N")]
     pub log_queue: Option<usize>,
     /// Poll for the next observation or control request for up to N µs before sleeping
@@ -214,9 +216,10 @@ pub struct ServeConfig {
 }
 
 fn positive(what: &str, v: f64) -> Result<f64> {
-    if v.is_nan() || v <= 0.0 {
+    // An infinite bound would switch the guard off without saying so.
+    if !v.is_finite() || v <= 0.0 {
         return Err(Error::Config(format!(
-            "{what} must be a positive number, got {v}"
+            "{what} must be a finite positive number, got {v}"
         )));
     }
     Ok(v)
@@ -319,12 +322,11 @@ impl ServeConfig {
             )));
         }
         let fps = positive("fps", pick!(fps).unwrap_or(DEFAULT_FPS))?;
-        if !fps.is_finite() {
-            return Err(Error::Config("fps must be finite".into()));
-        }
         let log_queue = pick!(log_queue).unwrap_or(DEFAULT_LOG_QUEUE);
-        if log_queue == 0 {
-            return Err(Error::Config("log_queue must be at least 1".into()));
+        if !(1..=MAX_LOG_QUEUE).contains(&log_queue) {
+            return Err(Error::Config(format!(
+                "log_queue must be between 1 and {MAX_LOG_QUEUE} steps, got {log_queue}"
+            )));
         }
         let spin_us = pick!(spin_us).unwrap_or(DEFAULT_SPIN_US);
         if spin_us > MAX_SPIN_US {
@@ -454,6 +456,11 @@ mod tests {
         assert!(err(&[]).contains("--checkpoint"));
         assert!(err(&["--policy", "nul"]).contains("`null`"));
         assert!(err(&["--policy", "null", "--max-velocity=-1"]).contains("max_velocity"));
+        assert!(err(&["--policy", "null", "--max-velocity=inf"]).contains("max_velocity"));
+        assert!(err(&["--policy", "null", "--max-gripper-step=inf"]).contains("max_gripper_step"));
+        assert!(err(&["--policy", "null", "--fps=inf"]).contains("fps"));
+        assert!(err(&["--policy", "null", "--log-queue=0"]).contains("log_queue"));
+        assert!(err(&["--policy", "null", "--log-queue=4097"]).contains("log_queue"));
         assert!(err(&["--policy", "null", "--robot", "a/b"]).contains("robot name"));
         assert!(err(&["--policy", "null", "--null-cameras", "0"]).contains("null_cameras"));
         assert!(err(&["--policy", "null", "--checkpoint", "x"]).contains("takes no --checkpoint"));

@@ -1,9 +1,9 @@
 //! `config`: the daemon's TOML file, parsed with robottt-serve's own `FileConfig` and
-//! merged with an empty command line (`ServeConfig::merge`, docs/serve.md). Accepted
-//! values the daemon would still trip on are counted as notes, not failures: the fix
-//! belongs to robottt-serve (docs/reliability.md, "Findings for robottt-serve").
+//! merged with an empty command line (`ServeConfig::merge`, docs/serve.md). An accepted
+//! config the daemon would trip on (an infinite guard bound, a log queue over its limit)
+//! is a violation (docs/reliability.md, "Findings for robottt-serve").
 
-use robottt_serve::config::{Cli, FileConfig, ServeConfig};
+use robottt_serve::config::{Cli, FileConfig, MAX_LOG_QUEUE, ServeConfig};
 
 use crate::engine::{Outcome, Target};
 use crate::error::Result;
@@ -160,9 +160,12 @@ impl Target for Config {
             Ok(c) => {
                 let o = Outcome::at("3 accepted", "");
                 if !c.max_velocity.is_finite() || !c.max_gripper_step.is_finite() {
-                    o.noted("infinite max_velocity or max_gripper_step accepted")
-                } else if c.log_queue > 1 << 20 {
-                    o.noted("log_queue over 2^20 accepted (sync_channel allocates it at start)")
+                    o.violated("an infinite max_velocity or max_gripper_step was accepted")
+                } else if c.log_queue > MAX_LOG_QUEUE {
+                    o.violated(format!(
+                        "log_queue {} over its limit was accepted",
+                        c.log_queue
+                    ))
                 } else {
                     o
                 }
