@@ -320,6 +320,18 @@ impl Policy {
         self.rng = NoiseRng::new(seed);
     }
 
+    /// The noise generator's state (`(splitmix64 word, spare normal)`), which
+    /// [`Policy::state`] leaves out: a crash-resume file keeps it so that the next step
+    /// draws the same noise (docs/serve.md "Crash-resume").
+    pub fn noise_state(&self) -> (u64, Option<f64>) {
+        self.rng.state()
+    }
+
+    /// Sets the noise generator to a [`Policy::noise_state`].
+    pub fn set_noise_state(&mut self, bits: u64, spare: Option<f64>) {
+        self.rng = NoiseRng::from_state(bits, spare);
+    }
+
     /// Forgets the episode: the temporal state back to `W0`, empty history, step 0.
     pub fn reset(&mut self) -> Result<()> {
         self.head.reset_states(&mut self.rt.fast.layers)?;

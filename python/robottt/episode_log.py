@@ -54,6 +54,7 @@ def episode_meta(ep: Episode) -> dict:
         "state_dim": int(ep.state_dim),
         "action_dim": int(ep.action_dim),
         "action_horizon": horizon,
+        **({"continues": dict(ep.continues)} if ep.continues else {}),
     }
 
 
@@ -193,6 +194,7 @@ def read_episode(path: PathLike, *, allow_truncated: bool = True) -> Episode:
         latency_ns=np.where(raw["has_latency"], raw["latency_ns"], 0)
         if raw["has_latency"].any()
         else None,
+        continues=meta.get("continues"),
     )
     return ep
 

@@ -585,6 +585,113 @@ def test_kill_9_leaves_a_readable_log_and_a_restart_serves_at_once(serve_bin, ck
         assert d2.stop() == 0
 
 
+def serve_args(path: Path, log_dir: Path, *extra: str) -> list:
+    return [
+        "--checkpoint",
+        str(path),
+        "--log-dir",
+        str(log_dir),
+        "--seed",
+        str(SEED),
+        "--instruction",
+        INSTRUCTION,
+        "--max-velocity",
+        "1.0",
+        "--max-gripper-step",
+        "1.0",
+        *extra,
+    ]
+
+
+def test_crash_resume_continues_the_episode_bit_identically(serve_bin, ckpt, tmp_path):
+    """kill -9 mid-episode, restart with the same --state-dir, no reset: from the restored
+    step on every chunk equals the uninterrupted run's, bit for bit; the killed run's log
+    is recovered in place and the continuation's file names it (docs/serve.md)."""
+    path, cfg = ckpt
+    rng = np.random.default_rng(21)
+    obs = [observation(cfg, rng, t) for t in range(60)]
+    ref_daemon = Daemon(serve_bin, robot_name("ref"), *serve_args(path, tmp_path / "ref"))
+    with rc.RobotClient(ref_daemon.robot, timeout=10) as client:
+        ref = [client.step(o) for o in obs]
+    assert ref_daemon.stop() == 0
+
+    state_dir, log_dir = tmp_path / "state", tmp_path / "logs"
+    robot = robot_name("resume")
+    args = serve_args(path, log_dir, "--state-dir", str(state_dir))
+    d = Daemon(serve_bin, robot, *args)
+    assert "crash-resume on" in d.wait_for("crash-resume", 5)
+    with rc.RobotClient(robot, timeout=10) as client:
+        before = [client.step(o) for o in obs[:35]]
+        # Served after the 35th answer's resume file is written (one loop, in order).
+        client.stats()
+        d.kill9()
+    for a, b in zip(before, ref[:35]):
+        np.testing.assert_array_equal(a, b)
+    (crashed,) = log_dir.glob("*.mcap")
+    assert episode_log.read_episode(crashed).truncation is not None, "killed: no footer"
+
+    d2 = Daemon(serve_bin, robot, *args)
+    line = d2.wait_for("resumed from", 5)
+    assert "episode 0 at step 35" in line, line
+    with rc.RobotClient(robot, timeout=10) as client:
+        after = [client.step(o) for o in obs[35:]]
+    assert d2.stop() == 0, "\n".join(d2.lines)
+    for t, (a, b) in enumerate(zip(after, ref[35:]), start=35):
+        np.testing.assert_array_equal(a, b, err_msg=f"step {t}")
+    summary = next(x for x in d2.lines if x.startswith("resume file") or "writes of" in x)
+    assert "0 failed" in summary, summary
+
+    first = episode_log.read_episode(crashed, allow_truncated=False)
+    # Flushed once a second of steps (30): the unflushed rest of the killed run is lost.
+    assert 35 - 30 <= len(first) <= 35 and first.continues is None
+    (cont,) = [f for f in log_dir.glob("*.mcap") if f != crashed]
+    second = episode_log.read_episode(cont, allow_truncated=False)
+    assert second.continues == {"file": crashed.name, "from_step": 35}
+    assert len(second) == 25
+    np.testing.assert_array_equal(second.state, np.stack([o["state"] for o in obs[35:]]))
+
+
+def test_crash_resume_refuses_another_checkpoint_naming_both(serve_bin, ckpt, tmp_path):
+    path, cfg = ckpt
+    state_dir = tmp_path / "state"
+    d = Daemon(
+        serve_bin,
+        robot_name("own"),
+        *serve_args(path, tmp_path / "l1"),
+        "--state-dir",
+        str(state_dir),
+    )
+    with rc.RobotClient(d.robot, timeout=10) as client:
+        client.step(observation(cfg, np.random.default_rng(0), 0))
+    assert d.stop() == 0
+    other = tmp_path / "other.safetensors"
+    write_checkpoint(other, action_std=0.01, seed=1)
+    run = subprocess.run(
+        [str(serve_bin), "--robot", robot_name("other"), *serve_args(other, tmp_path / "l2")]
+        + ["--state-dir", str(state_dir)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode != 0
+    assert path.name in run.stderr and other.name in run.stderr, run.stderr
+    assert "another --state-dir" in run.stderr, run.stderr
+    # A damaged file is refused too, and left where it is.
+    f = state_dir / "resume.bin"
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 1
+    f.write_bytes(bytes(data))
+    run = subprocess.run(
+        [str(serve_bin), "--robot", robot_name("bad"), *serve_args(path, tmp_path / "l3")]
+        + ["--state-dir", str(state_dir)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode != 0 and "sha256 does not match" in run.stderr, run.stderr
+    assert f.read_bytes() == bytes(data)
+
+
 def test_sigint_finishes_the_log(serve_bin, ckpt, tmp_path):
     path, cfg = ckpt
     d, log_dir = start(serve_bin, path, tmp_path, "int")

@@ -42,6 +42,20 @@ impl NoiseRng {
         }
     }
 
+    /// The generator's whole state: the splitmix64 word and the spare normal draw, so that
+    /// [`NoiseRng::from_state`] continues the same stream (crash-resume, docs/serve.md).
+    pub fn state(&self) -> (u64, Option<f64>) {
+        (self.bits.state(), self.spare)
+    }
+
+    /// The generator in a [`NoiseRng::state`].
+    pub fn from_state(bits: u64, spare: Option<f64>) -> Self {
+        Self {
+            bits: SplitMix64::new(bits),
+            spare,
+        }
+    }
+
     /// Uniform in (0, 1].
     fn open_unit(&mut self) -> f64 {
         ((self.bits.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64
@@ -121,6 +135,15 @@ mod tests {
     fn noise_is_seeded_and_standard_normal() {
         let mut a = NoiseRng::new(7);
         let mut b = NoiseRng::new(7);
+        // A generator rebuilt from another's state continues its stream, spare included.
+        let mut probe = NoiseRng::new(3);
+        probe.normal();
+        let (bits, spare) = probe.state();
+        assert!(spare.is_some());
+        let mut resumed = NoiseRng::from_state(bits, spare);
+        for _ in 0..5 {
+            assert_eq!(probe.normal().to_bits(), resumed.normal().to_bits());
+        }
         let mut c = NoiseRng::new(8);
         let (mut xa, mut xb, mut xc) = (vec![0.0; 64], vec![0.0; 64], vec![0.0; 64]);
         a.fill(&mut xa);

@@ -46,6 +46,7 @@ fn log() -> Vec<u8> {
         state_dim: 2,
         action_dim: 2,
         action_horizon: 0,
+        continues: None,
     };
     let mut buf = Cursor::new(Vec::new());
     let mut w = EpisodeWriter::new(&mut buf, &m, WriterOptions::default()).unwrap();

@@ -45,6 +45,7 @@ fn meta() -> EpisodeMeta {
         state_dim: 14,
         action_dim: 14,
         action_horizon: 4,
+        continues: None,
     }
 }
 

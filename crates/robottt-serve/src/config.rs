@@ -101,6 +101,15 @@ pub struct Cli {
     /// (yielding) for up to N µs after each answer; 0 = sleep at once [default: 200].
     #[arg(long, value_name = "N")]
     pub spin_us: Option<u64>,
+    /// Crash-resume: keep everything the next action depends on in DIR/resume.bin
+    /// (written atomically), and continue the episode from it at start (docs/serve.md
+    /// "Crash-resume"); off without it.
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
+    /// Write the resume file every N observations (and at every reset and at shutdown); a
+    /// restart then repeats up to N − 1 steps' worth of state [default: 1].
+    #[arg(long, value_name = "N")]
+    pub state_every: Option<u64>,
     /// Null policy: cameras per observation [default: 3].
     #[arg(long, value_name = "N")]
     pub null_cameras: Option<u32>,
@@ -147,6 +156,8 @@ pub struct FileConfig {
     fps: Option<f64>,
     log_queue: Option<usize>,
     spin_us: Option<u64>,
+    state_dir: Option<PathBuf>,
+    state_every: Option<u64>,
     null_cameras: Option<u32>,
     null_image_size: Option<u32>,
     null_state_dim: Option<u32>,
@@ -211,6 +222,10 @@ pub struct ServeConfig {
     pub log_queue: usize,
     /// Spin before each sleep, ns; 0 = none.
     pub spin_ns: u64,
+    /// Crash-resume folder; `None` = off.
+    pub state_dir: Option<PathBuf>,
+    /// Observations between two writes of the resume file (≥ 1).
+    pub state_every: u64,
     /// The openpi endpoint; `None` = off.
     pub openpi: Option<OpenpiConfig>,
 }
@@ -328,6 +343,10 @@ impl ServeConfig {
                 "log_queue must be between 1 and {MAX_LOG_QUEUE} steps, got {log_queue}"
             )));
         }
+        let state_every = pick!(state_every).unwrap_or(1);
+        if state_every == 0 {
+            return Err(Error::Config("state_every must be at least 1".into()));
+        }
         let spin_us = pick!(spin_us).unwrap_or(DEFAULT_SPIN_US);
         if spin_us > MAX_SPIN_US {
             return Err(Error::Config(format!(
@@ -349,6 +368,8 @@ impl ServeConfig {
             fps,
             log_queue,
             spin_ns: spin_us * 1_000,
+            state_dir: pick!(state_dir),
+            state_every,
             openpi: openpi(cli, file)?,
         })
     }
@@ -460,6 +481,7 @@ mod tests {
         assert!(err(&["--policy", "null", "--max-gripper-step=inf"]).contains("max_gripper_step"));
         assert!(err(&["--policy", "null", "--fps=inf"]).contains("fps"));
         assert!(err(&["--policy", "null", "--log-queue=0"]).contains("log_queue"));
+        assert!(err(&["--policy", "null", "--state-every=0"]).contains("state_every"));
         assert!(err(&["--policy", "null", "--log-queue=4097"]).contains("log_queue"));
         assert!(err(&["--policy", "null", "--robot", "a/b"]).contains("robot name"));
         assert!(err(&["--policy", "null", "--null-cameras", "0"]).contains("null_cameras"));

@@ -21,6 +21,7 @@ use robot_io::payload::{
 use crate::engine::{Engine, Shape};
 use crate::error::{Error, Result};
 use crate::logger::{Logger, StepLog};
+use crate::resume::{DaemonState, ResumeState, ResumeWriter};
 use crate::stats::Counters;
 
 /// `ControlResponse::status` of a command that failed (see its message).
@@ -53,6 +54,7 @@ pub struct Daemon<C: Clock> {
     guarded: Vec<f32>,
     hold: Vec<f32>,
     last_error: Option<String>,
+    resume: Option<ResumeWriter>,
 }
 
 impl<C: Clock> Daemon<C> {
@@ -98,6 +100,7 @@ impl<C: Clock> Daemon<C> {
             guarded: vec![0.0; n],
             hold: Vec::with_capacity(n),
             last_error: None,
+            resume: None,
         })
     }
 
@@ -285,8 +288,25 @@ impl<C: Clock> Daemon<C> {
     }
 
     /// Serves one observation received at `t_recv` (ns on the daemon's clock): exactly
-    /// one answer goes to `publish`.
+    /// one answer goes to `publish`; then, with crash-resume on, the resume file is
+    /// written when it is due (after the answer: the write is not on the latency path).
     pub fn handle_observation(
+        &mut self,
+        h: &ObservationHeader,
+        payload: &[u8],
+        t_recv: u64,
+        publish: &mut Publish<'_>,
+    ) {
+        self.serve_observation(h, payload, t_recv, publish);
+        if let Some(r) = &mut self.resume {
+            r.since += 1;
+            if r.since >= r.every {
+                self.write_resume();
+            }
+        }
+    }
+
+    fn serve_observation(
         &mut self,
         h: &ObservationHeader,
         payload: &[u8],
@@ -393,7 +413,128 @@ impl<C: Clock> Daemon<C> {
         self.engine.reset(seed)?;
         self.new_episode();
         self.last_seq = None;
+        if self.resume.is_some() {
+            self.write_resume();
+        }
         Ok(())
+    }
+
+    /// Turns crash-resume on (docs/serve.md "Crash-resume"): continues from `previous`
+    /// when given (the state a killed daemon left in the same folder, already checked
+    /// against this one's checkpoint and config) and writes the file from now on. Returns
+    /// the line that says what was resumed.
+    pub fn enable_resume(
+        &mut self,
+        writer: ResumeWriter,
+        previous: Option<ResumeState>,
+    ) -> Result<String> {
+        let line = match previous {
+            None => format!("crash-resume on, {} (a new file)", writer.path.display()),
+            Some(st) => {
+                self.engine.restore(&st.policy)?;
+                let d = &st.daemon;
+                self.engine.set_noise(
+                    d.episode_seed,
+                    d.noise_bits,
+                    d.noise_spare_bits.map(f64::from_bits),
+                );
+                self.episode = d.episode;
+                self.episode_steps = d.episode_steps;
+                self.last_seq = d.last_seq;
+                self.action_seq = d.action_seq;
+                self.last_applied = d
+                    .last_applied_bits
+                    .as_ref()
+                    .map(|b| b.iter().map(|&x| f32::from_bits(x)).collect());
+                if self
+                    .last_applied
+                    .as_ref()
+                    .is_some_and(|a| a.len() != self.shape.action_dim)
+                {
+                    return Err(Error::Resume(format!(
+                        "{}: the last command has the wrong dimension",
+                        writer.path.display()
+                    )));
+                }
+                format!(
+                    "resumed from {}: episode {} at step {} (last observation seq {}),                      context {} steps",
+                    writer.path.display(),
+                    d.episode,
+                    d.episode_steps,
+                    d.last_seq.map_or("-".into(), |s| s.to_string()),
+                    self.engine.context_len()
+                )
+            }
+        };
+        self.resume = Some(writer);
+        self.write_resume();
+        Ok(line)
+    }
+
+    /// The crash-resume writer's summary, if on.
+    pub fn resume_summary(&self) -> Option<String> {
+        self.resume.as_ref().map(ResumeWriter::summary)
+    }
+
+    fn resume_state(&self, identity: crate::resume::Identity) -> Result<ResumeState> {
+        let (episode_seed, (noise_bits, spare)) = self
+            .engine
+            .noise()
+            .ok_or_else(|| Error::Resume("the null policy has no state to resume".into()))?;
+        let log_file = self.logger.as_ref().and_then(|l| {
+            l.episode_path(self.episode)
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+        });
+        Ok(ResumeState {
+            identity,
+            daemon: DaemonState {
+                episode: self.episode,
+                episode_steps: self.episode_steps,
+                last_seq: self.last_seq,
+                action_seq: self.action_seq,
+                last_applied_bits: self
+                    .last_applied
+                    .as_ref()
+                    .map(|a| a.iter().map(|v| v.to_bits()).collect()),
+                episode_seed,
+                noise_bits,
+                noise_spare_bits: spare.map(f64::to_bits),
+                log_file,
+            },
+            policy: self.engine.snapshot()?,
+        })
+    }
+
+    /// Writes the resume file now; a failure is counted and reported, never fatal (the
+    /// robot is served either way).
+    fn write_resume(&mut self) {
+        let Some(identity) = self.resume.as_ref().map(|r| r.identity.clone()) else {
+            return;
+        };
+        let t0 = std::time::Instant::now();
+        let result = self
+            .resume_state(identity)
+            .and_then(|st| st.encode())
+            .and_then(|bytes| {
+                let path = &self.resume.as_ref().expect("resume on").path;
+                write_atomic(path, &bytes).map(|()| bytes.len())
+            });
+        let ns = t0.elapsed().as_nanos() as u64;
+        let r = self.resume.as_mut().expect("resume on");
+        r.since = 0;
+        match result {
+            Ok(n) => {
+                r.writes += 1;
+                r.bytes = n;
+                r.total_ns += ns;
+                r.max_ns = r.max_ns.max(ns);
+            }
+            Err(e) => {
+                r.errors += 1;
+                self.last_error = Some(format!("crash-resume file: {e}"));
+            }
+        }
     }
 
     fn control(&mut self, req: &ControlRequest) -> Result<String> {
@@ -502,8 +643,12 @@ impl<C: Clock> Daemon<C> {
         })
     }
 
-    /// Finishes the log (outcome unknown) and stops its thread.
+    /// Writes the resume file (if on), finishes the log (outcome unknown) and stops its
+    /// thread.
     pub fn shutdown(mut self) -> Result<()> {
+        if self.resume.is_some() {
+            self.write_resume();
+        }
         match self.logger.take() {
             Some(l) => l.shutdown(),
             None => Ok(()),

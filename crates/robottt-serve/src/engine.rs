@@ -302,6 +302,32 @@ impl Engine {
         }
     }
 
+    /// The episode seed and the noise generator's state (crash-resume); `None` for the
+    /// null policy.
+    pub fn noise(&self) -> Option<(u64, (u64, Option<f64>))> {
+        match self {
+            Engine::Policy {
+                policy,
+                episode_seed,
+                ..
+            } => Some((*episode_seed, policy.noise_state())),
+            Engine::Null { .. } => None,
+        }
+    }
+
+    /// Sets what [`Engine::noise`] returned (the null policy has none to set).
+    pub fn set_noise(&mut self, seed_of_episode: u64, bits: u64, spare: Option<f64>) {
+        if let Engine::Policy {
+            policy,
+            episode_seed,
+            ..
+        } = self
+        {
+            *episode_seed = seed_of_episode;
+            policy.set_noise_state(bits, spare);
+        }
+    }
+
     /// Restores a [`Engine::snapshot`].
     pub fn restore(&mut self, bytes: &[u8]) -> Result<()> {
         match self {

@@ -41,6 +41,9 @@ pub enum Error {
         /// What is wrong with it.
         reason: String,
     },
+    /// Crash-resume: the state folder's file is damaged or belongs to another run.
+    #[error("crash-resume: {0}")]
+    Resume(String),
     /// The log thread could not start, or panicked.
     #[error("episode log thread: {0}")]
     LogThread(String),

@@ -3,7 +3,7 @@
 //! [`daemon`] (per observation and per control request, no transport), [`logger`] (the
 //! MCAP log thread), [`stats`], [`run`] (the iceoryx2 services and the WaitSet loop),
 //! [`openpi`] (the optional openpi websocket endpoint) and [`msgpack`] (its bounded
-//! codec), and the crate's one [`Error`]. Time comes from robot-io's clocks, passed in.
+//! codec), [`resume`] (the crash-resume file), and the crate's one [`Error`]. Time comes from robot-io's clocks, passed in.
 
 pub mod config;
 pub mod daemon;
@@ -12,6 +12,7 @@ pub mod error;
 pub mod logger;
 pub mod msgpack;
 pub mod openpi;
+pub mod resume;
 pub mod run;
 pub mod stats;
 

@@ -14,7 +14,9 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
 use crate::error::{Error, Result};
-use robot_io::log::{EpisodeMeta, EpisodeWriter, ImageRef, Outcome, Source, StepFlags, StepRecord};
+use robot_io::log::{
+    Continuation, EpisodeMeta, EpisodeWriter, ImageRef, Outcome, Source, StepFlags, StepRecord,
+};
 
 /// One step, owned, on its way to the writer.
 #[derive(Debug, Clone, Default)]
@@ -48,6 +50,8 @@ pub struct StepLog {
 enum Msg {
     Step(Box<StepLog>),
     EndEpisode(u64),
+    /// The first file of this episode continues an earlier one (crash-resume).
+    Continues(u64, Continuation),
     Shutdown,
 }
 
@@ -79,6 +83,7 @@ impl LogCounters {
 
 /// The serving loop's side of the logger.
 pub struct Logger {
+    target: LogTarget,
     tx: SyncSender<Msg>,
     recycle: Receiver<Vec<u8>>,
     counters: Arc<LogCounters>,
@@ -112,11 +117,13 @@ impl Logger {
         let (recycle_tx, recycle) = sync_channel::<Vec<u8>>(capacity.max(1) + 2);
         let counters = Arc::new(LogCounters::default());
         let c = Arc::clone(&counters);
+        let for_thread = target.clone();
         let thread = std::thread::Builder::new()
             .name("robottt-log".into())
-            .spawn(move || run(target, rx, recycle_tx, c))
+            .spawn(move || run(for_thread, rx, recycle_tx, c))
             .map_err(|e| Error::LogThread(format!("cannot start it: {e}")))?;
         Ok(Self {
+            target,
             tx,
             recycle,
             counters,
@@ -144,6 +151,18 @@ impl Logger {
                 self.counters.dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
+    }
+
+    /// The file episode `episode` is (or will be) logged to.
+    pub fn episode_path(&self, episode: u64) -> PathBuf {
+        self.target.path(episode)
+    }
+
+    /// Marks episode `episode`'s file (the next one this run opens) as the continuation
+    /// of an earlier file (crash-resume): its metadata says which, and from which step.
+    /// Sent before any step, so it blocks on a full queue rather than be lost.
+    pub fn continues(&self, episode: u64, from: Continuation) {
+        let _ = self.tx.send(Msg::Continues(episode, from));
     }
 
     /// Asks the thread to finish episode `episode`'s file now (a reset). Not blocking: if
@@ -225,10 +244,16 @@ fn write(w: &mut EpisodeWriter, s: &StepLog, meta: &EpisodeMeta) -> robot_io::Re
     })
 }
 
-fn open_file(target: &LogTarget, step: &StepLog, counters: &LogCounters) -> Open {
+fn open_file(
+    target: &LogTarget,
+    step: &StepLog,
+    counters: &LogCounters,
+    continues: &mut Option<(u64, Continuation)>,
+) -> Open {
     let episode = step.episode;
     let path = target.path(episode);
     let meta = EpisodeMeta {
+        continues: continues.take_if(|(e, _)| *e == episode).map(|(_, c)| c),
         seed: step.seed.unwrap_or(target.meta.seed),
         instruction: step
             .instruction
@@ -257,12 +282,14 @@ fn run(
     counters: Arc<LogCounters>,
 ) {
     let mut open: Option<Open> = None;
+    let mut continues = None;
     while let Ok(msg) = rx.recv() {
         match msg {
+            Msg::Continues(e, c) => continues = Some((e, c)),
             Msg::Step(step) => {
                 if open.as_ref().map(|o| o.episode) != Some(step.episode) {
                     finish(&mut open, &counters);
-                    open = Some(open_file(&target, &step, &counters));
+                    open = Some(open_file(&target, &step, &counters, &mut continues));
                 }
                 let ok = match open
                     .as_mut()
@@ -341,6 +368,7 @@ mod tests {
             state_dim: 3,
             action_dim: 3,
             action_horizon: 2,
+            continues: None,
         }
     }
 

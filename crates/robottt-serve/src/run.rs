@@ -11,6 +11,7 @@
 //! to other tasks) for up to the budget after every answer; `--spin-us 0` sleeps at
 //! once, as before.
 
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -18,7 +19,7 @@ use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder, ipc};
 use iceoryx2::waitset::WaitSetRunResult;
 use robot_io::clock::Clock;
 use robot_io::guard::ActionGuard;
-use robot_io::log::EpisodeMeta;
+use robot_io::log::{Continuation, EpisodeMeta};
 use robot_io::robot::{ActionLayout, RobotModel};
 use robot_io::service::{
     ActionSender, ControlServer, ObservationReceiver, ServiceNames, cleanup_stale_nodes,
@@ -32,6 +33,7 @@ use crate::error::{Error, Result};
 use crate::logger::{LogTarget, Logger, run_name};
 use crate::openpi::server::{Factory, Server};
 use crate::openpi::{CameraMap, OpenpiConfig, ServerInfo, YAM_READY_POSE, metadata};
+use crate::resume::ResumeWriter;
 use crate::stats::fmt_ns;
 use robot_io::clock::SystemMonotonic;
 
@@ -98,6 +100,7 @@ pub fn load(cfg: &ServeConfig) -> Result<Loaded> {
         state_dim: shape.spec.state_dim,
         action_dim: shape.action_dim as u32,
         action_horizon: shape.horizon as u32,
+        continues: None,
     };
     Ok(Loaded {
         engine,
@@ -108,6 +111,22 @@ pub fn load(cfg: &ServeConfig) -> Result<Loaded> {
 
 /// The iceoryx2 path's daemon over `loaded`, with its log thread.
 pub fn daemon<C: Clock>(cfg: &ServeConfig, loaded: Loaded, clock: C) -> Result<Daemon<C>> {
+    Ok(daemon_and_report(cfg, loaded, clock)?.0)
+}
+
+/// [`daemon`], with crash-resume set up when `cfg.state_dir` is given: the state a killed
+/// daemon left there restored, its episode log recovered in place, the continuation's
+/// file linked to it; returns the lines that say so.
+pub fn daemon_and_report<C: Clock>(
+    cfg: &ServeConfig,
+    loaded: Loaded,
+    clock: C,
+) -> Result<(Daemon<C>, Vec<String>)> {
+    let mut lines = Vec::new();
+    let resume = match &cfg.state_dir {
+        Some(dir) => Some(ResumeWriter::open(cfg, dir)?),
+        None => None,
+    };
     let logger = match &cfg.log_dir {
         Some(dir) => Some(Logger::start(
             LogTarget {
@@ -119,7 +138,47 @@ pub fn daemon<C: Clock>(cfg: &ServeConfig, loaded: Loaded, clock: C) -> Result<D
         )?),
         None => None,
     };
-    Daemon::new(loaded.engine, loaded.guard, clock, cfg.stale_ns, logger)
+    if let (Some(logger), Some((_, Some(prev)))) = (&logger, &resume) {
+        let d = &prev.daemon;
+        if let (Some(dir), Some(name)) = (&cfg.log_dir, &d.log_file) {
+            let crashed = dir.join(name);
+            if crashed.is_file() {
+                lines.push(recover_in_place(&crashed)?);
+            }
+            logger.continues(
+                d.episode,
+                Continuation {
+                    file: name.clone(),
+                    from_step: d.episode_steps,
+                },
+            );
+        }
+    }
+    let mut daemon = Daemon::new(loaded.engine, loaded.guard, clock, cfg.stale_ns, logger)?;
+    if let Some((writer, previous)) = resume {
+        lines.push(daemon.enable_resume(writer, previous)?);
+    }
+    Ok((daemon, lines))
+}
+
+/// Rewrites a killed daemon's episode log as `recover` does (every complete step, a
+/// closing record), through a temporary file renamed over it.
+fn recover_in_place(path: &Path) -> Result<String> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".recovering");
+    let tmp = PathBuf::from(tmp);
+    let report = robot_io::log::recover(path, &tmp).inspect_err(|_| {
+        let _ = std::fs::remove_file(&tmp);
+    })?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::file("replace", path, e))?;
+    Ok(format!(
+        "recovered the killed run's episode log {}: {} steps kept{}",
+        path.display(),
+        report.steps,
+        report
+            .problem
+            .map_or(String::new(), |p| format!(" (it ended early: {p})"))
+    ))
 }
 
 /// Loads the policy (or the null policy), the URDF limits and the log thread.
@@ -308,7 +367,10 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
         Some(o) => Some(openpi_server(cfg, o, &loaded, Arc::clone(report))?),
         None => None,
     };
-    let mut daemon = daemon(cfg, loaded, clock)?;
+    let (mut daemon, resumed) = daemon_and_report(cfg, loaded, clock)?;
+    for line in resumed {
+        report(&line);
+    }
     let cleaned = cleanup_stale_nodes()?;
     if cleaned > 0 {
         report(&format!(
@@ -374,11 +436,15 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
         }
     }
     report(&format!("stopping: {}", stats_line(&mut daemon)));
+    let resume = daemon.resume_summary();
     if let Some(server) = openpi {
         server.stop();
     }
     let logging = daemon.logger().is_some();
     daemon.shutdown()?;
+    if let Some(line) = resume {
+        report(&line);
+    }
     report(if logging {
         "episode log finished; bye"
     } else {

@@ -32,7 +32,8 @@ class Episode:
         instruction: language instruction, constant for the episode.
         camera_names: one name per camera.
         action_chunk: optional float32 ``[T, H, action_dim]``, the chunk a policy produced at t.
-        truncation, stamp_ns, latency_ns: filled in by :func:`robottt.episode_log.read_episode`.
+        truncation, stamp_ns, latency_ns, continues: filled in by
+            :func:`robottt.episode_log.read_episode`.
     """
 
     images: np.ndarray
@@ -58,6 +59,9 @@ class Episode:
     stamp_ns: Optional[np.ndarray] = None
     #: Optional uint64 ``[T]`` policy latency per step in ns (daemon logs).
     latency_ns: Optional[np.ndarray] = None
+    #: A daemon log that continues an earlier file after a crash-resume (docs/serve.md):
+    #: ``{"file": name in the same folder, "from_step": the episode step it starts at}``.
+    continues: Optional[dict] = None
 
     def __post_init__(self) -> None:
         t = len(self.state)

@@ -67,6 +67,7 @@ fn synth(path: &PathBuf, steps: u64, delay_ms: u64) -> robot_io::Result<u64> {
         state_dim: 14,
         action_dim: 14,
         action_horizon: 16,
+        continues: None,
     };
     let mut w = EpisodeWriter::create(path, &meta)?;
     for t in 0..steps {

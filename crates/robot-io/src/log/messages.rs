@@ -3,10 +3,10 @@
 use std::collections::BTreeMap;
 
 use super::limits::{
-    MAX_CAMERA_NAME, MAX_CAMERAS, MAX_DIM, MAX_HORIZON, MAX_IMAGE_SIDE, MAX_STRING,
+    MAX_CAMERA_NAME, MAX_CAMERAS, MAX_DIM, MAX_FILE_NAME, MAX_HORIZON, MAX_IMAGE_SIDE, MAX_STRING,
 };
 use super::proto::{self, Encoder, Fields};
-use super::{EpisodeMeta, FORMAT_VERSION, Outcome, Source, StepFlags};
+use super::{Continuation, EpisodeMeta, FORMAT_VERSION, Outcome, Source, StepFlags};
 use crate::error::{Error, Result};
 
 /// Message and schema encoding of every channel.
@@ -75,6 +75,15 @@ pub(crate) fn validate_meta(m: &EpisodeMeta) -> Result<()> {
     check_len("state_dim", m.state_dim as usize, MAX_DIM)?;
     check_len("action_dim", m.action_dim as usize, MAX_DIM)?;
     check_len("action_horizon", m.action_horizon as usize, MAX_HORIZON)?;
+    if let Some(c) = &m.continues {
+        check_len("continues_file length", c.file.len(), MAX_FILE_NAME)?;
+        if c.file.is_empty() || c.file.contains('/') {
+            return Err(Error::Metadata(format!(
+                "continues_file {:?} must be a file name in the log's folder",
+                c.file
+            )));
+        }
+    }
     if !(m.fps.is_finite() && m.fps > 0.0) {
         return Err(Error::Metadata(format!(
             "fps must be a positive number, got {}",
@@ -133,6 +142,10 @@ pub(crate) fn meta_to_map(
     put("state_dim", m.state_dim.to_string());
     put("action_dim", m.action_dim.to_string());
     put("action_horizon", m.action_horizon.to_string());
+    if let Some(c) = &m.continues {
+        put("continues_file", c.file.clone());
+        put("continues_from_step", c.from_step.to_string());
+    }
     match outcome {
         None => put("complete", "false".into()),
         Some((o, steps)) => {
@@ -194,6 +207,13 @@ pub(crate) fn meta_from_map(map: &BTreeMap<String, String>) -> Result<EpisodeMet
         state_dim: parse(map, "state_dim")?,
         action_dim: parse(map, "action_dim")?,
         action_horizon: parse(map, "action_horizon")?,
+        continues: match map.get("continues_file") {
+            None => None,
+            Some(file) => Some(Continuation {
+                file: file.clone(),
+                from_step: parse(map, "continues_from_step")?,
+            }),
+        },
     };
     validate_meta(&meta)?;
     Ok(meta)
@@ -442,6 +462,7 @@ mod tests {
             state_dim: 14,
             action_dim: 14,
             action_horizon: 16,
+            continues: None,
         }
     }
 
@@ -475,6 +496,34 @@ mod tests {
         let mut bad = map;
         bad.remove("fps");
         assert!(matches!(meta_from_map(&bad), Err(Error::Metadata(s)) if s.contains("fps")));
+    }
+
+    #[test]
+    fn a_continuation_round_trips_and_must_name_a_file_of_the_folder() {
+        let mut m = meta();
+        m.continues = Some(Continuation {
+            file: "r-1-2-ep00000.mcap".into(),
+            from_step: 35,
+        });
+        let map = meta_to_map(&m, None).unwrap();
+        assert_eq!(map["continues_from_step"], "35");
+        assert_eq!(meta_from_map(&map).unwrap(), m);
+        assert!(
+            !meta_to_map(&meta(), None)
+                .unwrap()
+                .contains_key("continues_file")
+        );
+        let mut bad = map.clone();
+        bad.insert("continues_file".into(), "../etc/passwd".into());
+        assert!(
+            meta_from_map(&bad)
+                .unwrap_err()
+                .to_string()
+                .contains("continues_file")
+        );
+        let mut bad = map;
+        bad.remove("continues_from_step");
+        assert!(meta_from_map(&bad).is_err());
     }
 
     #[test]

@@ -57,6 +57,8 @@ pub mod limits {
     pub const MAX_STRING: usize = 64 * 1024;
     /// Longest camera name, in bytes.
     pub const MAX_CAMERA_NAME: usize = 64;
+    /// Longest `continues_file` name, bytes (a Linux file name).
+    pub const MAX_FILE_NAME: usize = 255;
     /// Largest MCAP record (compressed or decompressed chunk) the reader accepts, in bytes.
     pub const MAX_RECORD: usize = 256 * 1024 * 1024;
     /// Largest chunk size the writer may be configured with, in bytes.
@@ -149,6 +151,20 @@ pub struct EpisodeMeta {
     pub action_dim: u32,
     /// Steps per action chunk H on `/action/chunk`; 0 when no chunks are logged.
     pub action_horizon: u32,
+    /// The log this file continues after a daemon restart (`robottt-serve --state-dir`,
+    /// docs/serve.md "Crash-resume"); `None` for a file that starts its episode.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub continues: Option<Continuation>,
+}
+
+/// Where a continued episode's earlier steps are: keys `continues_file` and
+/// `continues_from_step` of the `robottt.episode` record.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Continuation {
+    /// The earlier file's name (in the same folder).
+    pub file: String,
+    /// The episode step this file's first step is (the earlier file holds the steps before).
+    pub from_step: u64,
 }
 
 /// How an episode ended, known only at its end: written by [`EpisodeWriter::finish`]

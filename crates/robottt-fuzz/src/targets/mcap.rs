@@ -51,6 +51,7 @@ fn meta(cams: &[&str], w: u32, h: u32, horizon: u32) -> EpisodeMeta {
         state_dim: 3,
         action_dim: 2,
         action_horizon: horizon,
+        continues: None,
     }
 }
 

@@ -1,0 +1,351 @@
+//! Crash-resume (docs/serve.md "Crash-resume"): everything the next action depends on, in
+//! one file written atomically (write, fsync, rename) every N observations, so that a
+//! daemon killed mid-episode and started again with the same `--state-dir` continues the
+//! episode with the actions an uninterrupted run would have sent over the same
+//! observations.
+//!
+//! ```text
+//! magic b"RTTTRSM\0", version u32 = 1,
+//! header_len u32, header (JSON: identity, the daemon's counters, the guard's last
+//!   command, the noise generator, the episode log's file name),
+//! policy_len u64, policy state (robottt::Policy::state: fast weights, history, steps),
+//! sha256 of every byte before it (32 bytes)
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::config::{PolicyChoice, ServeConfig};
+use crate::error::{Error, Result};
+
+/// The file in the state folder.
+pub const RESUME_FILE: &str = "resume.bin";
+/// Largest resume file read, bytes (the policy state of the largest preset fits).
+pub const MAX_RESUME_BYTES: u64 = 4 << 30;
+
+const MAGIC: &[u8; 8] = b"RTTTRSM\0";
+const VERSION: u32 = 1;
+const MAX_HEADER: usize = 1 << 20;
+
+/// What a resume file belongs to: a restart with anything else is refused, naming both.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Identity {
+    /// The checkpoint's path as given.
+    pub checkpoint: String,
+    /// sha256 of the checkpoint file, hex.
+    pub checkpoint_sha256: String,
+    /// The settings the actions depend on besides the checkpoint (seed, instruction,
+    /// guard bounds, the URDF's sha256), one readable line.
+    pub config: String,
+}
+
+impl Identity {
+    /// The identity of `cfg`'s daemon: hashes the checkpoint and the URDF.
+    pub fn of(cfg: &ServeConfig) -> Result<Self> {
+        let PolicyChoice::Checkpoint(ckpt) = &cfg.policy else {
+            return Err(Error::Config(
+                "--state-dir needs a checkpoint: the null policy has no state to resume".into(),
+            ));
+        };
+        let urdf = sha256_file(&cfg.urdf)?;
+        Ok(Self {
+            checkpoint: ckpt.display().to_string(),
+            checkpoint_sha256: sha256_file(ckpt)?,
+            config: format!(
+                "seed={} instruction={:?} max_velocity={} max_gripper_step={} urdf_sha256={}",
+                cfg.seed,
+                cfg.instruction.as_deref().unwrap_or("<checkpoint's>"),
+                cfg.max_velocity,
+                cfg.max_gripper_step,
+                &urdf[..16],
+            ),
+        })
+    }
+
+    /// `Ok` when `self` (the file's) is `now` (this daemon's); else the refusal, naming both.
+    pub fn check(&self, now: &Identity, file: &Path) -> Result<()> {
+        let short = |h: &str| h.get(..12).unwrap_or(h).to_owned();
+        if self.checkpoint_sha256 != now.checkpoint_sha256 {
+            return Err(Error::Resume(format!(
+                "{} was written for checkpoint {} (sha256 {}…), this daemon serves {} (sha256 \
+                 {}…): start with another --state-dir, or delete the file to start afresh",
+                file.display(),
+                self.checkpoint,
+                short(&self.checkpoint_sha256),
+                now.checkpoint,
+                short(&now.checkpoint_sha256)
+            )));
+        }
+        if self.config != now.config {
+            return Err(Error::Resume(format!(
+                "{} was written with config [{}], this daemon runs with [{}]: start with \
+                 another --state-dir, or delete the file to start afresh",
+                file.display(),
+                self.config,
+                now.config
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The daemon's side of the state: its counters, the guard's last command and the
+/// engine's noise generator and episode seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DaemonState {
+    /// Episode number.
+    pub episode: u64,
+    /// Steps of the episode so far (logged or not).
+    pub episode_steps: u64,
+    /// The last accepted observation sequence number.
+    pub last_seq: Option<u64>,
+    /// The last action header's sequence number.
+    pub action_seq: u64,
+    /// The last applied command (row 0 of the last guarded chunk), as f32 bits.
+    pub last_applied_bits: Option<Vec<u32>>,
+    /// The episode's noise seed.
+    pub episode_seed: u64,
+    /// The noise generator: splitmix64 word and the spare normal's f64 bits.
+    pub noise_bits: u64,
+    /// See `noise_bits`.
+    pub noise_spare_bits: Option<u64>,
+    /// The episode log being written (file name in the log folder), if logging.
+    pub log_file: Option<String>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    identity: Identity,
+    daemon: DaemonState,
+}
+
+/// One resume file's contents.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResumeState {
+    /// What it belongs to.
+    pub identity: Identity,
+    /// The daemon's counters and generators.
+    pub daemon: DaemonState,
+    /// `robottt::Policy::state` bytes.
+    pub policy: Vec<u8>,
+}
+
+impl ResumeState {
+    /// The file's bytes (see the module docs).
+    pub fn encode(&self) -> Result<Vec<u8>> {
+        let header = serde_json::to_vec(&Header {
+            identity: self.identity.clone(),
+            daemon: self.daemon.clone(),
+        })
+        .map_err(|e| Error::Resume(format!("encoding the header: {e}")))?;
+        let mut out = Vec::with_capacity(60 + header.len() + self.policy.len());
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&VERSION.to_le_bytes());
+        out.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        out.extend_from_slice(&header);
+        out.extend_from_slice(&(self.policy.len() as u64).to_le_bytes());
+        out.extend_from_slice(&self.policy);
+        let digest = Sha256::digest(&out);
+        out.extend_from_slice(&digest);
+        Ok(out)
+    }
+
+    /// Parses [`ResumeState::encode`]'s bytes; anything else is an error naming what.
+    pub fn decode(bytes: &[u8]) -> Result<Self> {
+        let bad = |what: &str| Error::Resume(format!("not a valid resume file: {what}"));
+        if bytes.len() < 8 + 4 + 4 + 8 + 32 || &bytes[..8] != MAGIC {
+            return Err(bad("bad magic or too short"));
+        }
+        let (body, digest) = bytes.split_at(bytes.len() - 32);
+        if Sha256::digest(body).as_slice() != digest {
+            return Err(bad("its sha256 does not match (damaged)"));
+        }
+        let u32_at =
+            |at: usize| u32::from_le_bytes([body[at], body[at + 1], body[at + 2], body[at + 3]]);
+        let version = u32_at(8);
+        if version != VERSION {
+            return Err(bad(&format!(
+                "version {version}, this daemon reads {VERSION}"
+            )));
+        }
+        let hlen = u32_at(12) as usize;
+        if hlen > MAX_HEADER || 16 + hlen + 8 > body.len() {
+            return Err(bad("header length out of bounds"));
+        }
+        let header: Header = serde_json::from_slice(&body[16..16 + hlen])
+            .map_err(|e| bad(&format!("header: {e}")))?;
+        let at = 16 + hlen;
+        let mut len = [0u8; 8];
+        len.copy_from_slice(&body[at..at + 8]);
+        let plen = u64::from_le_bytes(len);
+        if plen != (body.len() - at - 8) as u64 {
+            return Err(bad("policy state length does not match the file"));
+        }
+        Ok(Self {
+            identity: header.identity,
+            daemon: header.daemon,
+            policy: body[at + 8..].to_vec(),
+        })
+    }
+}
+
+/// The state folder of a run: where the file goes, how often, and what it cost.
+#[derive(Debug)]
+pub struct ResumeWriter {
+    /// `DIR/resume.bin`.
+    pub path: PathBuf,
+    /// This daemon's identity (written into every file).
+    pub identity: Identity,
+    /// Observations between writes.
+    pub every: u64,
+    /// Observations since the last write.
+    pub since: u64,
+    /// Files written.
+    pub writes: u64,
+    /// Writes that failed (serving goes on; see the report).
+    pub errors: u64,
+    /// Wall time of all writes, ns, and the longest one.
+    pub total_ns: u64,
+    /// See `total_ns`.
+    pub max_ns: u64,
+    /// Bytes of the last file.
+    pub bytes: usize,
+}
+
+impl ResumeWriter {
+    /// The writer of `cfg`'s state folder (created), and the state found there, if any
+    /// (checked against this daemon's identity).
+    pub fn open(cfg: &ServeConfig, dir: &Path) -> Result<(Self, Option<ResumeState>)> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::file("create state dir", dir, e))?;
+        let identity = Identity::of(cfg)?;
+        let path = dir.join(RESUME_FILE);
+        let previous = if path.is_file() {
+            let bytes = crate::daemon::read_bounded(&path, MAX_RESUME_BYTES)?;
+            let st = ResumeState::decode(&bytes).map_err(|e| match e {
+                Error::Resume(m) => Error::Resume(format!("{}: {m}", path.display())),
+                other => other,
+            })?;
+            st.identity.check(&identity, &path)?;
+            Some(st)
+        } else {
+            None
+        };
+        let w = Self {
+            path,
+            identity,
+            every: cfg.state_every.max(1),
+            since: 0,
+            writes: 0,
+            errors: 0,
+            total_ns: 0,
+            max_ns: 0,
+            bytes: 0,
+        };
+        Ok((w, previous))
+    }
+
+    /// The summary line of the writes so far.
+    pub fn summary(&self) -> String {
+        let mean = self.total_ns.checked_div(self.writes).unwrap_or(0);
+        format!(
+            "resume file {}: {} writes of {} bytes, mean {} µs, max {} µs, {} failed",
+            self.path.display(),
+            self.writes,
+            self.bytes,
+            mean / 1_000,
+            self.max_ns / 1_000,
+            self.errors
+        )
+    }
+}
+
+fn sha256_file(path: &Path) -> Result<String> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| Error::file("read", path, e))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(|e| Error::file("read", path, e))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state() -> ResumeState {
+        ResumeState {
+            identity: Identity {
+                checkpoint: "a.safetensors".into(),
+                checkpoint_sha256: "ab".repeat(32),
+                config: "seed=0".into(),
+            },
+            daemon: DaemonState {
+                episode: 3,
+                episode_steps: 41,
+                last_seq: Some(41),
+                action_seq: 120,
+                last_applied_bits: Some(vec![0.25f32.to_bits(), (-1.5f32).to_bits()]),
+                episode_seed: 7,
+                noise_bits: u64::MAX - 5,
+                noise_spare_bits: Some((-0.3f64).to_bits()),
+                log_file: Some("r-1-2-ep00003.mcap".into()),
+            },
+            policy: (0..=255u8).collect(),
+        }
+    }
+
+    #[test]
+    fn round_trip_and_every_damage_is_refused() {
+        let s = state();
+        let bytes = s.encode().unwrap();
+        assert_eq!(ResumeState::decode(&bytes).unwrap(), s);
+        // Every truncation and every single bit flip is refused, none panics.
+        for n in 0..bytes.len() {
+            assert!(
+                ResumeState::decode(&bytes[..n]).is_err(),
+                "truncated at {n}"
+            );
+        }
+        for i in (0..bytes.len()).step_by(7) {
+            let mut b = bytes.clone();
+            b[i] ^= 0x10;
+            assert!(ResumeState::decode(&b).is_err(), "flip at {i}");
+        }
+    }
+
+    #[test]
+    fn another_checkpoint_or_config_is_refused_naming_both() {
+        let a = state().identity;
+        let mut b = a.clone();
+        b.checkpoint = "b.safetensors".into();
+        b.checkpoint_sha256 = "cd".repeat(32);
+        let e = a
+            .check(&b, Path::new("s/resume.bin"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("a.safetensors") && e.contains("b.safetensors"),
+            "{e}"
+        );
+        assert!(
+            e.contains("abababababab") && e.contains("cdcdcdcdcdcd"),
+            "{e}"
+        );
+        let mut c = a.clone();
+        c.config = "seed=1".into();
+        let e = a
+            .check(&c, Path::new("s/resume.bin"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("[seed=0]") && e.contains("[seed=1]"), "{e}");
+        a.check(&a.clone(), Path::new("x")).unwrap();
+    }
+}
