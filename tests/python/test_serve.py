@@ -11,6 +11,7 @@ and daemon.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -632,13 +633,16 @@ def test_crash_resume_continues_the_episode_bit_identically(serve_bin, ckpt, tmp
 
     d2 = Daemon(serve_bin, robot, *args)
     line = d2.wait_for("resumed from", 5)
-    assert "episode 0 at step 35" in line, line
+    # The file is written by a thread after each answer: it holds step 35, or one a
+    # little older if the kill came first; the client resends from the step it names.
+    n = int(re.search(r"episode 0 at step (\d+)", line)[1])
+    assert 25 <= n <= 35, line
     with rc.RobotClient(robot, timeout=10) as client:
-        after = [client.step(o) for o in obs[35:]]
+        after = [client.step(o) for o in obs[n:]]
     assert d2.stop() == 0, "\n".join(d2.lines)
-    for t, (a, b) in enumerate(zip(after, ref[35:]), start=35):
+    for t, (a, b) in enumerate(zip(after, ref[n:]), start=n):
         np.testing.assert_array_equal(a, b, err_msg=f"step {t}")
-    summary = next(x for x in d2.lines if x.startswith("resume file") or "writes of" in x)
+    summary = next(x for x in d2.lines if "writes of" in x)
     assert "0 failed" in summary, summary
 
     first = episode_log.read_episode(crashed, allow_truncated=False)
@@ -646,9 +650,9 @@ def test_crash_resume_continues_the_episode_bit_identically(serve_bin, ckpt, tmp
     assert 35 - 30 <= len(first) <= 35 and first.continues is None
     (cont,) = [f for f in log_dir.glob("*.mcap") if f != crashed]
     second = episode_log.read_episode(cont, allow_truncated=False)
-    assert second.continues == {"file": crashed.name, "from_step": 35}
-    assert len(second) == 25
-    np.testing.assert_array_equal(second.state, np.stack([o["state"] for o in obs[35:]]))
+    assert second.continues == {"file": crashed.name, "from_step": n}
+    assert len(second) == 60 - n
+    np.testing.assert_array_equal(second.state, np.stack([o["state"] for o in obs[n:]]))
 
 
 def test_crash_resume_refuses_another_checkpoint_naming_both(serve_bin, ckpt, tmp_path):

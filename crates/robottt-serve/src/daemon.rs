@@ -124,9 +124,15 @@ impl<C: Clock> Daemon<C> {
         self.logger.as_ref()
     }
 
-    /// The latest policy, publish or control error, taken by whoever reports it.
+    /// The latest policy, publish, control or resume-file error, taken by whoever
+    /// reports it.
     pub fn take_error(&mut self) -> Option<String> {
-        self.last_error.take()
+        self.last_error.take().or_else(|| {
+            self.resume
+                .as_ref()
+                .and_then(ResumeWriter::take_error)
+                .map(|e| format!("crash-resume file: {e}"))
+        })
     }
 
     /// The instruction of the steps.
@@ -457,7 +463,8 @@ impl<C: Clock> Daemon<C> {
                     )));
                 }
                 format!(
-                    "resumed from {}: episode {} at step {} (last observation seq {}),                      context {} steps",
+                    "resumed from {}: episode {} at step {} (last observation seq {}), \
+                     context {} steps",
                     writer.path.display(),
                     d.episode,
                     d.episode_steps,
@@ -469,11 +476,6 @@ impl<C: Clock> Daemon<C> {
         self.resume = Some(writer);
         self.write_resume();
         Ok(line)
-    }
-
-    /// The crash-resume writer's summary, if on.
-    pub fn resume_summary(&self) -> Option<String> {
-        self.resume.as_ref().map(ResumeWriter::summary)
     }
 
     fn resume_state(&self, identity: crate::resume::Identity) -> Result<ResumeState> {
@@ -506,35 +508,30 @@ impl<C: Clock> Daemon<C> {
         })
     }
 
-    /// Writes the resume file now; a failure is counted and reported, never fatal (the
-    /// robot is served either way).
+    /// Hands the current state to the resume writer (a copy of the policy's state; the
+    /// thread writes it). A failure is reported, never fatal: the robot is served either
+    /// way.
     fn write_resume(&mut self) {
         let Some(identity) = self.resume.as_ref().map(|r| r.identity.clone()) else {
             return;
         };
-        let t0 = std::time::Instant::now();
-        let result = self
-            .resume_state(identity)
-            .and_then(|st| st.encode())
-            .and_then(|bytes| {
-                let path = &self.resume.as_ref().expect("resume on").path;
-                write_atomic(path, &bytes).map(|()| bytes.len())
-            });
-        let ns = t0.elapsed().as_nanos() as u64;
-        let r = self.resume.as_mut().expect("resume on");
-        r.since = 0;
-        match result {
-            Ok(n) => {
-                r.writes += 1;
-                r.bytes = n;
-                r.total_ns += ns;
-                r.max_ns = r.max_ns.max(ns);
+        match self.resume_state(identity) {
+            Ok(st) => {
+                if let Some(r) = &mut self.resume {
+                    r.submit(st);
+                }
             }
-            Err(e) => {
-                r.errors += 1;
-                self.last_error = Some(format!("crash-resume file: {e}"));
-            }
+            Err(e) => self.last_error = Some(format!("crash-resume file: {e}")),
         }
+    }
+
+    /// Writes the last state and waits for it, stops the writer; its summary line.
+    pub fn finish_resume(&mut self) -> Option<String> {
+        self.resume.as_ref()?;
+        self.write_resume();
+        let r = self.resume.take()?;
+        r.flush();
+        Some(r.summary())
     }
 
     fn control(&mut self, req: &ControlRequest) -> Result<String> {
@@ -646,9 +643,7 @@ impl<C: Clock> Daemon<C> {
     /// Writes the resume file (if on), finishes the log (outcome unknown) and stops its
     /// thread.
     pub fn shutdown(mut self) -> Result<()> {
-        if self.resume.is_some() {
-            self.write_resume();
-        }
+        self.finish_resume();
         match self.logger.take() {
             Some(l) => l.shutdown(),
             None => Ok(()),

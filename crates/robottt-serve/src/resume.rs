@@ -13,6 +13,8 @@
 //! ```
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -191,8 +193,45 @@ impl ResumeState {
     }
 }
 
-/// The state folder of a run: where the file goes, how often, and what it cost.
-#[derive(Debug)]
+/// What the writes have cost so far (crash-resume's price, docs/serve.md).
+#[derive(Debug, Clone, Default)]
+pub struct WriteStats {
+    /// Files written.
+    pub writes: u64,
+    /// Writes that failed (serving goes on; see the report).
+    pub errors: u64,
+    /// States replaced by a newer one before the writer got to them.
+    pub superseded: u64,
+    /// Wall time of all writes (encode, write, fsync, rename), ns.
+    pub total_ns: u64,
+    /// The longest write, ns.
+    pub max_ns: u64,
+    /// Bytes of the last file.
+    pub bytes: usize,
+    /// The latest failure, taken by whoever reports it.
+    pub error: Option<String>,
+}
+
+#[derive(Default)]
+struct Slot {
+    next: Option<ResumeState>,
+    busy: bool,
+    stop: bool,
+}
+
+#[derive(Default)]
+struct Shared {
+    slot: Mutex<Slot>,
+    wake: Condvar,
+    stats: Mutex<WriteStats>,
+}
+
+/// The state folder of a run: where the file goes, how often, and its writer thread.
+///
+/// The serving loop hands over each state ([`ResumeWriter::submit`]: the policy's state
+/// copied, nothing else) and goes on; the thread encodes, writes, fsyncs and renames. A
+/// state handed over while the previous one is still being written waits in one slot,
+/// where a newer state replaces it (counted): the file is always a whole, recent state.
 pub struct ResumeWriter {
     /// `DIR/resume.bin`.
     pub path: PathBuf,
@@ -202,21 +241,22 @@ pub struct ResumeWriter {
     pub every: u64,
     /// Observations since the last write.
     pub since: u64,
-    /// Files written.
-    pub writes: u64,
-    /// Writes that failed (serving goes on; see the report).
-    pub errors: u64,
-    /// Wall time of all writes, ns, and the longest one.
-    pub total_ns: u64,
-    /// See `total_ns`.
-    pub max_ns: u64,
-    /// Bytes of the last file.
-    pub bytes: usize,
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for ResumeWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ResumeWriter")
+            .field("path", &self.path)
+            .field("every", &self.every)
+            .finish_non_exhaustive()
+    }
 }
 
 impl ResumeWriter {
-    /// The writer of `cfg`'s state folder (created), and the state found there, if any
-    /// (checked against this daemon's identity).
+    /// The writer of `cfg`'s state folder (created; its thread started), and the state
+    /// found there, if any (checked against this daemon's identity).
     pub fn open(cfg: &ServeConfig, dir: &Path) -> Result<(Self, Option<ResumeState>)> {
         std::fs::create_dir_all(dir).map_err(|e| Error::file("create state dir", dir, e))?;
         let identity = Identity::of(cfg)?;
@@ -232,32 +272,133 @@ impl ResumeWriter {
         } else {
             None
         };
-        let w = Self {
+        Ok((Self::start(path, identity, cfg.state_every)?, previous))
+    }
+
+    /// A writer of `path` with its thread.
+    pub fn start(path: PathBuf, identity: Identity, every: u64) -> Result<Self> {
+        let shared = Arc::new(Shared::default());
+        let (s, p) = (Arc::clone(&shared), path.clone());
+        let thread = std::thread::Builder::new()
+            .name("robottt-resume".into())
+            .spawn(move || write_loop(&s, &p))
+            .map_err(|e| Error::Resume(format!("cannot start the writer thread: {e}")))?;
+        Ok(Self {
             path,
             identity,
-            every: cfg.state_every.max(1),
+            every: every.max(1),
             since: 0,
-            writes: 0,
-            errors: 0,
-            total_ns: 0,
-            max_ns: 0,
-            bytes: 0,
-        };
-        Ok((w, previous))
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// Hands `state` to the writer thread (never waits for a write).
+    pub fn submit(&mut self, state: ResumeState) {
+        self.since = 0;
+        let mut slot = lock(&self.shared.slot);
+        if slot.next.replace(state).is_some() {
+            lock(&self.shared.stats).superseded += 1;
+        }
+        drop(slot);
+        self.shared.wake.notify_all();
+    }
+
+    /// Waits until every state handed over is written (or failed).
+    pub fn flush(&self) {
+        let mut slot = lock(&self.shared.slot);
+        while slot.next.is_some() || slot.busy {
+            slot = self
+                .shared
+                .wake
+                .wait(slot)
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+    }
+
+    /// The latest write failure, once.
+    pub fn take_error(&self) -> Option<String> {
+        lock(&self.shared.stats).error.take()
+    }
+
+    /// The writes so far.
+    pub fn stats(&self) -> WriteStats {
+        lock(&self.shared.stats).clone()
     }
 
     /// The summary line of the writes so far.
     pub fn summary(&self) -> String {
-        let mean = self.total_ns.checked_div(self.writes).unwrap_or(0);
+        let s = self.stats();
+        let mean = s.total_ns.checked_div(s.writes).unwrap_or(0);
         format!(
-            "resume file {}: {} writes of {} bytes, mean {} µs, max {} µs, {} failed",
+            "resume file {}: {} writes of {} bytes, mean {} µs, max {} µs, {} superseded, {} \
+             failed",
             self.path.display(),
-            self.writes,
-            self.bytes,
+            s.writes,
+            s.bytes,
             mean / 1_000,
-            self.max_ns / 1_000,
-            self.errors
+            s.max_ns / 1_000,
+            s.superseded,
+            s.errors
         )
+    }
+}
+
+impl Drop for ResumeWriter {
+    /// Writes what was handed over, then stops the thread.
+    fn drop(&mut self) {
+        lock(&self.shared.slot).stop = true;
+        self.shared.wake.notify_all();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+fn write_loop(shared: &Shared, path: &Path) {
+    loop {
+        let state = {
+            let mut slot = lock(&shared.slot);
+            while slot.next.is_none() && !slot.stop {
+                slot = shared
+                    .wake
+                    .wait(slot)
+                    .unwrap_or_else(std::sync::PoisonError::into_inner);
+            }
+            match slot.next.take() {
+                Some(st) => {
+                    slot.busy = true;
+                    st
+                }
+                None => return,
+            }
+        };
+        let t0 = std::time::Instant::now();
+        let result = state
+            .encode()
+            .and_then(|b| crate::daemon::write_atomic(path, &b).map(|()| b.len()));
+        let ns = t0.elapsed().as_nanos() as u64;
+        {
+            let mut s = lock(&shared.stats);
+            match result {
+                Ok(n) => {
+                    s.writes += 1;
+                    s.bytes = n;
+                    s.total_ns += ns;
+                    s.max_ns = s.max_ns.max(ns);
+                }
+                Err(e) => {
+                    s.errors += 1;
+                    s.error = Some(e.to_string());
+                }
+            }
+        }
+        lock(&shared.slot).busy = false;
+        shared.wake.notify_all();
     }
 }
 
@@ -347,5 +488,33 @@ mod tests {
             .to_string();
         assert!(e.contains("[seed=0]") && e.contains("[seed=1]"), "{e}");
         a.check(&a.clone(), Path::new("x")).unwrap();
+    }
+
+    #[test]
+    fn the_writer_thread_writes_the_latest_state_whole() {
+        let dir = std::env::temp_dir().join(format!("robottt-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(RESUME_FILE);
+        let mut w = ResumeWriter::start(path.clone(), state().identity, 1).unwrap();
+        let mut last = state();
+        for step in 0..50 {
+            last.daemon.episode_steps = step;
+            w.submit(last.clone());
+        }
+        w.flush();
+        let got = ResumeState::decode(&std::fs::read(&path).unwrap()).unwrap();
+        assert_eq!(got, last, "the last state handed over is the one on disk");
+        let s = w.stats();
+        assert_eq!(s.writes + s.superseded, 50);
+        assert_eq!(s.errors, 0);
+        assert!(w.summary().contains("0 failed"));
+        // A folder that vanished: the failure is counted and reported, nothing panics.
+        drop(w);
+        std::fs::remove_dir_all(&dir).unwrap();
+        let mut w = ResumeWriter::start(path, state().identity, 1).unwrap();
+        w.submit(state());
+        w.flush();
+        assert_eq!(w.stats().errors, 1);
+        assert!(w.take_error().unwrap().contains("resume.bin"));
     }
 }

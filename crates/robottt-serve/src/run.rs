@@ -436,7 +436,7 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
         }
     }
     report(&format!("stopping: {}", stats_line(&mut daemon)));
-    let resume = daemon.resume_summary();
+    let resume = daemon.finish_resume();
     if let Some(server) = openpi {
         server.stop();
     }
