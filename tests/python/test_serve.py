@@ -696,6 +696,60 @@ def test_crash_resume_refuses_another_checkpoint_naming_both(serve_bin, ckpt, tm
     assert f.read_bytes() == bytes(data)
 
 
+def test_a_full_log_disk_drops_and_counts_and_logging_resumes(serve_bin, ckpt, tmp_path):
+    """The log folder on a 4 MiB tmpfs, filled up mid-episode: every observation is still
+    answered, the lost records are counted, and once space returns the episode goes on
+    in a `-part1` file linked to the first (docs/serve.md "Logging")."""
+    path, cfg = ckpt
+    mnt = tmp_path / "small-disk"
+    mnt.mkdir()
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, f"cannot mount a tmpfs (this test needs root): {r.stderr}"
+    try:
+        log_dir = mnt / "logs"
+        d = Daemon(serve_bin, robot_name("full"), *serve_args(path, log_dir))
+        rng = np.random.default_rng(31)
+        answered = 0
+        with rc.RobotClient(d.robot, timeout=10) as client:
+            for t in range(45):
+                assert client.step(observation(cfg, rng, t)) is not None
+                answered += 1
+            filler = mnt / "filler"
+            with open(filler, "wb") as f:
+                with pytest.raises(OSError):
+                    while True:
+                        f.write(b"\0" * (1 << 16))
+                        f.flush()
+            for t in range(45, 150):
+                assert client.step(observation(cfg, rng, t)) is not None
+                answered += 1
+            full = client.stats()
+            filler.unlink()
+            for t in range(150, 260):
+                assert client.step(observation(cfg, rng, t)) is not None
+                answered += 1
+            after = client.stats()
+        assert d.stop() == 0, "\n".join(d.lines)
+        assert answered == 260
+        assert full["log_dropped"] > 0, full
+        assert after["log_written"] > full["log_written"], (full, after)
+        assert any("episode log:" in x and "dropped" in x for x in d.lines), "\n".join(d.lines)
+        first, part = sorted(log_dir.glob("*.mcap"), key=lambda p: "-part" in p.name)
+        assert "-part1" in part.name, [p.name for p in log_dir.iterdir()]
+        a = episode_log.read_episode(first)
+        b = episode_log.read_episode(part, allow_truncated=False)
+        assert b.continues["file"] == first.name
+        assert 45 <= b.continues["from_step"] <= 150 + 30, b.continues
+        assert len(b) == 260 - b.continues["from_step"]
+        assert 30 <= len(a) <= b.continues["from_step"]
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
 def test_sigint_finishes_the_log(serve_bin, ckpt, tmp_path):
     path, cfg = ckpt
     d, log_dir = start(serve_bin, path, tmp_path, "int")

@@ -7,7 +7,7 @@
 //! Image buffers go back to the serving loop through a second channel, so a steady
 //! stream of steps allocates nothing.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
@@ -64,6 +64,8 @@ pub struct LogCounters {
     pub dropped: AtomicU64,
     /// Episode files finished.
     pub files_finished: AtomicU64,
+    /// Files started again after a failed write (`-partN`, a full disk).
+    pub reopened: AtomicU64,
     /// The latest error, taken by whoever reports it.
     pub last_error: Mutex<Option<String>>,
 }
@@ -105,6 +107,12 @@ impl LogTarget {
     /// The file of episode `episode`.
     pub fn path(&self, episode: u64) -> PathBuf {
         self.dir.join(format!("{}-ep{episode:05}.mcap", self.run))
+    }
+
+    /// The file of episode `episode` after `part` failed writes (`part` ≥ 1).
+    pub fn part_path(&self, episode: u64, part: u32) -> PathBuf {
+        self.dir
+            .join(format!("{}-ep{episode:05}-part{part}.mcap", self.run))
     }
 }
 
@@ -153,7 +161,7 @@ impl Logger {
         }
     }
 
-    /// The file episode `episode` is (or will be) logged to.
+    /// The file episode `episode` is (or will be) logged to first.
     pub fn episode_path(&self, episode: u64) -> PathBuf {
         self.target.path(episode)
     }
@@ -196,6 +204,14 @@ struct Open {
     episode: u64,
     path: PathBuf,
     writer: Option<EpisodeWriter>,
+    /// Steps of this episode received so far (written or dropped).
+    steps: u64,
+    /// Files of this episode started after the first (after a write failed).
+    part: u32,
+    /// The last file of this episode that was created (the next part links to it).
+    last_file: Option<String>,
+    /// Without a writer: the step at which to try a new file (once a second of steps).
+    retry_at: u64,
 }
 
 fn finish(open: &mut Option<Open>, counters: &LogCounters) {
@@ -252,8 +268,34 @@ fn open_file(
 ) -> Open {
     let episode = step.episode;
     let path = target.path(episode);
+    let link = continues.take_if(|(e, _)| *e == episode).map(|(_, c)| c);
+    let writer = create(target, &path, step, link, counters);
+    Open {
+        episode,
+        last_file: writer.as_ref().map(|_| file_name(&path)),
+        path,
+        writer,
+        steps: 0,
+        part: 0,
+        retry_at: 0,
+    }
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+fn create(
+    target: &LogTarget,
+    path: &Path,
+    step: &StepLog,
+    continues: Option<Continuation>,
+    counters: &LogCounters,
+) -> Option<EpisodeWriter> {
     let meta = EpisodeMeta {
-        continues: continues.take_if(|(e, _)| *e == episode).map(|(_, c)| c),
+        continues,
         seed: step.seed.unwrap_or(target.meta.seed),
         instruction: step
             .instruction
@@ -261,17 +303,39 @@ fn open_file(
             .unwrap_or_else(|| target.meta.instruction.clone()),
         ..target.meta.clone()
     };
-    let writer = match EpisodeWriter::create(&path, &meta) {
+    match EpisodeWriter::create(path, &meta) {
         Ok(w) => Some(w),
         Err(e) => {
             counters.error(format!("cannot start episode log {}: {e}", path.display()));
             None
         }
-    };
-    Open {
-        episode,
-        path,
-        writer,
+    }
+}
+
+/// After a failed write (a full disk): the episode goes on in a new file, `-partN`,
+/// linked to the last one, tried once a second of steps until it can be created; the
+/// failed file keeps what it flushed before (docs/serve.md "Logging").
+fn retry(o: &mut Open, target: &LogTarget, step: &StepLog, counters: &LogCounters) {
+    if o.writer.is_some() || o.steps < o.retry_at {
+        return;
+    }
+    let path = target.part_path(o.episode, o.part + 1);
+    let link = o.last_file.clone().map(|file| Continuation {
+        file,
+        from_step: o.steps,
+    });
+    match create(target, &path, step, link, counters) {
+        Some(w) => {
+            o.writer = Some(w);
+            o.part += 1;
+            o.last_file = Some(file_name(&path));
+            o.path = path;
+            counters.reopened.fetch_add(1, Ordering::Relaxed);
+        }
+        None => {
+            let _ = std::fs::remove_file(&path);
+            o.retry_at = o.steps + target.meta.fps.max(1.0) as u64;
+        }
     }
 }
 
@@ -291,19 +355,22 @@ fn run(
                     finish(&mut open, &counters);
                     open = Some(open_file(&target, &step, &counters, &mut continues));
                 }
-                let ok = match open
-                    .as_mut()
-                    .and_then(|o| o.writer.as_mut().map(|w| (w, &o.path)))
-                {
-                    Some((w, path)) => match write(w, &step, &target.meta) {
+                let o = open.as_mut().expect("opened above");
+                retry(o, &target, &step, &counters);
+                let ok = match o.writer.as_mut() {
+                    Some(w) => match write(w, &step, &target.meta) {
                         Ok(()) => true,
                         Err(e) => {
-                            counters.error(format!("writing {}: {e}", path.display()));
+                            counters.error(format!("writing {}: {e}", o.path.display()));
+                            // Its buffered chunk is lost; what it flushed stays readable.
+                            o.writer = None;
+                            o.retry_at = o.steps + 1;
                             false
                         }
                     },
                     None => false,
                 };
+                o.steps += 1;
                 if ok {
                     counters.written.fetch_add(1, Ordering::Relaxed);
                 } else {
