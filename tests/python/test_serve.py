@@ -15,6 +15,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -748,6 +749,51 @@ def test_a_full_log_disk_drops_and_counts_and_logging_resumes(serve_bin, ckpt, t
         assert 30 <= len(a) <= b.continues["from_step"]
     finally:
         subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_a_client_that_dies_mid_episode_gets_its_log_closed_and_the_next_is_served(
+    serve_bin, ckpt, tmp_path
+):
+    """A client process killed mid-episode (its iceoryx2 node dead): after --idle-end-s
+    of silence the daemon finishes that episode's log (outcome unknown), and a new
+    client's episode goes to the next file."""
+    path, cfg = ckpt
+    log_dir = tmp_path / "logs"
+    d = Daemon(serve_bin, robot_name("dead"), *serve_args(path, log_dir, "--idle-end-s", "1"))
+    code = f"""
+import sys, numpy as np
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from test_serve import observation, PolicyConfig, SHRINK
+from robottt import client as rc
+cfg = PolicyConfig.preset("tiny", **SHRINK)
+rng = np.random.default_rng(5)
+with rc.RobotClient({d.robot!r}, timeout=10) as c:
+    for t in range(12):
+        c.step(observation(cfg, rng, t))
+    print("stepped", flush=True)
+    import time; time.sleep(60)
+"""
+    child = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT
+    )
+    try:
+        assert child.stdout.readline().strip() == "stepped"
+    finally:
+        child.kill()
+        child.wait(10)
+        child.stdout.close()
+    d.wait_for("episode 0 ended after 12 steps", 10)
+    (first,) = log_dir.glob("*.mcap")
+    ep = episode_log.read_episode(first, allow_truncated=False)
+    assert len(ep) == 12 and ep.success is None
+    rng = np.random.default_rng(6)
+    with rc.RobotClient(d.robot, timeout=10) as client:
+        for t in range(5):
+            assert client.step(observation(cfg, rng, t)) is not None
+    assert d.stop() == 0, "\n".join(d.lines)
+    files = sorted(log_dir.glob("*.mcap"))
+    assert len(files) == 2 and "ep00001" in files[1].name, files
+    assert len(episode_log.read_episode(files[1], allow_truncated=False)) == 5
 
 
 def test_sigint_finishes_the_log(serve_bin, ckpt, tmp_path):

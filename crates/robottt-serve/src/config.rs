@@ -77,6 +77,10 @@ pub struct Cli {
     /// [default: 200].
     #[arg(long, value_name = "N")]
     pub stale_ms: Option<u64>,
+    /// End the episode (its log finished, outcome unknown) when no observation came for
+    /// N seconds: a client that died mid-episode; 0 = never [default: 0].
+    #[arg(long, value_name = "N")]
+    pub idle_end_s: Option<f64>,
     /// Print a stats line to stderr every N seconds; 0 = never [default: 10].
     #[arg(long, value_name = "N")]
     pub stats_every_s: Option<f64>,
@@ -150,6 +154,7 @@ pub struct FileConfig {
     max_gripper_step: Option<f64>,
     stale_ms: Option<u64>,
     stats_every_s: Option<f64>,
+    idle_end_s: Option<f64>,
     seed: Option<u64>,
     instruction: Option<String>,
     task: Option<String>,
@@ -210,6 +215,8 @@ pub struct ServeConfig {
     pub stale_ns: Option<u64>,
     /// Stats period, s; `None` = no stats line.
     pub stats_every_s: Option<f64>,
+    /// Silence after which an episode is ended, ns; `None` = never.
+    pub idle_end_ns: Option<u64>,
     /// Noise seed.
     pub seed: u64,
     /// Instruction override.
@@ -330,6 +337,12 @@ impl ServeConfig {
             pick!(max_gripper_step).unwrap_or(DEFAULT_MAX_GRIPPER_STEP),
         )?;
         let stale_ms = pick!(stale_ms).unwrap_or(DEFAULT_STALE_MS);
+        let idle = pick!(idle_end_s).unwrap_or(0.0);
+        if !idle.is_finite() || !(0.0..=86_400.0).contains(&idle) {
+            return Err(Error::Config(format!(
+                "idle_end_s must be between 0 and 86400 (s), got {idle}"
+            )));
+        }
         let stats = pick!(stats_every_s).unwrap_or(DEFAULT_STATS_EVERY_S);
         if !stats.is_finite() || stats < 0.0 {
             return Err(Error::Config(format!(
@@ -362,6 +375,7 @@ impl ServeConfig {
             max_gripper_step,
             stale_ns: (stale_ms > 0).then(|| stale_ms.saturating_mul(1_000_000)),
             stats_every_s: (stats > 0.0).then_some(stats),
+            idle_end_ns: (idle > 0.0).then_some((idle * 1e9) as u64),
             seed: pick!(seed).unwrap_or(0),
             instruction: pick!(instruction),
             task: pick!(task).unwrap_or_else(|| "serve".into()),
@@ -482,6 +496,8 @@ mod tests {
         assert!(err(&["--policy", "null", "--fps=inf"]).contains("fps"));
         assert!(err(&["--policy", "null", "--log-queue=0"]).contains("log_queue"));
         assert!(err(&["--policy", "null", "--state-every=0"]).contains("state_every"));
+        assert!(err(&["--policy", "null", "--idle-end-s=-1"]).contains("idle_end_s"));
+        assert!(err(&["--policy", "null", "--idle-end-s=nan"]).contains("idle_end_s"));
         assert!(err(&["--policy", "null", "--log-queue=4097"]).contains("log_queue"));
         assert!(err(&["--policy", "null", "--robot", "a/b"]).contains("robot name"));
         assert!(err(&["--policy", "null", "--null-cameras", "0"]).contains("null_cameras"));

@@ -200,6 +200,27 @@ impl<C: Clock> Daemon<C> {
         Some(target)
     }
 
+    /// Steps of the current episode so far.
+    pub fn episode_steps(&self) -> u64 {
+        self.episode_steps
+    }
+
+    /// Ends the current episode because its client went silent (`--idle-end-s`): its log
+    /// file is finished (outcome unknown) and the next observation starts the next
+    /// episode's file. Returns the ended episode's number and steps, if it had any.
+    pub fn end_idle_episode(&mut self) -> Option<(u64, u64)> {
+        if self.episode_steps == 0 {
+            return None;
+        }
+        let ended = (self.episode, self.episode_steps);
+        self.new_episode();
+        self.last_seq = None;
+        if self.resume.is_some() {
+            self.write_resume();
+        }
+        Some(ended)
+    }
+
     fn new_episode(&mut self) {
         if self.episode_steps > 0 {
             if let Some(l) = &self.logger {

@@ -358,6 +358,31 @@ fn drain<C: Clock>(
     }
 }
 
+/// Ends the episode under way when no observation came for `--idle-end-s` (a client that
+/// died mid-episode), and says so.
+fn end_if_idle<C: Clock>(
+    daemon: &mut Daemon<C>,
+    cfg: &ServeConfig,
+    seen: &mut u64,
+    last_obs: &mut u64,
+    report: &Report,
+) {
+    let now = daemon.clock().now_ns();
+    if daemon.counters().observations != *seen {
+        *seen = daemon.counters().observations;
+        *last_obs = now;
+    } else if let Some(idle) = cfg.idle_end_ns
+        && now.saturating_sub(*last_obs) >= idle
+        && let Some((ep, steps)) = daemon.end_idle_episode()
+    {
+        report(&format!(
+            "episode {ep} ended after {steps} steps: no observation for {:.1} s (its \
+             client gone?); its log is finished, outcome unknown",
+            idle as f64 / 1e9
+        ));
+    }
+}
+
 /// Serves until SIGINT/SIGTERM; `report` receives every line for stderr (from the
 /// openpi endpoint's threads too).
 pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
@@ -394,6 +419,8 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
         .map_err(ipc("attaching the control listener"))?;
 
     let stats_every = cfg.stats_every_s.map(|s| (s * 1e9) as u64);
+    let mut last_obs = daemon.clock().now_ns();
+    let mut seen = daemon.counters().observations;
     let mut next_stats = stats_every.map(|p| daemon.clock().now_ns().saturating_add(p));
     report(&ready_line(cfg, &shape, &names));
 
@@ -414,7 +441,13 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
         })
         .unwrap_or(None)
         .is_some();
-        let timeout = match (ready, next_stats) {
+        // Wake for the next stats line, and for the idle end of an episode under way.
+        let idle_at = cfg
+            .idle_end_ns
+            .filter(|_| daemon.episode_steps() > 0)
+            .map(|n| last_obs.saturating_add(n));
+        let wake_at = [next_stats, idle_at].into_iter().flatten().min();
+        let timeout = match (ready, wake_at) {
             (true, _) => Duration::ZERO,
             (false, Some(t)) => Duration::from_nanos(t.saturating_sub(daemon.clock().now_ns())),
             (false, None) => Duration::MAX,
@@ -427,6 +460,7 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
             break;
         }
         drain(&mut daemon, &observations, &control, &mut publish, report);
+        end_if_idle(&mut daemon, cfg, &mut seen, &mut last_obs, report);
         if let (Some(t), Some(p)) = (next_stats, stats_every) {
             let now = daemon.clock().now_ns();
             if now >= t {
