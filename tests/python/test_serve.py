@@ -180,12 +180,8 @@ def in_process(path: Path) -> "engine.Policy":
     return eng
 
 
-def start(serve_bin, path, tmp_path, tag, *extra):
-    robot = robot_name(tag)
-    log_dir = tmp_path / "logs"
-    d = Daemon(
-        serve_bin,
-        robot,
+def serve_args(path: Path, log_dir: Path, *extra: str) -> list:
+    return [
         "--checkpoint",
         str(path),
         "--log-dir",
@@ -199,8 +195,12 @@ def start(serve_bin, path, tmp_path, tag, *extra):
         "--max-gripper-step",
         "1.0",
         *extra,
-    )
-    return d, log_dir
+    ]
+
+
+def start(serve_bin, path, tmp_path, tag, *extra):
+    log_dir = tmp_path / "logs"
+    return Daemon(serve_bin, robot_name(tag), *serve_args(path, log_dir, *extra)), log_dir
 
 
 def test_500_steps_match_the_engine_and_are_logged(serve_bin, ckpt, tmp_path):
@@ -585,24 +585,6 @@ def test_kill_9_leaves_a_readable_log_and_a_restart_serves_at_once(serve_bin, ck
         assert time.monotonic() - t0 < 30, "\n".join(d2.lines)
     finally:
         assert d2.stop() == 0
-
-
-def serve_args(path: Path, log_dir: Path, *extra: str) -> list:
-    return [
-        "--checkpoint",
-        str(path),
-        "--log-dir",
-        str(log_dir),
-        "--seed",
-        str(SEED),
-        "--instruction",
-        INSTRUCTION,
-        "--max-velocity",
-        "1.0",
-        "--max-gripper-step",
-        "1.0",
-        *extra,
-    ]
 
 
 def test_crash_resume_continues_the_episode_bit_identically(serve_bin, ckpt, tmp_path):
