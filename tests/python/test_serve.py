@@ -778,6 +778,38 @@ with rc.RobotClient({d.robot!r}, timeout=10) as c:
     assert len(episode_log.read_episode(files[1], allow_truncated=False)) == 5
 
 
+def test_sigterm_during_a_step_finishes_the_step_and_the_log(serve_bin, tmp_path):
+    """SIGTERM while the policy is stepping (the `small` preset: tens of ms a step): the
+    step's answer still reaches the client, the log is finished whole with that step, and
+    the daemon exits 0."""
+    torch.manual_seed(0)
+    cfg = PolicyConfig.preset("small")
+    path = tmp_path / "small.safetensors"
+    save_policy(RoboTTTPolicy(cfg).eval(), path, camera_names=[f"cam{i}" for i in range(3)])
+    log_dir = tmp_path / "logs"
+    d = Daemon(serve_bin, robot_name("term"), *serve_args(path, log_dir))
+    rng = np.random.default_rng(2)
+    obs = [observation(cfg, rng, t) for t in range(4)]
+    with rc.RobotClient(d.robot, timeout=30) as client:
+        for o in obs[:3]:
+            client.step(o)
+        t0 = time.perf_counter()
+        client.step(obs[2] | {"is_first": False})  # one more, timed: how long a step is
+        step_s = time.perf_counter() - t0
+        assert step_s > 0.02, f"a step of {step_s * 1e3:.1f} ms is too short to signal within"
+        got = []
+        worker = threading.Thread(target=lambda: got.append(client.send(obs[3])))
+        worker.start()
+        time.sleep(step_s / 4)
+        d.proc.send_signal(signal.SIGTERM)
+        worker.join(30)
+    assert got and got[0].ok, got
+    assert d.stop() == 0, "\n".join(d.lines)
+    ep = episode_log.read_episode(next(log_dir.glob("*.mcap")), allow_truncated=False)
+    assert len(ep) == 5
+    np.testing.assert_array_equal(ep.state[-1], obs[3]["state"])
+
+
 def test_sigint_finishes_the_log(serve_bin, ckpt, tmp_path):
     path, cfg = ckpt
     d, log_dir = start(serve_bin, path, tmp_path, "int")
