@@ -653,14 +653,20 @@ def test_crash_resume_refuses_another_checkpoint_naming_both(serve_bin, ckpt, tm
     assert d.stop() == 0
     other = tmp_path / "other.safetensors"
     write_checkpoint(other, action_std=0.01, seed=1)
-    run = subprocess.run(
-        [str(serve_bin), "--robot", robot_name("other"), *serve_args(other, tmp_path / "l2")]
-        + ["--state-dir", str(state_dir)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert run.returncode != 0
+
+    def refused(ckpt_path, tag):
+        """The daemon's run on ``state_dir`` with ``ckpt_path``: it must exit non-zero."""
+        args = [*serve_args(ckpt_path, tmp_path / tag), "--state-dir", str(state_dir)]
+        run = subprocess.run(
+            [str(serve_bin), "--robot", robot_name(tag), *args],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert run.returncode != 0, run.stderr
+        return run
+
+    run = refused(other, "other")
     assert path.name in run.stderr and other.name in run.stderr, run.stderr
     assert "another --state-dir" in run.stderr, run.stderr
     # A damaged file is refused too, and left where it is.
@@ -668,14 +674,8 @@ def test_crash_resume_refuses_another_checkpoint_naming_both(serve_bin, ckpt, tm
     data = bytearray(f.read_bytes())
     data[len(data) // 2] ^= 1
     f.write_bytes(bytes(data))
-    run = subprocess.run(
-        [str(serve_bin), "--robot", robot_name("bad"), *serve_args(path, tmp_path / "l3")]
-        + ["--state-dir", str(state_dir)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert run.returncode != 0 and "sha256 does not match" in run.stderr, run.stderr
+    run = refused(path, "bad")
+    assert "sha256 does not match" in run.stderr, run.stderr
     assert f.read_bytes() == bytes(data)
 
 

@@ -55,6 +55,8 @@ pub struct Daemon<C: Clock> {
     hold: Vec<f32>,
     last_error: Option<String>,
     resume: Option<ResumeWriter>,
+    /// The episode's instruction went to the logger with a step of this run already.
+    instruction_logged: bool,
 }
 
 impl<C: Clock> Daemon<C> {
@@ -101,6 +103,7 @@ impl<C: Clock> Daemon<C> {
             hold: Vec::with_capacity(n),
             last_error: None,
             resume: None,
+            instruction_logged: false,
         })
     }
 
@@ -215,13 +218,22 @@ impl<C: Clock> Daemon<C> {
         let ended = (self.episode, self.episode_steps);
         self.new_episode();
         self.last_seq = None;
-        if self.resume.is_some() {
-            self.write_resume();
-        }
+        self.write_resume();
         Some(ended)
     }
 
+    /// The instruction for the logger with the first logged step of an episode (the one
+    /// that opens its file); `None` after it, so steady serving does not copy it per step.
+    fn file_instruction(&mut self) -> Option<String> {
+        if self.instruction_logged {
+            return None;
+        }
+        self.instruction_logged = true;
+        Some(self.engine.instruction().to_owned())
+    }
+
     fn new_episode(&mut self) {
+        self.instruction_logged = false;
         if self.episode_steps > 0 {
             if let Some(l) = &self.logger {
                 l.end_episode(self.episode);
@@ -365,7 +377,7 @@ impl<C: Clock> Daemon<C> {
                     is_first: h.is_first(),
                     context_only: true,
                     seed: self.engine.episode_seed(),
-                    instruction: Some(self.engine.instruction().to_owned()),
+                    instruction: self.file_instruction(),
                     ..StepLog::default()
                 };
                 self.log(step);
@@ -425,7 +437,7 @@ impl<C: Clock> Daemon<C> {
                 context_only: false,
                 latency_ns: Some(latency),
                 seed: self.engine.episode_seed(),
-                instruction: Some(self.engine.instruction().to_owned()),
+                instruction: self.file_instruction(),
             };
             self.log(step);
         } else {
@@ -440,9 +452,7 @@ impl<C: Clock> Daemon<C> {
         self.engine.reset(seed)?;
         self.new_episode();
         self.last_seq = None;
-        if self.resume.is_some() {
-            self.write_resume();
-        }
+        self.write_resume();
         Ok(())
     }
 
@@ -499,7 +509,8 @@ impl<C: Clock> Daemon<C> {
         Ok(line)
     }
 
-    fn resume_state(&self, identity: crate::resume::Identity) -> Result<ResumeState> {
+    /// The daemon's side of the resume file and the policy's state bytes.
+    fn resume_parts(&self) -> Result<(DaemonState, Vec<u8>)> {
         let (episode_seed, (noise_bits, spare)) = self
             .engine
             .noise()
@@ -509,37 +520,34 @@ impl<C: Clock> Daemon<C> {
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
         });
-        Ok(ResumeState {
-            identity,
-            daemon: DaemonState {
-                episode: self.episode,
-                episode_steps: self.episode_steps,
-                last_seq: self.last_seq,
-                action_seq: self.action_seq,
-                last_applied_bits: self
-                    .last_applied
-                    .as_ref()
-                    .map(|a| a.iter().map(|v| v.to_bits()).collect()),
-                episode_seed,
-                noise_bits,
-                noise_spare_bits: spare.map(f64::to_bits),
-                log_file,
-            },
-            policy: self.engine.snapshot()?,
-        })
+        let daemon = DaemonState {
+            episode: self.episode,
+            episode_steps: self.episode_steps,
+            last_seq: self.last_seq,
+            action_seq: self.action_seq,
+            last_applied_bits: self
+                .last_applied
+                .as_ref()
+                .map(|a| a.iter().map(|v| v.to_bits()).collect()),
+            episode_seed,
+            noise_bits,
+            noise_spare_bits: spare.map(f64::to_bits),
+            log_file,
+        };
+        Ok((daemon, self.engine.snapshot()?))
     }
 
     /// Hands the current state to the resume writer (a copy of the policy's state; the
-    /// thread writes it). A failure is reported, never fatal: the robot is served either
-    /// way.
+    /// thread encodes and writes it). A failure is reported, never fatal: the robot is
+    /// served either way.
     fn write_resume(&mut self) {
-        let Some(identity) = self.resume.as_ref().map(|r| r.identity.clone()) else {
+        if self.resume.is_none() {
             return;
-        };
-        match self.resume_state(identity) {
-            Ok(st) => {
+        }
+        match self.resume_parts() {
+            Ok((daemon, policy)) => {
                 if let Some(r) = &mut self.resume {
-                    r.submit(st);
+                    r.submit(daemon, policy);
                 }
             }
             Err(e) => self.last_error = Some(format!("crash-resume file: {e}")),

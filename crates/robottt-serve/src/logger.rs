@@ -43,7 +43,8 @@ pub struct StepLog {
     /// the file this step opens; `None`: the run's (`LogTarget::meta.seed`).
     pub seed: Option<u64>,
     /// The episode's instruction (an openpi client's prompt), written to the metadata of
-    /// the file this step opens; `None`: the run's.
+    /// the file this step opens; `None`: the episode's from its first step, else the run's
+    /// (the daemon sends it with an episode's first logged step only).
     pub instruction: Option<String>,
 }
 
@@ -212,6 +213,10 @@ struct Open {
     last_file: Option<String>,
     /// Without a writer: the step at which to try a new file (once a second of steps).
     retry_at: u64,
+    /// The seed and instruction of the step that opened the episode (its later files'
+    /// metadata).
+    seed: Option<u64>,
+    instruction: Option<String>,
 }
 
 fn finish(open: &mut Option<Open>, counters: &LogCounters) {
@@ -269,7 +274,8 @@ fn open_file(
     let episode = step.episode;
     let path = target.path(episode);
     let link = continues.take_if(|(e, _)| *e == episode).map(|(_, c)| c);
-    let writer = create(target, &path, step, link, counters);
+    let (seed, instruction) = (step.seed, step.instruction.clone());
+    let writer = create(target, &path, seed, instruction.as_deref(), link, counters);
     Open {
         episode,
         last_file: writer.as_ref().map(|_| file_name(&path)),
@@ -278,6 +284,8 @@ fn open_file(
         steps: 0,
         part: 0,
         retry_at: 0,
+        seed,
+        instruction,
     }
 }
 
@@ -290,17 +298,15 @@ fn file_name(path: &Path) -> String {
 fn create(
     target: &LogTarget,
     path: &Path,
-    step: &StepLog,
+    seed: Option<u64>,
+    instruction: Option<&str>,
     continues: Option<Continuation>,
     counters: &LogCounters,
 ) -> Option<EpisodeWriter> {
     let meta = EpisodeMeta {
         continues,
-        seed: step.seed.unwrap_or(target.meta.seed),
-        instruction: step
-            .instruction
-            .clone()
-            .unwrap_or_else(|| target.meta.instruction.clone()),
+        seed: seed.unwrap_or(target.meta.seed),
+        instruction: instruction.map_or_else(|| target.meta.instruction.clone(), str::to_owned),
         ..target.meta.clone()
     };
     match EpisodeWriter::create(path, &meta) {
@@ -315,7 +321,7 @@ fn create(
 /// After a failed write (a full disk): the episode goes on in a new file, `-partN`,
 /// linked to the last one, tried once a second of steps until it can be created; the
 /// failed file keeps what it flushed before (docs/serve.md "Logging").
-fn retry(o: &mut Open, target: &LogTarget, step: &StepLog, counters: &LogCounters) {
+fn retry(o: &mut Open, target: &LogTarget, counters: &LogCounters) {
     if o.writer.is_some() || o.steps < o.retry_at {
         return;
     }
@@ -324,7 +330,14 @@ fn retry(o: &mut Open, target: &LogTarget, step: &StepLog, counters: &LogCounter
         file,
         from_step: o.steps,
     });
-    match create(target, &path, step, link, counters) {
+    match create(
+        target,
+        &path,
+        o.seed,
+        o.instruction.as_deref(),
+        link,
+        counters,
+    ) {
         Some(w) => {
             o.writer = Some(w);
             o.part += 1;
@@ -356,7 +369,7 @@ fn run(
                     open = Some(open_file(&target, &step, &counters, &mut continues));
                 }
                 let o = open.as_mut().expect("opened above");
-                retry(o, &target, &step, &counters);
+                retry(o, &target, &counters);
                 let ok = match o.writer.as_mut() {
                     Some(w) => match write(w, &step, &target.meta) {
                         Ok(()) => true,

@@ -117,10 +117,16 @@ pub struct DaemonState {
     pub log_file: Option<String>,
 }
 
-#[derive(Serialize, Deserialize)]
+#[derive(Deserialize)]
 struct Header {
     identity: Identity,
     daemon: DaemonState,
+}
+
+#[derive(Serialize)]
+struct HeaderRef<'a> {
+    identity: &'a Identity,
+    daemon: &'a DaemonState,
 }
 
 /// One resume file's contents.
@@ -137,21 +143,7 @@ pub struct ResumeState {
 impl ResumeState {
     /// The file's bytes (see the module docs).
     pub fn encode(&self) -> Result<Vec<u8>> {
-        let header = serde_json::to_vec(&Header {
-            identity: self.identity.clone(),
-            daemon: self.daemon.clone(),
-        })
-        .map_err(|e| Error::Resume(format!("encoding the header: {e}")))?;
-        let mut out = Vec::with_capacity(60 + header.len() + self.policy.len());
-        out.extend_from_slice(MAGIC);
-        out.extend_from_slice(&VERSION.to_le_bytes());
-        out.extend_from_slice(&(header.len() as u32).to_le_bytes());
-        out.extend_from_slice(&header);
-        out.extend_from_slice(&(self.policy.len() as u64).to_le_bytes());
-        out.extend_from_slice(&self.policy);
-        let digest = Sha256::digest(&out);
-        out.extend_from_slice(&digest);
-        Ok(out)
+        encode(&self.identity, &self.daemon, &self.policy)
     }
 
     /// Parses [`ResumeState::encode`]'s bytes; anything else is an error naming what.
@@ -214,7 +206,8 @@ pub struct WriteStats {
 
 #[derive(Default)]
 struct Slot {
-    next: Option<ResumeState>,
+    /// The daemon's side and the policy's state bytes (the writer adds the identity).
+    next: Option<(DaemonState, Vec<u8>)>,
     busy: bool,
     stop: bool,
 }
@@ -224,6 +217,22 @@ struct Shared {
     slot: Mutex<Slot>,
     wake: Condvar,
     stats: Mutex<WriteStats>,
+}
+
+/// A resume file's bytes from its parts (see the module docs).
+fn encode(identity: &Identity, daemon: &DaemonState, policy: &[u8]) -> Result<Vec<u8>> {
+    let header = serde_json::to_vec(&HeaderRef { identity, daemon })
+        .map_err(|e| Error::Resume(format!("encoding the header: {e}")))?;
+    let mut out = Vec::with_capacity(60 + header.len() + policy.len());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&VERSION.to_le_bytes());
+    out.extend_from_slice(&(header.len() as u32).to_le_bytes());
+    out.extend_from_slice(&header);
+    out.extend_from_slice(&(policy.len() as u64).to_le_bytes());
+    out.extend_from_slice(policy);
+    let digest = Sha256::digest(&out);
+    out.extend_from_slice(&digest);
+    Ok(out)
 }
 
 /// The state folder of a run: where the file goes, how often, and its writer thread.
@@ -278,10 +287,10 @@ impl ResumeWriter {
     /// A writer of `path` with its thread.
     pub fn start(path: PathBuf, identity: Identity, every: u64) -> Result<Self> {
         let shared = Arc::new(Shared::default());
-        let (s, p) = (Arc::clone(&shared), path.clone());
+        let (s, p, id) = (Arc::clone(&shared), path.clone(), identity.clone());
         let thread = std::thread::Builder::new()
             .name("robottt-resume".into())
-            .spawn(move || write_loop(&s, &p))
+            .spawn(move || write_loop(&s, &p, &id))
             .map_err(|e| Error::Resume(format!("cannot start the writer thread: {e}")))?;
         Ok(Self {
             path,
@@ -293,11 +302,12 @@ impl ResumeWriter {
         })
     }
 
-    /// Hands `state` to the writer thread (never waits for a write).
-    pub fn submit(&mut self, state: ResumeState) {
+    /// Hands the daemon's state and the policy's (`Policy::state` bytes) to the writer
+    /// thread, which adds this writer's identity (never waits for a write).
+    pub fn submit(&mut self, daemon: DaemonState, policy: Vec<u8>) {
         self.since = 0;
         let mut slot = lock(&self.shared.slot);
-        if slot.next.replace(state).is_some() {
+        if slot.next.replace((daemon, policy)).is_some() {
             lock(&self.shared.stats).superseded += 1;
         }
         drop(slot);
@@ -359,7 +369,7 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-fn write_loop(shared: &Shared, path: &Path) {
+fn write_loop(shared: &Shared, path: &Path, identity: &Identity) {
     loop {
         let state = {
             let mut slot = lock(&shared.slot);
@@ -378,8 +388,8 @@ fn write_loop(shared: &Shared, path: &Path) {
             }
         };
         let t0 = std::time::Instant::now();
-        let result = state
-            .encode()
+        let (daemon, policy) = state;
+        let result = encode(identity, &daemon, &policy)
             .and_then(|b| crate::daemon::write_atomic(path, &b).map(|()| b.len()));
         let ns = t0.elapsed().as_nanos() as u64;
         {
@@ -499,7 +509,7 @@ mod tests {
         let mut last = state();
         for step in 0..50 {
             last.daemon.episode_steps = step;
-            w.submit(last.clone());
+            w.submit(last.daemon.clone(), last.policy.clone());
         }
         w.flush();
         let got = ResumeState::decode(&std::fs::read(&path).unwrap()).unwrap();
@@ -512,7 +522,8 @@ mod tests {
         drop(w);
         std::fs::remove_dir_all(&dir).unwrap();
         let mut w = ResumeWriter::start(path, state().identity, 1).unwrap();
-        w.submit(state());
+        let st = state();
+        w.submit(st.daemon, st.policy);
         w.flush();
         assert_eq!(w.stats().errors, 1);
         assert!(w.take_error().unwrap().contains("resume.bin"));
