@@ -89,6 +89,9 @@ STATUS_OK = _C["STATUS_OK"]
 STATUS_HOLD = _C["STATUS_HOLD"]
 
 DEFAULT_SPIN_US = 200
+#: Samples each subscriber holds (robot-io's `service::SUBSCRIBER_BUFFER`; both sides of a
+#: service must ask for the same).
+SUBSCRIBER_BUFFER = 64
 
 _CMD = _WIRE["commands"]
 CMD_RESET, CMD_LOAD_CONTEXT, CMD_SNAPSHOT, CMD_RESTORE, CMD_STATS = (
@@ -324,6 +327,7 @@ class RobotClient:
             self._node.service_builder(obs_name)
             .publish_subscribe(iox2.Slice[ctypes.c_uint8])
             .user_header(ObservationHeader)
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
             .open_or_create()
         )
         self._obs_notifier = (
@@ -338,8 +342,10 @@ class RobotClient:
             self._node.service_builder(act_name)
             .publish_subscribe(iox2.Slice[ctypes.c_float])
             .user_header(ActionHeader)
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
             .open_or_create()
             .subscriber_builder()
+            .buffer_size(SUBSCRIBER_BUFFER)
             .create()
         )
         self._act_listener = (

@@ -70,6 +70,9 @@ pub enum Reason {
     ActionShapeInvalid = 12,
     /// The status field holds an unknown value.
     UnknownStatus = 13,
+    /// A newer acting observation was already waiting when this one's turn came: it was
+    /// answered without a step (the daemon serves the newest; docs/serve.md).
+    Skipped = 14,
 }
 
 impl Reason {
@@ -79,7 +82,7 @@ impl Reason {
     }
 
     /// Every reason, in code order.
-    pub const ALL: [Reason; 14] = {
+    pub const ALL: [Reason; 15] = {
         use Reason::*;
         [
             Ok,
@@ -96,6 +99,7 @@ impl Reason {
             NotReady,
             ActionShapeInvalid,
             UnknownStatus,
+            Skipped,
         ]
     };
 
@@ -121,6 +125,7 @@ impl Reason {
             Reason::NotReady => "not_ready",
             Reason::ActionShapeInvalid => "action_shape_invalid",
             Reason::UnknownStatus => "unknown_status",
+            Reason::Skipped => "skipped",
         }
     }
 }
@@ -142,6 +147,7 @@ impl std::fmt::Display for Reason {
             Reason::NotReady => "no policy is loaded",
             Reason::ActionShapeInvalid => "action shape or payload length is invalid",
             Reason::UnknownStatus => "unknown status or reason code",
+            Reason::Skipped => "a newer observation was waiting: not stepped",
         };
         write!(f, "{text} (reason {})", self.code())
     }

@@ -37,6 +37,13 @@ use crate::payload::{
     ActionHeader, ControlRequest, ControlResponse, ObservationHeader, ObservationSpec, Reason,
 };
 
+/// Samples a subscriber holds before the oldest is overwritten (iceoryx2's safe overflow),
+/// on every publish-subscribe service of the robot: a client that sends faster than the
+/// policy steps (a flood) loses nothing below this many waiting observations; the daemon
+/// drains them all and steps the newest (docs/serve.md "Per observation"). The Python
+/// client sets the same value (`robottt.client.SUBSCRIBER_BUFFER`).
+pub const SUBSCRIBER_BUFFER: usize = 64;
+
 fn ipc_err(what: &str, e: impl Debug) -> Error {
     Error::Ipc(format!("{what}: {e:?}"))
 }
@@ -159,6 +166,7 @@ where
             .service_builder(&sn)
             .publish_subscribe::<[T]>()
             .user_header::<H>()
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
             .open_or_create()
             .map_err(|e| ipc_err(&format!("opening {name}"), e))?;
         let publisher = pubsub
@@ -224,10 +232,12 @@ where
             .service_builder(&sn)
             .publish_subscribe::<[T]>()
             .user_header::<H>()
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
             .open_or_create()
             .map_err(|e| ipc_err(&format!("opening {name}"), e))?;
         let subscriber = pubsub
             .subscriber_builder()
+            .buffer_size(SUBSCRIBER_BUFFER)
             .create()
             .map_err(|e| ipc_err(&format!("subscriber on {name}"), e))?;
         let event = node

@@ -345,6 +345,30 @@ impl<C: Clock> Daemon<C> {
         }
     }
 
+    /// Whether `h` may be answered with [`Reason::Skipped`] when a newer observation is
+    /// already waiting: an acting one that starts nothing. A context-only observation
+    /// (each frame feeds the memory) and an episode's first are always stepped.
+    pub fn skippable(h: &ObservationHeader) -> bool {
+        !h.is_first() && !h.context_only()
+    }
+
+    /// Answers `h` with a hold whose reason is [`Reason::Skipped`], without a step: a
+    /// newer observation was waiting (the daemon serves the newest). Counted per reason.
+    pub fn skip_observation(
+        &mut self,
+        h: &ObservationHeader,
+        t_recv: u64,
+        publish: &mut Publish<'_>,
+    ) {
+        self.counters.observations += 1;
+        if !h.is_first() && self.last_seq.is_some_and(|last| h.seq <= last) {
+            self.answer_hold(h, Reason::OutOfOrder, t_recv, publish);
+            return;
+        }
+        self.last_seq = Some(h.seq);
+        self.answer_hold(h, Reason::Skipped, t_recv, publish);
+    }
+
     fn serve_observation(
         &mut self,
         h: &ObservationHeader,
@@ -875,6 +899,36 @@ mod tests {
         far.seq = 3;
         let (_, chunk) = answer(&mut d, &far, 12);
         assert_eq!(chunk[0], 0.8);
+    }
+
+    #[test]
+    fn a_skipped_observation_is_answered_with_a_hold_and_counted() {
+        let mut d = daemon(None);
+        let (a, chunk) = answer(&mut d, &obs(1, 0, FLAG_IS_FIRST), 12);
+        assert_eq!(a.status, STATUS_OK);
+        let mut got = Vec::new();
+        let mut publish = |a: &ActionHeader, c: &[f32]| {
+            got.push((*a, c.to_vec()));
+            Ok(())
+        };
+        let (first, ctx) = (obs(2, 0, FLAG_IS_FIRST), obs(2, 0, FLAG_CONTEXT_ONLY));
+        assert!(!Daemon::<ManualClock>::skippable(&first));
+        assert!(!Daemon::<ManualClock>::skippable(&ctx));
+        let late = obs(2, 0, 0);
+        assert!(Daemon::<ManualClock>::skippable(&late));
+        d.skip_observation(&late, 0, &mut publish);
+        // An older one after it is out of order, still answered.
+        d.skip_observation(&obs(2, 0, 0), 0, &mut publish);
+        assert_eq!(got.len(), 2);
+        assert_eq!(
+            (got[0].0.status, got[0].0.reason),
+            (STATUS_HOLD, Reason::Skipped.code())
+        );
+        assert_eq!(got[0].1, chunk, "held at the last applied command");
+        assert_eq!(got[1].0.reason, Reason::OutOfOrder.code());
+        assert_eq!(d.counters().holds(), 2);
+        let (a, _) = answer(&mut d, &obs(3, 0, 0), 12);
+        assert_eq!(a.status, STATUS_OK);
     }
 
     #[test]

@@ -332,17 +332,31 @@ fn drain<C: Clock>(
     if let Err(e) = observations.listener().try_wait(|_| {}) {
         report(&format!("draining observation events: {e:?}"));
     }
+    // Everything waiting is taken first: an acting observation with a newer one behind it
+    // is answered `skipped` instead of stepped, so a client faster than the policy gets an
+    // answer to every observation and the step is always on the newest (docs/serve.md).
+    let mut waiting = Vec::new();
     loop {
         match observations.try_receive() {
-            Ok(Some(sample)) => {
-                let t_recv = daemon.clock().now_ns();
-                daemon.handle_observation(sample.user_header(), sample.payload(), t_recv, publish);
-            }
+            Ok(Some(sample)) => waiting.push(sample),
             Ok(None) => break,
             Err(e) => {
                 report(&format!("receiving an observation: {e}"));
                 break;
             }
+        }
+        if waiting.len() >= robot_io::service::SUBSCRIBER_BUFFER {
+            break;
+        }
+    }
+    let n = waiting.len();
+    for (i, sample) in waiting.into_iter().enumerate() {
+        let t_recv = daemon.clock().now_ns();
+        let h = sample.user_header();
+        if i + 1 < n && Daemon::<C>::skippable(h) {
+            daemon.skip_observation(h, t_recv, publish);
+        } else {
+            daemon.handle_observation(h, sample.payload(), t_recv, publish);
         }
     }
     if let Err(e) = control.serve_pending(|req| daemon.handle_control(req)) {

@@ -7,7 +7,7 @@ use robot_io::payload::Reason;
 pub const LATENCY_WINDOW: usize = 4096;
 
 /// Number of reason codes (`Reason::from_code` knows 0..REASONS).
-pub const REASONS: usize = 14;
+pub const REASONS: usize = Reason::ALL.len();
 
 /// A ring of the last [`LATENCY_WINDOW`] latencies, ns.
 #[derive(Debug, Clone)]
