@@ -416,6 +416,33 @@ class RobotClient:
     def send_raw(self, header: ObservationHeader, payload) -> Reply:
         """Publishes ``header`` (its ``seq`` is set here) with ``payload`` (bytes-like or
         uint8 array, sent as is: no checks) and waits for the daemon's answer to it."""
+        return self._wait_action(self._publish_raw(header, payload))
+
+    def publish(self, obs: dict) -> int:
+        """Publishes one observation dict (see :meth:`header`) without waiting for its
+        answer, and returns its ``seq``; :meth:`poll` collects the answers. A client that
+        publishes faster than the policy steps gets every observation answered, the ones a
+        newer observation superseded with reason ``skipped`` (docs/serve.md "Flooding")."""
+        h, images = self.header(obs)
+        return self._publish_raw(h, images)
+
+    def poll(self) -> list:
+        """Every :class:`Reply` waiting, oldest first, without waiting. The action service
+        holds at most :data:`SUBSCRIBER_BUFFER` answers: poll at least that often."""
+        self._check_open()
+        out = []
+        while True:
+            sample = self._act_sub.receive()
+            if sample is None:
+                return out
+            try:
+                reply = self._reply(sample)
+            finally:
+                sample.delete()
+            if reply is not None:
+                out.append(reply)
+
+    def _publish_raw(self, header: ObservationHeader, payload) -> int:
         self._check_open()
         data = np.ascontiguousarray(np.frombuffer(memoryview(payload).cast("B"), dtype=np.uint8))
         self._seq += 1
@@ -429,7 +456,7 @@ class RobotClient:
             ctypes.memmove(sample.payload_ptr, data.ctypes.data, data.size)
         sample.assume_init().send()
         self._obs_notifier.notify()
-        return self._wait_action(seq)
+        return seq
 
     def send(self, obs: dict) -> Reply:
         """Publishes one observation dict (see :meth:`header`) and returns the daemon's

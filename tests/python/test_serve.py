@@ -820,3 +820,88 @@ def test_sigint_finishes_the_log(serve_bin, ckpt, tmp_path):
     assert d.stop(signal.SIGINT) == 0
     ep = episode_log.read_episode(next(log_dir.glob("*.mcap")), allow_truncated=False)
     assert len(ep) == 7
+
+
+def _rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError(f"no VmRSS for pid {pid}")
+
+
+def test_a_flood_at_ten_times_the_policy_rate_gets_every_observation_answered(tmp_path):
+    """A minute of observations at 10x the rate the `small` preset steps (serve.md
+    "Flooding"): the client's count of answers equals its count of sends, one answer per
+    observation; the ones superseded are answered `skipped` and counted by the daemon;
+    every context-only one is stepped; the log holds exactly the stepped ones; the
+    daemon's memory stays flat. The release daemon (the suite builds it for the pipeline
+    tests): the debug build's step is seconds, not tens of ms. One in 50 is context-only
+    (stepped whatever comes behind it: at one in 10 those steps alone would use the whole
+    policy rate)."""
+    from robottt.rollout.serve import serve_binary
+
+    serve_bin = serve_binary(quiet=True)
+    torch.manual_seed(0)
+    cfg = PolicyConfig.preset("small")
+    path = tmp_path / "small.safetensors"
+    save_policy(RoboTTTPolicy(cfg).eval(), path, camera_names=[f"cam{i}" for i in range(3)])
+    log_dir = tmp_path / "logs"
+    d = Daemon(serve_bin, robot_name("flood"), *serve_args(path, log_dir, "--stale-ms", "0"))
+    rng = np.random.default_rng(3)
+    pool = [observation(cfg, rng, t) | {"is_first": False} for t in range(16)]
+    skipped_code = next(c for c, n in rc.REASONS.items() if n == "skipped")
+    sent, context, answers = {}, set(), {}
+    with rc.RobotClient(d.robot, timeout=30) as client:
+        client.step(pool[0] | {"is_first": True})
+        t0 = time.perf_counter()
+        for o in pool[1:4]:
+            client.step(o)
+        step_s = (time.perf_counter() - t0) / 3
+        period = step_s / 10
+        rss = {}
+        start = time.perf_counter()
+        i = 0
+        while (now := time.perf_counter() - start) < 60.0:
+            obs = pool[i % len(pool)] | {"context_only": i % 50 == 25}
+            seq = client.publish(obs)
+            sent[seq] = i
+            if obs["context_only"]:
+                context.add(seq)
+            i += 1
+            for r in client.poll():
+                assert r.observation_seq not in answers, f"two answers to {r.observation_seq}"
+                answers[r.observation_seq] = r
+            if "10s" not in rss and now > 10:
+                rss["10s"] = _rss_kib(d.proc.pid)
+            time.sleep(max(0.0, start + i * period - time.perf_counter()))
+        rss["60s"] = _rss_kib(d.proc.pid)
+        deadline = time.monotonic() + 120
+        while len(answers) < len(sent) and time.monotonic() < deadline:
+            for r in client.poll():
+                answers[r.observation_seq] = r
+            time.sleep(0.005)
+    assert d.stop() == 0, "\n".join(d.lines)
+    missing = sorted(set(sent) - set(answers))
+    assert not missing, f"{len(missing)} of {len(sent)} observations never answered"
+    assert set(answers) == set(sent), "an answer to an observation never sent"
+    by = {"ok": 0, "skipped": 0, "context": 0}
+    for seq, r in answers.items():
+        if seq in context:
+            assert r.reason == 0 and not r.ok, f"context-only {seq} not stepped: {r}"
+            by["context"] += 1
+        elif r.ok:
+            by["ok"] += 1
+        else:
+            assert r.reason == skipped_code, f"observation {seq}: reason {r.reason_name}"
+            by["skipped"] += 1
+    # About 10 per step were sent: most acting ones are superseded.
+    assert by["skipped"] > 4 * by["ok"] > 0, (by, step_s)
+    summary = next(line for line in reversed(d.lines) if "steps=" in line)
+    assert f"skipped={by['skipped']}" in summary, summary
+    ep = episode_log.read_episode(next(log_dir.glob("*.mcap")), allow_truncated=False)
+    assert len(ep) == 4 + by["ok"] + by["context"]
+    assert rss["60s"] <= rss["10s"] + 4096, f"daemon RSS grew: {rss} KiB"
+    print(
+        f"flood: step {step_s * 1e3:.0f} ms, {len(sent)} sent in 60 s, {len(answers)} answered"
+        f" ({by}), daemon RSS {rss} KiB"
+    )

@@ -318,42 +318,41 @@ fn ready_line(cfg: &ServeConfig, shape: &Shape, names: &ServiceNames) -> String 
     )
 }
 
-/// Serves every observation and control request waiting now (each observation gets
-/// exactly one answer through `publish`), then reports the errors they left.
+/// Serves the observations (up to a buffer's worth) and control requests waiting now
+/// (each observation gets exactly one answer through `publish`), then reports the errors
+/// they left. Returns whether observations are still waiting (the next wait must not sleep:
+/// their wake-ups were dropped here).
 fn drain<C: Clock>(
     daemon: &mut Daemon<C>,
     observations: &ObservationReceiver,
     control: &ControlServer,
     publish: &mut crate::daemon::Publish<'_>,
     report: &Report,
-) {
+) -> bool {
     // Drop the wake-ups first, then take every sample: one that arrives after the
     // drain wakes the next wait.
     if let Err(e) = observations.listener().try_wait(|_| {}) {
         report(&format!("draining observation events: {e:?}"));
     }
-    // Everything waiting is taken first: an acting observation with a newer one behind it
-    // is answered `skipped` instead of stepped, so a client faster than the policy gets an
-    // answer to every observation and the step is always on the newest (docs/serve.md).
-    let mut waiting = Vec::new();
-    loop {
-        match observations.try_receive() {
-            Ok(Some(sample)) => waiting.push(sample),
+    // One sample at a time (a subscriber may borrow only a few at once), looking behind
+    // it: an acting observation with a newer one already waiting is answered `skipped`
+    // instead of stepped, so a client faster than the policy gets an answer to every
+    // observation and the step is on the newest (docs/serve.md "Flooding"). At most a
+    // buffer's worth per drain, so control requests are served under a flood too.
+    for _ in 0..robot_io::service::SUBSCRIBER_BUFFER {
+        let sample = match observations.try_receive() {
+            Ok(Some(sample)) => sample,
             Ok(None) => break,
             Err(e) => {
                 report(&format!("receiving an observation: {e}"));
                 break;
             }
-        }
-        if waiting.len() >= robot_io::service::SUBSCRIBER_BUFFER {
-            break;
-        }
-    }
-    let n = waiting.len();
-    for (i, sample) in waiting.into_iter().enumerate() {
+        };
         let t_recv = daemon.clock().now_ns();
         let h = sample.user_header();
-        if i + 1 < n && Daemon::<C>::skippable(h) {
+        // An error looking is taken as "nothing newer": the observation is stepped.
+        let newer = observations.has_samples().unwrap_or(false);
+        if newer && Daemon::<C>::skippable(h) {
             daemon.skip_observation(h, t_recv, publish);
         } else {
             daemon.handle_observation(h, sample.payload(), t_recv, publish);
@@ -370,6 +369,7 @@ fn drain<C: Clock>(
             "episode log: {e} (log records are dropped, actions are not)"
         ));
     }
+    observations.has_samples().unwrap_or(false)
 }
 
 /// Ends the episode under way when no observation came for `--idle-end-s` (a client that
@@ -441,6 +441,7 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
     let mut publish = |h: &robot_io::payload::ActionHeader, chunk: &[f32]| {
         actions.send(h, chunk).map(|_| ()).map_err(Error::from)
     };
+    let mut more = false;
     loop {
         // Spin (bounded, and never past the next stats line), then sleep in the WaitSet.
         // If something came within the spin the WaitSet is only asked, without waiting,
@@ -448,13 +449,14 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
         // error ends the spin; the receive below reports it.
         let until_stats = next_stats.map(|t| t.saturating_sub(daemon.clock().now_ns()));
         let spin_ns = until_stats.map_or(cfg.spin_ns, |d| d.min(cfg.spin_ns));
-        let ready = spin_poll(daemon.clock(), spin_ns, || {
-            Ok::<_, robot_io::Error>(
-                (observations.has_samples()? || control.has_pending()?).then_some(()),
-            )
-        })
-        .unwrap_or(None)
-        .is_some();
+        let ready = more
+            || spin_poll(daemon.clock(), spin_ns, || {
+                Ok::<_, robot_io::Error>(
+                    (observations.has_samples()? || control.has_pending()?).then_some(()),
+                )
+            })
+            .unwrap_or(None)
+            .is_some();
         // Wake for the next stats line, and for the idle end of an episode under way.
         let idle_at = cfg
             .idle_end_ns
@@ -473,7 +475,7 @@ pub fn serve(cfg: &ServeConfig, report: &Report) -> Result<()> {
         if result == WaitSetRunResult::TerminationRequest {
             break;
         }
-        drain(&mut daemon, &observations, &control, &mut publish, report);
+        more = drain(&mut daemon, &observations, &control, &mut publish, report);
         end_if_idle(&mut daemon, cfg, &mut seen, &mut last_obs, report);
         if let (Some(t), Some(p)) = (next_stats, stats_every) {
             let now = daemon.clock().now_ns();
