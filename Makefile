@@ -17,7 +17,7 @@ $(VENV)/.deps-stamp: pyproject.toml Makefile
 	$(PIP) install -q "numpy>=1.24" "torch>=2.2" "safetensors>=0.4" "tqdm>=4.60" "matplotlib>=3.7" \
 	  "mcap>=1.1" "mujoco>=3.1" "gymnasium>=0.29" "imageio>=2.30" "pytest>=8" "maturin>=1.9,<2" \
 	  "iceoryx2==0.10.0" "websockets>=13" "msgpack>=1.0" "ruff==0.17.7" "mypy>=1.10" \
-	  "pyarrow>=14" "av>=12" "portal==3.8.3" "dm-tree>=0.1.8"
+	  "pyarrow>=14" "av>=12" "portal==3.8.3" "dm-tree>=0.1.8" "onnx==1.23.2" "onnxruntime==1.32.0"
 	$(PIP) install -q --no-deps "openpi-client==0.1.2"
 	touch $@
 

@@ -26,6 +26,9 @@ pub const DEFAULT_STALE_MS: u64 = 200;
 pub const DEFAULT_STATS_EVERY_S: f64 = 10.0;
 /// Default log queue capacity, steps.
 pub const DEFAULT_LOG_QUEUE: usize = 64;
+/// Steps per log file (10 minutes at 30 Hz): each file's MCAP index is held in memory
+/// until the file is finished, about 450 bytes per flushed chunk (docs/serve.md "Logging").
+pub const DEFAULT_LOG_PART_STEPS: u64 = 18_000;
 /// Default control rate written to the log metadata, Hz.
 pub const DEFAULT_FPS: f64 = 30.0;
 /// Default spin before each sleep, µs (docs/serve.md "Spin, then sleep"): long enough to
@@ -100,6 +103,11 @@ pub struct Cli {
     /// Steps the log queue holds before records are dropped, 1 to 4096 [default: 64].
     #[arg(long, value_name = "N")]
     pub log_queue: Option<usize>,
+    /// Steps per log file: a longer episode goes on in linked `-partN` files, so the
+    /// writer's index stays bounded; 0 = one file per episode [default: 18000, 10 min at
+    /// 30 Hz].
+    #[arg(long, value_name = "N")]
+    pub log_part_steps: Option<u64>,
     /// Poll for the next observation or control request for up to N µs before sleeping
     /// on the event (no vCPU wake-up for one that comes within it); keeps this core busy
     /// (yielding) for up to N µs after each answer; 0 = sleep at once [default: 200].
@@ -160,6 +168,7 @@ pub struct FileConfig {
     task: Option<String>,
     fps: Option<f64>,
     log_queue: Option<usize>,
+    log_part_steps: Option<u64>,
     spin_us: Option<u64>,
     state_dir: Option<PathBuf>,
     state_every: Option<u64>,
@@ -227,6 +236,8 @@ pub struct ServeConfig {
     pub fps: f64,
     /// Log queue capacity.
     pub log_queue: usize,
+    /// Steps per log file before the next part; `None` = one file per episode.
+    pub log_part_steps: Option<u64>,
     /// Spin before each sleep, ns; 0 = none.
     pub spin_ns: u64,
     /// Crash-resume folder; `None` = off.
@@ -291,33 +302,7 @@ impl ServeConfig {
                 cli.$f.clone().or_else(|| file.$f.clone())
             };
         }
-        let kind = pick!(policy).unwrap_or_else(|| "checkpoint".into());
-        let checkpoint = pick!(checkpoint);
-        let policy = match kind.as_str() {
-            "checkpoint" => PolicyChoice::Checkpoint(
-                checkpoint.ok_or(Error::Config(
-                    "no policy: give --checkpoint model.safetensors (or --policy null for the \
-                 hold-position policy)"
-                        .into(),
-                ))?,
-            ),
-            "null" => {
-                if checkpoint.is_some() {
-                    return Err(Error::Config("--policy null takes no --checkpoint".into()));
-                }
-                PolicyChoice::Null {
-                    n_cams: nonzero("null_cameras", pick!(null_cameras).unwrap_or(3))?,
-                    image_size: nonzero("null_image_size", pick!(null_image_size).unwrap_or(224))?,
-                    state_dim: pick!(null_state_dim).unwrap_or(14),
-                    horizon: nonzero("null_horizon", pick!(null_horizon).unwrap_or(16))?,
-                }
-            }
-            other => {
-                return Err(Error::Config(format!(
-                    "--policy must be `checkpoint` or `null`, got {other:?}"
-                )));
-            }
-        };
+        let policy = policy_choice(cli, file)?;
         let robot = pick!(robot).unwrap_or_else(|| DEFAULT_ROBOT.into());
         let robot_ok = !robot.is_empty()
             && robot
@@ -356,6 +341,7 @@ impl ServeConfig {
                 "log_queue must be between 1 and {MAX_LOG_QUEUE} steps, got {log_queue}"
             )));
         }
+        let log_part_steps = pick!(log_part_steps).unwrap_or(DEFAULT_LOG_PART_STEPS);
         let state_every = pick!(state_every).unwrap_or(1);
         if state_every == 0 {
             return Err(Error::Config("state_every must be at least 1".into()));
@@ -381,11 +367,46 @@ impl ServeConfig {
             task: pick!(task).unwrap_or_else(|| "serve".into()),
             fps,
             log_queue,
+            log_part_steps: (log_part_steps > 0).then_some(log_part_steps),
             spin_ns: spin_us * 1_000,
             state_dir: pick!(state_dir),
             state_every,
             openpi: openpi(cli, file)?,
         })
+    }
+}
+
+/// `--policy` and what it needs: a checkpoint, or the null policy's shapes.
+fn policy_choice(cli: &Cli, file: &FileConfig) -> Result<PolicyChoice> {
+    macro_rules! pick {
+        ($f:ident) => {
+            cli.$f.clone().or_else(|| file.$f.clone())
+        };
+    }
+    let kind = pick!(policy).unwrap_or_else(|| "checkpoint".into());
+    let checkpoint = pick!(checkpoint);
+    match kind.as_str() {
+        "checkpoint" => Ok(PolicyChoice::Checkpoint(
+            checkpoint.ok_or(Error::Config(
+                "no policy: give --checkpoint model.safetensors (or --policy null for the \
+                 hold-position policy)"
+                    .into(),
+            ))?,
+        )),
+        "null" => {
+            if checkpoint.is_some() {
+                return Err(Error::Config("--policy null takes no --checkpoint".into()));
+            }
+            Ok(PolicyChoice::Null {
+                n_cams: nonzero("null_cameras", pick!(null_cameras).unwrap_or(3))?,
+                image_size: nonzero("null_image_size", pick!(null_image_size).unwrap_or(224))?,
+                state_dim: pick!(null_state_dim).unwrap_or(14),
+                horizon: nonzero("null_horizon", pick!(null_horizon).unwrap_or(16))?,
+            })
+        }
+        other => Err(Error::Config(format!(
+            "--policy must be `checkpoint` or `null`, got {other:?}"
+        ))),
     }
 }
 
@@ -478,6 +499,16 @@ mod tests {
         );
         let c = ServeConfig::merge(&cli(&["--spin-us", "0"]), &spin).unwrap();
         assert_eq!(c.spin_ns, 0);
+        assert_eq!(c.log_part_steps, Some(DEFAULT_LOG_PART_STEPS));
+        let parts: FileConfig = toml::from_str("policy = \"null\"\nlog_part_steps = 0\n").unwrap();
+        assert_eq!(
+            ServeConfig::merge(&cli(&[]), &parts)
+                .unwrap()
+                .log_part_steps,
+            None
+        );
+        let c = ServeConfig::merge(&cli(&["--log-part-steps", "500"]), &parts).unwrap();
+        assert_eq!(c.log_part_steps, Some(500));
     }
 
     #[test]

@@ -102,6 +102,10 @@ pub struct LogTarget {
     pub run: String,
     /// The metadata of every episode file.
     pub meta: EpisodeMeta,
+    /// Steps per file: an episode longer than this goes on in linked `-partN` files
+    /// (the MCAP writer holds its file's index in memory until it finishes the file).
+    /// `None`: one file per episode.
+    pub part_steps: Option<u64>,
 }
 
 impl LogTarget {
@@ -110,7 +114,8 @@ impl LogTarget {
         self.dir.join(format!("{}-ep{episode:05}.mcap", self.run))
     }
 
-    /// The file of episode `episode` after `part` failed writes (`part` ≥ 1).
+    /// The `part`-th file of episode `episode` after its first (`part` ≥ 1): after a
+    /// failed write, or past `part_steps`.
     pub fn part_path(&self, episode: u64, part: u32) -> PathBuf {
         self.dir
             .join(format!("{}-ep{episode:05}-part{part}.mcap", self.run))
@@ -207,8 +212,11 @@ struct Open {
     writer: Option<EpisodeWriter>,
     /// Steps of this episode received so far (written or dropped).
     steps: u64,
-    /// Files of this episode started after the first (after a write failed).
+    /// Files of this episode started after the first (after a failed write or past
+    /// `part_steps`).
     part: u32,
+    /// The episode step at which the current file began.
+    file_start: u64,
     /// The last file of this episode that was created (the next part links to it).
     last_file: Option<String>,
     /// Without a writer: the step at which to try a new file (once a second of steps).
@@ -220,9 +228,14 @@ struct Open {
 }
 
 fn finish(open: &mut Option<Open>, counters: &LogCounters) {
-    if let Some(mut o) = open.take()
-        && let Some(mut w) = o.writer.take()
-    {
+    if let Some(mut o) = open.take() {
+        finish_file(&mut o, counters);
+    }
+}
+
+/// Finishes the open file (outcome unknown), if there is one.
+fn finish_file(o: &mut Open, counters: &LogCounters) {
+    if let Some(mut w) = o.writer.take() {
         let outcome = Outcome {
             success: None,
             stages_completed: 0,
@@ -233,6 +246,21 @@ fn finish(open: &mut Option<Open>, counters: &LogCounters) {
             }
             Err(e) => counters.error(format!("finishing {}: {e}", o.path.display())),
         }
+    }
+}
+
+/// A file that holds `part_steps` steps is finished and the episode goes on in the next
+/// part, linked to it as after a failed write: each file's in-memory index stays bounded.
+fn rotate(o: &mut Open, target: &LogTarget, counters: &LogCounters) {
+    let Some(max) = target.part_steps else {
+        return;
+    };
+    if o.writer.is_none() || o.steps - o.file_start < max {
+        return;
+    }
+    finish_file(o, counters);
+    if !next_part(o, target, counters) {
+        o.retry_at = o.steps + target.meta.fps.max(1.0) as u64;
     }
 }
 
@@ -283,6 +311,7 @@ fn open_file(
         writer,
         steps: 0,
         part: 0,
+        file_start: 0,
         retry_at: 0,
         seed,
         instruction,
@@ -325,6 +354,15 @@ fn retry(o: &mut Open, target: &LogTarget, counters: &LogCounters) {
     if o.writer.is_some() || o.steps < o.retry_at {
         return;
     }
+    if next_part(o, target, counters) {
+        counters.reopened.fetch_add(1, Ordering::Relaxed);
+    } else {
+        o.retry_at = o.steps + target.meta.fps.max(1.0) as u64;
+    }
+}
+
+/// Opens the episode's next `-partN` file, linked to the last one; false if it cannot.
+fn next_part(o: &mut Open, target: &LogTarget, counters: &LogCounters) -> bool {
     let path = target.part_path(o.episode, o.part + 1);
     let link = o.last_file.clone().map(|file| Continuation {
         file,
@@ -341,13 +379,14 @@ fn retry(o: &mut Open, target: &LogTarget, counters: &LogCounters) {
         Some(w) => {
             o.writer = Some(w);
             o.part += 1;
+            o.file_start = o.steps;
             o.last_file = Some(file_name(&path));
             o.path = path;
-            counters.reopened.fetch_add(1, Ordering::Relaxed);
+            true
         }
         None => {
             let _ = std::fs::remove_file(&path);
-            o.retry_at = o.steps + target.meta.fps.max(1.0) as u64;
+            false
         }
     }
 }
@@ -369,6 +408,7 @@ fn run(
                     open = Some(open_file(&target, &step, &counters, &mut continues));
                 }
                 let o = open.as_mut().expect("opened above");
+                rotate(o, &target, &counters);
                 retry(o, &target, &counters);
                 let ok = match o.writer.as_mut() {
                     Some(w) => match write(w, &step, &target.meta) {
@@ -481,6 +521,7 @@ mod tests {
             dir: dir.clone(),
             run: "run".into(),
             meta: meta(),
+            part_steps: None,
         };
         let logger = Logger::start(target.clone(), 1024).unwrap();
         for t in 0..10 {
@@ -516,12 +557,62 @@ mod tests {
     }
 
     #[test]
+    fn a_long_episode_goes_on_in_linked_parts_of_part_steps() {
+        let dir = tmpdir("parts");
+        let target = LogTarget {
+            dir: dir.clone(),
+            run: "run".into(),
+            meta: meta(),
+            part_steps: Some(25),
+        };
+        let logger = Logger::start(target.clone(), 1024).unwrap();
+        for t in 0..70 {
+            logger.log(step(1, t));
+        }
+        let counters = Arc::clone(&logger.counters);
+        logger.shutdown().unwrap();
+        assert_eq!(counters.written.load(Ordering::Relaxed), 70);
+        assert_eq!(counters.files_finished.load(Ordering::Relaxed), 3);
+        // A planned part is not a failure.
+        assert_eq!(counters.reopened.load(Ordering::Relaxed), 0);
+        let files = vec![
+            target.path(1),
+            target.part_path(1, 1),
+            target.part_path(1, 2),
+        ];
+        assert_eq!(files_of_run(&dir, "run"), {
+            let mut f = files.clone();
+            f.sort();
+            f
+        });
+        let mut next_state = 0.0;
+        for (i, (f, len)) in files.iter().zip([25, 25, 20]).enumerate() {
+            let ep = read_episode(f).unwrap();
+            assert!(!ep.truncated());
+            assert_eq!(ep.len, len);
+            assert_eq!(ep.step(0).unwrap().state, vec![next_state; 3], "file {i}");
+            next_state += len as f32;
+            // Every part keeps the episode's seed and instruction, and names the file before.
+            assert_eq!((ep.meta.seed, &*ep.meta.instruction), (9, "stack"));
+            let link = ep
+                .meta
+                .continues
+                .as_ref()
+                .map(|c| (c.file.clone(), c.from_step));
+            let want = (i > 0).then(|| (file_name(&files[i - 1]), 25 * i as u64));
+            assert_eq!(link, want, "file {i}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn a_failing_disk_drops_records_and_says_why() {
         let dir = tmpdir("logger-fail");
         let target = LogTarget {
             dir: dir.clone(),
             run: "run".into(),
             meta: meta(),
+            part_steps: None,
         };
         let logger = Logger::start(target, 16).unwrap();
         // The folder disappears under the daemon: episode files cannot be created.
@@ -544,6 +635,7 @@ mod tests {
             dir: dir.clone(),
             run: "run".into(),
             meta: meta(),
+            part_steps: None,
         };
         let logger = Logger::start(target, 1).unwrap();
         let t0 = std::time::Instant::now();

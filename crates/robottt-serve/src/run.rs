@@ -133,6 +133,7 @@ pub fn daemon_and_report<C: Clock>(
                 dir: dir.clone(),
                 run: run_name(&cfg.robot),
                 meta: loaded.meta,
+                part_steps: cfg.log_part_steps,
             },
             cfg.log_queue,
         )?),
@@ -241,6 +242,7 @@ pub fn openpi_server(
                     dir: dir.clone(),
                     run: run_name(&cfg.robot),
                     meta: loaded.meta.clone(),
+                    part_steps: cfg.log_part_steps,
                 },
                 cfg.log_queue,
             )
