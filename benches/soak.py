@@ -113,13 +113,16 @@ def soak_one(exe, ckpt: Path, args, work: Path, label: str) -> dict:
     from tqdm import tqdm
 
     engine = _engine.Policy.load(str(ckpt))
+    if args.state_decay:  # the interleaved timing steps as the daemon did
+        engine.state_decay = args.state_decay
     size = int(engine.config["image_size"])
     frames = station_frames(engine.camera_names, size, work)
     log_dir = work / f"log-{label}"
     snaps = work / f"snap-{label}"
     snaps.mkdir(exist_ok=True)
     robot = f"bench-soak-{uuid.uuid4().hex[:8]}"
-    proc = ServeProcess(exe, ckpt, robot, log_dir=log_dir, extra_args=[*SIM_GUARD_ARGS])
+    extra = [*SIM_GUARD_ARGS, "--state-decay", repr(args.state_decay)]
+    proc = ServeProcess(exe, ckpt, robot, log_dir=log_dir, extra_args=extra)
     records, rtt, chunk_bad = [], [], 0
     t_start = time.monotonic()
     try:
@@ -169,6 +172,7 @@ def soak_one(exe, ckpt: Path, args, work: Path, label: str) -> dict:
         "label": label,
         "checkpoint": str(ckpt),
         "mixer": engine.config["mixer"],
+        "state_decay": args.state_decay,
         "steps": args.steps,
         "wall_s": wall,
         "records": records,
@@ -210,6 +214,8 @@ def retime(args) -> int:
     data = json.loads(args.retime.read_text())
     for run in data["runs"]:
         engine = _engine.Policy.load(run["checkpoint"])
+        if run.get("state_decay"):
+            engine.state_decay = run["state_decay"]
         work = Path(run["snapshots"][0]).parents[1]
         frames = station_frames(engine.camera_names, int(engine.config["image_size"]), work)
         a, b = (Path(p).read_bytes() for p in run["snapshots"])
@@ -218,6 +224,7 @@ def retime(args) -> int:
         print(summarize(run), flush=True)
     data["retime_cpu"] = cpu_model()
     args.retime.write_text(json.dumps(data, indent=1))
+    print(markdown(data["runs"]))
     return 0
 
 
@@ -240,6 +247,31 @@ def summarize(run: dict) -> str:
         f" ms at {recs[0]['step']:,} vs {it['last']['p99_ms']:.3f} ms at {end['step']:,} "
         f"({it['p99_ratio']:.3f}x; p50 {it['first']['p50_ms']:.3f} vs {it['last']['p50_ms']:.3f})"
     )
+
+
+def markdown(runs: list) -> str:
+    """One row per run: what docs/reliability.md "Soak" tabulates."""
+    rows = [
+        "| run | steps | non-finite | RSS at 10K → end | largest norm, first → last record "
+        "(growth) | log | step p99 at 1K → end, interleaved (p50) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        recs = run["records"]
+        r10, end = recs[min(9, len(recs) - 1)], recs[-1]
+        name = max(end["norms"], key=lambda k: end["norms"][k] / max(recs[0]["norms"][k], 1e-12))
+        n0, n1 = recs[0]["norms"][name], end["norms"][name]
+        it = run["interleaved"]
+        rows.append(
+            f"| `{run['label']}` | {run['steps']:,} | {end['non_finite_state']} / "
+            f"{end['non_finite_chunks']} | {r10['rss_kib'] / 1024:.1f} → "
+            f"{end['rss_kib'] / 1024:.1f} MiB ({end['rss_kib'] / r10['rss_kib']:.3f}×) | "
+            f"`{name.removeprefix('head.blocks.')}` {n0:.2f} → {n1:.2f} ({n1 / n0:.2f}×) | "
+            f"{run['log_bytes'] / 2**20:.0f} MiB, {run['log_files']} file(s) | "
+            f"{it['first']['p99_ms']:.2f} → {it['last']['p99_ms']:.2f} ms "
+            f"({it['p99_ratio']:.3f}×; {it['first']['p50_ms']:.2f} → {it['last']['p50_ms']:.2f}) |"
+        )
+    return "\n".join(rows)
 
 
 def plot(runs: list, path: Path) -> None:
@@ -280,6 +312,13 @@ def main(argv=None) -> int:
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument(
+        "--state-decay",
+        type=float,
+        default=0.0,
+        metavar="LAMBDA",
+        help="robottt-serve --state-decay (docs/model.md 'State decay'; default 0: off)",
+    )
+    ap.add_argument(
         "--work", type=Path, help="keep the frames, checkpoints and snapshots here (for --retime)"
     )
     ap.add_argument(
@@ -313,6 +352,8 @@ def main(argv=None) -> int:
         for label, ckpt in jobs:
             mixer = label.split()[0]
             ckpt = ckpt or random_checkpoint(args.preset, mixer, work)
+            if args.state_decay:
+                label += f" decay {args.state_decay:g}"
             run = soak_one(exe, ckpt, args, work, label.replace(" ", "-"))
             out["runs"].append(run)
             print(summarize(run), flush=True)
@@ -322,6 +363,8 @@ def main(argv=None) -> int:
                 f.unlink()  # a 100K-step log is hundreds of MB: its size is recorded
     if args.plot and out["runs"]:
         plot(out["runs"], args.plot)
+    if out["runs"]:
+        print(markdown(out["runs"]))
     print(f"CPU: {out['cpu']}")
     return 0
 

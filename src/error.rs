@@ -66,6 +66,11 @@ pub enum Error {
         got: String,
     },
 
+    // ---- settings ----
+    /// A policy setting out of its range (e.g. the state decay).
+    #[error("invalid setting: {0}")]
+    Setting(String),
+
     // ---- state ----
     /// A state snapshot does not fit this policy or is corrupt.
     #[error("invalid state snapshot: {0}")]

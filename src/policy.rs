@@ -209,6 +209,8 @@ pub struct Policy {
     q_hat: Matrix,
     tok: Matrix,
     tok_hidden: Matrix,
+    /// λ of the state decay after each commit (docs/model.md "State decay"); 0 = off.
+    state_decay: f32,
 }
 
 impl Policy {
@@ -289,6 +291,7 @@ impl Policy {
             q_hat: Matrix::zeros(1, cfg.state_dim),
             tok: Matrix::default(),
             tok_hidden: Matrix::default(),
+            state_decay: 0.0,
             meta,
             vl,
             head,
@@ -313,6 +316,25 @@ impl Policy {
     /// The checkpoint's metadata (config, normalization, camera names, instruction).
     pub fn metadata(&self) -> &Metadata {
         &self.meta
+    }
+
+    /// Sets λ of the state decay: after every step the fast weights are pulled part of the
+    /// way back to `W0`, `W ← W0 + (1 − λ)(W − W0)` (TTT mixers; GDN decays by itself), which
+    /// bounds their drift over very long episodes (docs/model.md "State decay"). 0, the
+    /// default, is the trained recipe; λ must be in [0, 1).
+    pub fn set_state_decay(&mut self, lambda: f32) -> Result<()> {
+        if !(0.0..1.0).contains(&lambda) {
+            return Err(Error::Setting(format!(
+                "state decay must be in [0, 1), got {lambda}"
+            )));
+        }
+        self.state_decay = lambda;
+        Ok(())
+    }
+
+    /// λ of the state decay ([`Policy::set_state_decay`]).
+    pub fn state_decay(&self) -> f32 {
+        self.state_decay
     }
 
     /// Reseeds the noise generator used when an observation carries no noise.
@@ -437,6 +459,10 @@ impl Policy {
     fn advance(&mut self, images: &[u8]) -> Result<()> {
         for (s, p) in self.rt.fast.layers.iter_mut().zip(&mut self.rt.pendings) {
             s.commit(p)?;
+        }
+        if self.state_decay > 0.0 {
+            self.head
+                .decay_states(&mut self.rt.fast.layers, self.state_decay)?;
         }
         let k = self.meta.config.hist_frames;
         let fl = self.meta.config.frame_len();

@@ -103,6 +103,11 @@ class Policy:
     def context_len(self) -> int:
         """Steps since the last reset."""
     @property
+    def state_decay(self) -> float:
+        """λ of the state decay after every step (TTT mixers; docs/model.md "State decay")."""
+    @state_decay.setter
+    def state_decay(self, value: float) -> None: ...
+    @property
     def config(self) -> Dict[str, Any]:
         """The architecture (the checkpoint's ``robottt.config``)."""
     @property

@@ -177,6 +177,35 @@ def test_step_context_state_restore(tmp_path):
     assert names["head.blocks.0.temporal.W"].shape == (2, 16, 16)
 
 
+def test_state_decay_pulls_the_fast_weights_toward_w0_and_is_off_by_default(tmp_path):
+    """docs/model.md "State decay": 0 by default (the trained recipe, bit for bit), λ
+    pulls W back toward W0 after every step, and a λ outside [0, 1) is a ValueError."""
+    path = str(write_checkpoint(tmp_path / "m.safetensors"))
+    plain, decayed, again = (robottt.Policy.load(path) for _ in range(3))
+    assert plain.state_decay == 0.0
+    w0 = plain.state_tensors()["head.blocks.0.temporal.W"].copy()
+    decayed.state_decay = 0.5
+    assert decayed.state_decay == 0.5
+    rng = np.random.default_rng(4)
+    seq = [
+        obs(rng, first=t == 0, noise=rng.normal(size=(4, 2)).astype(np.float32)) for t in range(20)
+    ]
+    a = [plain.step(o) for o in seq]
+    again.state_decay = 0.0
+    np.testing.assert_array_equal(np.stack(a), np.stack([again.step(o) for o in seq]))
+    for o in seq:
+        decayed.step(o)
+    drift = {
+        name: np.linalg.norm(p.state_tensors()["head.blocks.0.temporal.W"] - w0)
+        for name, p in (("plain", plain), ("decayed", decayed))
+    }
+    assert 0 < drift["decayed"] < 0.5 * drift["plain"], drift
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="state decay"):
+            decayed.state_decay = bad
+    assert decayed.state_decay == 0.5, "a refused value leaves the setting as it was"
+
+
 def test_errors_have_their_classes(tmp_path):
     assert issubclass(robottt.CheckpointError, robottt.EngineError)
     assert issubclass(robottt.ObservationError, robottt.EngineError)

@@ -187,6 +187,17 @@ impl FlowHead {
         Ok(())
     }
 
+    /// Pulls every temporal state part of the way back to its `W0`
+    /// ([`TemporalMixer::decay_toward_init`]).
+    pub fn decay_states(&self, states: &mut [MixerState], lambda: f32) -> Result<()> {
+        check_count("states", self.n_temporal(), states.len())?;
+        let branches = self.blocks.iter().filter_map(|b| b.temporal());
+        for (t, s) in branches.zip(states) {
+            t.mixer().decay_toward_init(s, lambda)?;
+        }
+        Ok(())
+    }
+
     /// The τ-only parts of an evaluation.
     pub fn time_cond(&self, tau: f32) -> Result<TimeCond> {
         let mut c = self.time_mlp.forward(tau)?;

@@ -105,6 +105,8 @@ pub fn to_py(e: robottt::Error) -> PyErr {
         }
         E::Observation { .. } => ObservationError::new_err(msg),
         E::State(_) => StateError::new_err(msg),
+        // A setting out of range is a plain bad argument.
+        E::Setting(_) => pyo3::exceptions::PyValueError::new_err(msg),
         // Internal errors of the head and the numeric core (a bug if they happen).
         E::Head(_) | E::Core(_) => EngineError::new_err(msg),
     }

@@ -158,6 +158,19 @@ impl PyPolicy {
         py.detach(|| inner.observe_context(&f)).map_err(to_py)
     }
 
+    /// λ of the state decay after every step, `W ← W0 + (1 − λ)(W − W0)` for the TTT
+    /// mixers (docs/model.md "State decay"); 0 (the default) is the trained recipe. Raises
+    /// ValueError outside [0, 1).
+    #[getter]
+    fn get_state_decay(&self) -> f32 {
+        self.inner.state_decay()
+    }
+
+    #[setter]
+    fn set_state_decay(&mut self, lambda: f32) -> PyResult<()> {
+        self.inner.set_state_decay(lambda).map_err(to_py)
+    }
+
     /// A snapshot of the temporal state (fast weights, step counter, image history).
     fn state<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
         PyBytes::new(py, &self.inner.state())

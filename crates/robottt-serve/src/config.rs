@@ -122,6 +122,11 @@ pub struct Cli {
     /// restart then repeats up to N − 1 steps' worth of state [default: 1].
     #[arg(long, value_name = "N")]
     pub state_every: Option<u64>,
+    /// After every step pull the TTT fast weights part of the way back to W0,
+    /// W ← W0 + (1 − λ)(W − W0): bounds their drift over very long episodes; 0 is the
+    /// trained recipe (docs/model.md "State decay") [default: 0].
+    #[arg(long, value_name = "LAMBDA")]
+    pub state_decay: Option<f32>,
     /// Null policy: cameras per observation [default: 3].
     #[arg(long, value_name = "N")]
     pub null_cameras: Option<u32>,
@@ -172,6 +177,7 @@ pub struct FileConfig {
     spin_us: Option<u64>,
     state_dir: Option<PathBuf>,
     state_every: Option<u64>,
+    state_decay: Option<f32>,
     null_cameras: Option<u32>,
     null_image_size: Option<u32>,
     null_state_dim: Option<u32>,
@@ -244,6 +250,8 @@ pub struct ServeConfig {
     pub state_dir: Option<PathBuf>,
     /// Observations between two writes of the resume file (≥ 1).
     pub state_every: u64,
+    /// λ of the state decay (`Policy::set_state_decay`); 0 = off.
+    pub state_decay: f32,
     /// The openpi endpoint; `None` = off.
     pub openpi: Option<OpenpiConfig>,
 }
@@ -346,6 +354,12 @@ impl ServeConfig {
         if state_every == 0 {
             return Err(Error::Config("state_every must be at least 1".into()));
         }
+        let state_decay = pick!(state_decay).unwrap_or(0.0);
+        if !(0.0..1.0).contains(&state_decay) {
+            return Err(Error::Config(format!(
+                "state_decay must be in [0, 1), got {state_decay}"
+            )));
+        }
         let spin_us = pick!(spin_us).unwrap_or(DEFAULT_SPIN_US);
         if spin_us > MAX_SPIN_US {
             return Err(Error::Config(format!(
@@ -371,6 +385,7 @@ impl ServeConfig {
             spin_ns: spin_us * 1_000,
             state_dir: pick!(state_dir),
             state_every,
+            state_decay,
             openpi: openpi(cli, file)?,
         })
     }
@@ -527,6 +542,9 @@ mod tests {
         assert!(err(&["--policy", "null", "--fps=inf"]).contains("fps"));
         assert!(err(&["--policy", "null", "--log-queue=0"]).contains("log_queue"));
         assert!(err(&["--policy", "null", "--state-every=0"]).contains("state_every"));
+        assert!(err(&["--policy", "null", "--state-decay=1"]).contains("state_decay"));
+        assert!(err(&["--policy", "null", "--state-decay=nan"]).contains("state_decay"));
+        assert!(err(&["--policy", "null", "--state-decay=-0.1"]).contains("state_decay"));
         assert!(err(&["--policy", "null", "--idle-end-s=-1"]).contains("idle_end_s"));
         assert!(err(&["--policy", "null", "--idle-end-s=nan"]).contains("idle_end_s"));
         assert!(err(&["--policy", "null", "--log-queue=4097"]).contains("log_queue"));

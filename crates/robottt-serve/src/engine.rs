@@ -84,6 +84,18 @@ impl Engine {
         Ok(e)
     }
 
+    /// Sets λ of the policy's state decay (`Policy::set_state_decay`); the null policy has
+    /// no state, so only 0 is accepted for it.
+    pub fn set_state_decay(&mut self, lambda: f32) -> Result<()> {
+        match self {
+            Engine::Policy { policy, .. } => Ok(policy.set_state_decay(lambda)?),
+            Engine::Null { .. } if lambda == 0.0 => Ok(()),
+            Engine::Null { .. } => Err(Error::Config(
+                "--state-decay needs a checkpoint: the null policy has no state".into(),
+            )),
+        }
+    }
+
     /// Sets the instruction of the following steps (an openpi episode's prompt).
     pub fn set_instruction(&mut self, text: &str) {
         match self {

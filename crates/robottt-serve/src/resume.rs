@@ -56,11 +56,13 @@ impl Identity {
             checkpoint: ckpt.display().to_string(),
             checkpoint_sha256: sha256_file(ckpt)?,
             config: format!(
-                "seed={} instruction={:?} max_velocity={} max_gripper_step={} urdf_sha256={}",
+                "seed={} instruction={:?} max_velocity={} max_gripper_step={} state_decay={} \
+                 urdf_sha256={}",
                 cfg.seed,
                 cfg.instruction.as_deref().unwrap_or("<checkpoint's>"),
                 cfg.max_velocity,
                 cfg.max_gripper_step,
+                cfg.state_decay,
                 &urdf[..16],
             ),
         })

@@ -60,7 +60,11 @@ pub fn load(cfg: &ServeConfig) -> Result<Loaded> {
         ))
     })?;
     let engine = match &cfg.policy {
-        PolicyChoice::Checkpoint(p) => Engine::load(p, cfg.instruction.clone(), cfg.seed)?,
+        PolicyChoice::Checkpoint(p) => {
+            let mut e = Engine::load(p, cfg.instruction.clone(), cfg.seed)?;
+            e.set_state_decay(cfg.state_decay)?;
+            e
+        }
         PolicyChoice::Null {
             n_cams,
             image_size,

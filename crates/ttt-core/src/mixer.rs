@@ -249,6 +249,14 @@ pub trait TemporalMixer {
     fn new_state(&self) -> MixerState;
     /// Resets `state` in place (on `is_first`); errors if it belongs to another mixer.
     fn reset(&self, state: &mut MixerState) -> Result<()>;
+    /// Pulls the fast weights part of the way back to `W0`: `W ← W0 + (1 − λ)(W − W0)`, an
+    /// inference option that bounds their drift over very long episodes (docs/model.md
+    /// "State decay"). A no-op for mixers without fast weights (GDN's state has its own
+    /// learned decay).
+    fn decay_toward_init(&self, state: &mut MixerState, lambda: f32) -> Result<()> {
+        let _ = (state, lambda);
+        Ok(())
+    }
     /// One evaluation from `state` into `out` (reshaped to `[n, D]`); its update goes to
     /// `pending`, whose buffers it reuses (no allocation once warm).
     ///
@@ -414,6 +422,9 @@ impl TemporalMixer for Mixer {
     fn reset(&self, state: &mut MixerState) -> Result<()> {
         self.inner().reset(state)
     }
+    fn decay_toward_init(&self, state: &mut MixerState, lambda: f32) -> Result<()> {
+        self.inner().decay_toward_init(state, lambda)
+    }
     fn forward_into(
         &self,
         x: &Matrix,
@@ -425,9 +436,72 @@ impl TemporalMixer for Mixer {
     }
 }
 
+/// `w ← w0 + keep·(w − w0)` elementwise (the state decay of [`TemporalMixer`]).
+pub(crate) fn pull_toward(w: &mut [f32], w0: &[f32], keep: f32) {
+    for (w, &w0) in w.iter_mut().zip(w0) {
+        *w = w0 + keep * (*w - w0);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn decay_pulls_fast_weights_toward_w0_and_leaves_other_states() {
+        use crate::test_util::{RandMat, random_weights};
+        let mut r = RandMat::new(11);
+        for kind in MixerKind::ALL {
+            let cfg = MixerConfig::new(kind, 16, 2);
+            let w = random_weights(&cfg, &mut r);
+            let m = w.build(|w| Mixer::load(&cfg, w)).unwrap();
+            let w0 = m.new_state();
+            let x = r.mat(5, 16, 1.0).cast::<f32>();
+            let mut state = m.new_state();
+            let mut pending = Pending::new();
+            for _ in 0..3 {
+                m.forward(&x, &state, &mut pending).unwrap();
+                state.commit(&mut pending).unwrap();
+            }
+            let before = state.clone();
+            m.decay_toward_init(&mut state, 0.25).unwrap();
+            let ttt = matches!(kind, MixerKind::TttMlp | MixerKind::TttLinear);
+            for ((t, b), t0) in state
+                .tensors()
+                .iter()
+                .zip(before.tensors())
+                .zip(w0.tensors())
+            {
+                for ((&v, &vb), &v0) in t.data.iter().zip(&b.data).zip(&t0.data) {
+                    let want = if ttt { v0 + 0.75 * (vb - v0) } else { vb };
+                    assert!(
+                        (v - want).abs() <= 1e-6 * want.abs().max(1.0),
+                        "{kind} {}",
+                        t.name
+                    );
+                }
+            }
+            assert_eq!(
+                state.steps(),
+                before.steps(),
+                "{kind}: the step count is kept"
+            );
+            if ttt {
+                assert_ne!(state.tensors(), before.tensors(), "{kind}: moved");
+                // Another mixer's state is refused, not decayed.
+                let other = if kind == MixerKind::TttMlp {
+                    MixerKind::TttLinear
+                } else {
+                    MixerKind::TttMlp
+                };
+                let oc = MixerConfig::new(other, 16, 2);
+                let om = random_weights(&oc, &mut r)
+                    .build(|w| Mixer::load(&oc, w))
+                    .unwrap();
+                assert!(m.decay_toward_init(&mut om.new_state(), 0.1).is_err());
+            }
+        }
+    }
 
     #[test]
     fn kinds_parse_and_round_trip() {

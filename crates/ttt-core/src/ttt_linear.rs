@@ -197,6 +197,16 @@ impl TemporalMixer for TttLinear {
         Ok(())
     }
 
+    fn decay_toward_init(&self, state: &mut MixerState, lambda: f32) -> Result<()> {
+        check_kind(MixerKind::TttLinear, state)?;
+        let (nh, d) = (self.shell.n_heads, self.shell.head_dim);
+        check_lens(state, &[nh * d * d, nh * d])?;
+        let t = state.tensors_mut();
+        crate::mixer::pull_toward(&mut t[0].data, &self.w0, 1.0 - lambda);
+        crate::mixer::pull_toward(&mut t[1].data, &self.b0, 1.0 - lambda);
+        Ok(())
+    }
+
     /// Update at `W_t` with all n tokens, read out with `W'`, output path (docs/model.md).
     ///
     /// # Shapes: x [n, D] → [n, D]

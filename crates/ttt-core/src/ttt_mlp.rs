@@ -241,6 +241,16 @@ impl TemporalMixer for TttMlp {
         Ok(())
     }
 
+    fn decay_toward_init(&self, state: &mut MixerState, lambda: f32) -> Result<()> {
+        check_kind(MixerKind::TttMlp, state)?;
+        let (nh, d) = (self.shell.n_heads, self.shell.head_dim);
+        check_lens(state, &[nh * d * 4 * d, nh * 4 * d, nh * 4 * d * d, nh * d])?;
+        for (t, w0) in state.tensors_mut().iter_mut().zip(&self.init) {
+            crate::mixer::pull_toward(&mut t.data, w0, 1.0 - lambda);
+        }
+        Ok(())
+    }
+
     /// Update at `W_t` with all n tokens, read out with `W'`, output path (docs/model.md).
     ///
     /// # Shapes: x [n, D] → [n, D]
