@@ -246,19 +246,6 @@ fn finish_file(o: &mut Open, counters: &LogCounters) {
             }
             Err(e) => counters.error(format!("finishing {}: {e}", o.path.display())),
         }
-        drop(w);
-        give_back_freed_memory();
-    }
-}
-
-/// Hands the pages freed with a finished file's writer (its index, chunk buffer and
-/// compressor) back to the OS: glibc keeps them otherwise, and a daemon that logs for
-/// hours grew by about 100–300 KiB a file (docs/experiments/2026-12-reliability.md).
-fn give_back_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only returns free heap memory to the OS; it reads no pointer of ours.
-    unsafe {
-        libc::malloc_trim(0);
     }
 }
 
