@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -71,12 +72,15 @@ def station_frames(cameras: list, size: int, out: Path, episodes: int = 4) -> li
 
     cams = [c if c in CAMERAS else "top" for c in cameras]
     folder = out / f"frames-{'-'.join(cams)}-{size}"
-    if not folder.exists():
+    if not folder.exists():  # recorded beside it, then renamed: a killed run leaves no half set
         uniq = list(dict.fromkeys(cams))
+        tmp = folder.with_name(folder.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
         record(
-            "reach-cued", episodes, folder, seed=0, workers=1, cameras=uniq, image_size=size,
+            "reach-cued", episodes, tmp, seed=0, workers=1, cameras=uniq, image_size=size,
             progress=False, **STATION,
         )  # fmt: skip
+        tmp.rename(folder)
     frames = []
     for f in sorted(folder.glob("*.mcap")):
         ep = episode_log.read_episode(f)
@@ -267,7 +271,8 @@ def markdown(runs: list) -> str:
             f"{end['non_finite_chunks']} | {r10['rss_kib'] / 1024:.1f} → "
             f"{end['rss_kib'] / 1024:.1f} MiB ({end['rss_kib'] / r10['rss_kib']:.3f}×) | "
             f"`{name.removeprefix('head.blocks.')}` {n0:.2f} → {n1:.2f} ({n1 / n0:.2f}×) | "
-            f"{run['log_bytes'] / 2**20:.0f} MiB, {run['log_files']} file(s) | "
+            f"{run['log_bytes'] / 2**20:.0f} MiB, {run['log_files']} file(s), "
+            f"{run['logged_steps']:,} steps ({run['steps'] - run['logged_steps']} dropped) | "
             f"{it['first']['p99_ms']:.2f} → {it['last']['p99_ms']:.2f} ms "
             f"({it['p99_ratio']:.3f}×; {it['first']['p50_ms']:.2f} → {it['last']['p50_ms']:.2f}) |"
         )
