@@ -55,7 +55,8 @@ def test_header_layouts_match_the_wire_format():
     assert rc.ActionHeader.type_name() == "robottt::ActionHeader"
     assert rc.ControlRequest.type_name() == "robottt::ControlRequest"
     assert rc.ControlResponse.type_name() == "robottt::ControlResponse"
-    assert rc.REASONS[7] == "non_finite_state" and len(rc.REASONS) == 14
+    assert rc.REASONS[7] == "non_finite_state" and len(rc.REASONS) == 15
+    assert rc.REASONS[14] == "skipped"
 
 
 def test_observation_dicts_are_checked_and_encoded():
