@@ -739,10 +739,15 @@ mod tests {
             .validate(224),
             Err(Reason::ActionShapeInvalid)
         );
-        for code in 0..14 {
+        let n = Reason::ALL.len() as u32;
+        assert_eq!(
+            n, 15,
+            "a new reason is added to the wire format and its tables"
+        );
+        for code in 0..n {
             assert_eq!(Reason::from_code(code).map(Reason::code), Some(code));
         }
-        assert_eq!(Reason::from_code(14), None);
+        assert_eq!(Reason::from_code(n), None);
         let names: std::collections::HashSet<_> = Reason::ALL.iter().map(|r| r.name()).collect();
         assert_eq!(names.len(), Reason::ALL.len(), "reason names are distinct");
         for (i, r) in Reason::ALL.iter().enumerate() {
