@@ -35,14 +35,6 @@ sys.path.insert(0, str(ROOT / "benches"))
 
 from machine import cpu_model  # noqa: E402
 
-#: The demo's station (robottt.demo.DemoConfig.task_kwargs).
-STATION = {
-    "n_targets": 4,
-    "cue_steps": 5,
-    "delay_steps": 8,
-    "pad_slots": [3, 0, 11, 8],
-    "cue_halo": 0.15,
-}
 CONTEXT_EVERY, CONTEXT_RUN = 32, 8  # the first 8 steps of every 32 are context-only
 CAMERAS = ("top", "left_wrist", "right_wrist")
 
@@ -68,6 +60,7 @@ def random_checkpoint(preset: str, mixer: str, out: Path) -> Path:
 def station_frames(cameras: list, size: int, out: Path, episodes: int = 4) -> list:
     """(images [n_cams, H, W, 3], state) of every step of a few scripted episodes."""
     from robottt import episode_log
+    from robottt.demo import DemoConfig
     from robottt.sim.record import record
 
     cams = [c if c in CAMERAS else "top" for c in cameras]
@@ -76,9 +69,10 @@ def station_frames(cameras: list, size: int, out: Path, episodes: int = 4) -> li
         uniq = list(dict.fromkeys(cams))
         tmp = folder.with_name(folder.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
+        station = DemoConfig().task_kwargs  # the demo's station
         record(
             "reach-cued", episodes, tmp, seed=0, workers=1, cameras=uniq, image_size=size,
-            progress=False, **STATION,
+            progress=False, **station,
         )  # fmt: skip
         tmp.rename(folder)
     frames = []

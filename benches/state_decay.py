@@ -22,15 +22,6 @@ sys.path.insert(0, str(ROOT / "benches"))
 
 from machine import cpu_model  # noqa: E402
 
-#: The demo's station (robottt.demo.DemoConfig.task_kwargs).
-STATION = {
-    "n_targets": 4,
-    "cue_steps": 5,
-    "delay_steps": 8,
-    "pad_slots": [3, 0, 11, 8],
-    "cue_halo": 0.15,
-}
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -43,6 +34,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.checkpoint.is_file():
         ap.error(f"--checkpoint {args.checkpoint}: no such file")
+    from robottt.demo import DemoConfig
     from robottt.rollout.evaluate import evaluate
     from robottt.rollout.serve import SIM_GUARD_ARGS, ServeProcess, serve_binary
     from robottt.study.plan import wilson
@@ -57,7 +49,7 @@ def main(argv=None) -> int:
             res = evaluate(
                 args.checkpoint,
                 task="reach-cued",
-                task_kwargs=STATION,
+                task_kwargs=DemoConfig().task_kwargs,  # the demo's station
                 episodes=args.episodes,
                 seed=args.seed,
                 via_daemon=True,

@@ -431,16 +431,21 @@ class RobotClient:
         holds at most :data:`SUBSCRIBER_BUFFER` answers: poll at least that often."""
         self._check_open()
         out = []
-        while True:
-            sample = self._act_sub.receive()
-            if sample is None:
-                return out
-            try:
-                reply = self._reply(sample)
-            finally:
-                sample.delete()
-            if reply is not None:
-                out.append(reply)
+        while (got := self._next_reply()) is not None:
+            if got[0] is not None:
+                out.append(got[0])
+        return out
+
+    def _next_reply(self) -> Optional[tuple]:
+        """``(reply,)`` for the next waiting action sample (``(None,)`` if it is not an
+        answer), or None when nothing waits. The sample is released either way."""
+        sample = self._act_sub.receive()
+        if sample is None:
+            return None
+        try:
+            return (self._reply(sample),)
+        finally:
+            sample.delete()
 
     def _publish_raw(self, header: ObservationHeader, payload) -> int:
         self._check_open()
@@ -484,16 +489,10 @@ class RobotClient:
 
     def _take_reply(self, seq: int) -> Optional[Reply]:
         """The answer to observation ``seq`` if it is waiting; older answers are dropped."""
-        while True:
-            sample = self._act_sub.receive()
-            if sample is None:
-                return None
-            try:
-                reply = self._reply(sample)
-            finally:
-                sample.delete()
-            if reply is not None and reply.observation_seq == seq:
-                return reply
+        while (got := self._next_reply()) is not None:
+            if got[0] is not None and got[0].observation_seq == seq:
+                return got[0]
+        return None
 
     def _wait_action(self, seq: int) -> Reply:
         deadline = time.monotonic() + self.timeout
