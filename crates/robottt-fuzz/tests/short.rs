@@ -64,10 +64,15 @@ fn config() {
 }
 
 #[test]
+fn openpi() {
+    short("openpi", 6000, "4 acted");
+}
+
+#[test]
 fn every_target_is_tested() {
     assert_eq!(
         targets::NAMES.len(),
-        7,
+        8,
         "add a short run above for a new target"
     );
 }

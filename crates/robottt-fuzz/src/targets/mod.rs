@@ -1,6 +1,6 @@
 //! The targets: one per decoder of outside bytes (docs/reliability.md, "Targets").
 //!
-//! To add a decoder (the daemon's openpi msgpack endpoint is the next one): a module
+//! To add a decoder: a module
 //! here with a [`Target`] whose seeds are valid messages made with the encoder, whose
 //! `fields` map a message's lengths and counts, and whose `run` decodes one message and
 //! says how far it got; then one line in [`NAMES`] and [`make`], and one `#[test]` in
@@ -9,6 +9,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod mcap;
+pub mod openpi;
 pub mod payload;
 pub mod snapshot;
 
@@ -16,7 +17,7 @@ use crate::engine::Target;
 use crate::error::{Error, Result};
 
 /// Every target, in the order `make fuzz` runs them.
-pub const NAMES: [&str; 7] = [
+pub const NAMES: [&str; 8] = [
     "checkpoint",
     "mcap",
     "recover",
@@ -24,6 +25,7 @@ pub const NAMES: [&str; 7] = [
     "observation",
     "control",
     "config",
+    "openpi",
 ];
 
 /// The target called `name`.
@@ -36,7 +38,7 @@ pub fn make(name: &str) -> Result<Box<dyn Target>> {
         "observation" => Box::new(payload::ObservationTarget::new()?),
         "control" => Box::new(payload::Control),
         "config" => Box::new(config::Config),
-        // "openpi" => the msgpack decoder of robottt-serve's openpi endpoint (see above).
+        "openpi" => Box::new(openpi::Openpi::new()?),
         other => return Err(Error::UnknownTarget(other.into(), NAMES.join(", "))),
     })
 }
