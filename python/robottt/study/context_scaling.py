@@ -5,7 +5,8 @@ sequence-recall with k = 6 at a fixed station (a pad per corner, so each stage i
 the demo's reaches), the cue and the wait acted through. T is the length over which the state
 is carried in training (windows of T steps from anywhere in an episode; at the largest T
 every window starts at step 0 and holds a whole episode), TBPTT segments of
-``min(segment, T)`` steps. Equal compute: B·T is the same for every T and so is the number
+``min(segment, T)`` steps: in ``full`` one segment per window, since a cut between the cue
+and the act phase kept memory-horizon's policies from learning the cue (docs/studies.md). Equal compute: B·T is the same for every T and so is the number
 of optimizer steps, so every run trains the same sample-steps. Evaluated on whole
 episodes; the policy's state is never reset within one.
 """
@@ -46,7 +47,7 @@ SIZES = {
         "train_episodes": 128,
         "steps": 300,
         "batch_by_context": 2048,  # B·T: B = 64, 16, 8
-        "segment": 64,
+        "segment": 256,  # one segment per window: memory-horizon's "D = 128, the cut"
         "compile": True,
         "eval_episodes": 50,
     },
