@@ -164,7 +164,12 @@ def soak_one(exe, ckpt: Path, args, work: Path, label: str) -> dict:
 
     logged = sum(len(episode_log.read_episode(f, allow_truncated=False)) for f in log_files)
     first, last = snaps / f"{args.every:07d}.bin", snaps / f"{args.steps:07d}.bin"
-    timing = interleaved(engine, first.read_bytes(), last.read_bytes(), frames, args)
+    # --rounds 0: no timing (an RSS-only run beside other work, to retime later or not)
+    timing = (
+        interleaved(engine, first.read_bytes(), last.read_bytes(), frames, args)
+        if args.rounds > 1
+        else None
+    )
     return {
         "snapshots": [str(first), str(last)],
         "label": label,
@@ -234,6 +239,13 @@ def summarize(run: dict) -> str:
     norms0, norms1 = recs[0]["norms"], end["norms"]
     grow = max(norms1[k] / max(norms0[k], 1e-12) for k in norms0) if norms0 else float("nan")
     it = run["interleaved"]
+    timing = (
+        "no interleaved timing (--rounds 0)"
+        if it is None
+        else f"interleaved step p99 {it['first']['p99_ms']:.3f}"
+        f" ms at {recs[0]['step']:,} vs {it['last']['p99_ms']:.3f} ms at {end['step']:,} "
+        f"({it['p99_ratio']:.3f}x; p50 {it['first']['p50_ms']:.3f} vs {it['last']['p50_ms']:.3f})"
+    )
     return (
         f"{run['label']}: {run['steps']:,} steps in {run['wall_s'] / 60:.1f} min; "
         f"non-finite state {end['non_finite_state']}, chunks {end['non_finite_chunks']}; "
@@ -241,9 +253,7 @@ def summarize(run: dict) -> str:
         f"{end['rss_kib'] / 1024:.1f} MiB at {end['step']:,} "
         f"({end['rss_kib'] / r10['rss_kib']:.3f}x); largest norm growth first -> last "
         f"record {grow:.3f}x; log {run['log_bytes'] / 2**20:.0f} MiB in {run['log_files']} "
-        f"file(s), {run['logged_steps']:,} steps; interleaved step p99 {it['first']['p99_ms']:.3f}"
-        f" ms at {recs[0]['step']:,} vs {it['last']['p99_ms']:.3f} ms at {end['step']:,} "
-        f"({it['p99_ratio']:.3f}x; p50 {it['first']['p50_ms']:.3f} vs {it['last']['p50_ms']:.3f})"
+        f"file(s), {run['logged_steps']:,} steps; {timing}"
     )
 
 
@@ -260,6 +270,12 @@ def markdown(runs: list) -> str:
         name = max(end["norms"], key=lambda k: end["norms"][k] / max(recs[0]["norms"][k], 1e-12))
         n0, n1 = recs[0]["norms"][name], end["norms"][name]
         it = run["interleaved"]
+        timing = (
+            "not timed"
+            if it is None
+            else f"{it['first']['p99_ms']:.2f} → {it['last']['p99_ms']:.2f} ms "
+            f"({it['p99_ratio']:.3f}×; {it['first']['p50_ms']:.2f} → {it['last']['p50_ms']:.2f})"
+        )
         rows.append(
             f"| `{run['label']}` | {run['steps']:,} | {end['non_finite_state']} / "
             f"{end['non_finite_chunks']} | {r10['rss_kib'] / 1024:.1f} → "
@@ -267,8 +283,7 @@ def markdown(runs: list) -> str:
             f"`{name.removeprefix('head.blocks.')}` {n0:.2f} → {n1:.2f} ({n1 / n0:.2f}×) | "
             f"{run['log_bytes'] / 2**20:.0f} MiB, {run['log_files']} file(s), "
             f"{run['logged_steps']:,} steps ({run['steps'] - run['logged_steps']} dropped) | "
-            f"{it['first']['p99_ms']:.2f} → {it['last']['p99_ms']:.2f} ms "
-            f"({it['p99_ratio']:.3f}×; {it['first']['p50_ms']:.2f} → {it['last']['p50_ms']:.2f}) |"
+            f"{timing} |"
         )
     return "\n".join(rows)
 
@@ -305,7 +320,9 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", choices=["demo", "small"], default="demo")
     ap.add_argument("--trained", nargs="*", default=[], help="MIXER=PATH of trained checkpoints")
     ap.add_argument("--no-random", action="store_true", help="only the --trained checkpoints")
-    ap.add_argument("--rounds", type=int, default=21, help="interleaved rounds (+1 warm-up)")
+    ap.add_argument(
+        "--rounds", type=int, default=21, help="interleaved rounds (+1 warm-up); 0: no timing"
+    )
     ap.add_argument("--block", type=int, default=50)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--plot", type=Path)
@@ -328,6 +345,8 @@ def main(argv=None) -> int:
         "(e.g. on a quiet machine), updating it",
     )
     args = ap.parse_args(argv)
+    if args.rounds == 1 or args.rounds < 0:
+        ap.error(f"--rounds must be 0 (no timing) or >= 2 (one warm-up round), got {args.rounds}")
     if args.steps < 10 * args.every or args.steps % args.every:
         ap.error("--steps must be a multiple of --every and at least 10 of them")
     trained = {}
