@@ -8,6 +8,11 @@ use std::process::ExitCode;
 use clap::Parser;
 use robottt_serve::config::{Cli, ServeConfig};
 
+/// jemalloc, not glibc's malloc: a long episode's log keeps the daemon's memory flat
+/// with it (docs/reliability.md, "Soak").
+#[global_allocator]
+static ALLOC: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let cfg = match ServeConfig::from_cli(&cli) {
