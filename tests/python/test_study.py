@@ -23,6 +23,14 @@ def test_wilson_interval_matches_the_closed_form():
     assert hi == 1.0 and math.isclose(lo, 0.9287, abs_tol=1e-4)
 
 
+def test_a_small_chance_is_printed_with_its_digits():
+    from robottt.study.report import _percent
+
+    # sequence-recall k = 6 at 4 pads: 1 / (4 * 3^5), which "0%" would hide.
+    assert _percent(1 / 972) == "0.1%"
+    assert (_percent(0.25), _percent(0.0), _percent(1 / 24)) == ("25%", "0%", "4%")
+
+
 def test_plans_have_distinct_keys_and_reach_their_parents():
     for study in STUDIES.values():
         for size in study.module.SIZES.values():

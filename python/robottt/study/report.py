@@ -12,6 +12,12 @@ from robottt.study.plan import Cell, wilson
 RESULTS_FORMAT = "robottt.study/1"
 
 
+def _percent(p: float) -> str:
+    """A chance level as a percentage, with the digits a small one needs (0.1%, not 0%)."""
+    x = 100 * p
+    return f"{x:.0f}%" if x >= 1 or x == 0 else f"{x:.2g}%"
+
+
 def record_of(
     cell: Cell, res: dict, fields: Optional[Callable] = None, train: Optional[dict] = None
 ) -> dict:
@@ -72,7 +78,7 @@ def markdown_table(records: Sequence[dict], x: str) -> str:
     lines.append("")
     lines.append(
         "Success rate (successes/episodes; 95% Wilson interval); chance "
-        + ", ".join(f"{100 * c:.0f}%" for c in chance)
+        + ", ".join(_percent(c) for c in chance)
         + "."
     )
     return "\n".join(lines)
