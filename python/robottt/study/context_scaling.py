@@ -6,9 +6,10 @@ the demo's reaches), the cue and the wait acted through. T is the length over wh
 is carried in training (windows of T steps from anywhere in an episode; at the largest T
 every window starts at step 0 and holds a whole episode), TBPTT segments of
 ``min(segment, T)`` steps: in ``full`` one segment per window, since a cut between the cue
-and the act phase kept memory-horizon's policies from learning the cue (docs/studies.md). Equal compute: B·T is the same for every T and so is the number
-of optimizer steps, so every run trains the same sample-steps. Evaluated on whole
-episodes; the policy's state is never reset within one.
+and the act phase kept memory-horizon's policies from learning the cue (docs/studies.md).
+Equal compute: B·T is the same for every T and so is the number of optimizer steps, so
+every run trains the same sample-steps. Evaluated on whole episodes; the policy's state
+is never reset within one.
 """
 
 from __future__ import annotations
