@@ -541,8 +541,23 @@ impl Writer {
         for v in values {
             self.buf.extend_from_slice(&v.to_le_bytes());
         }
+        self.ndarray_tail("<f4", shape)
+    }
+
+    /// A uint8 numpy array of `shape` (`|u1`, an image) in msgpack-numpy's encoding.
+    pub fn ndarray_u8(&mut self, shape: &[usize], data: &[u8]) -> &mut Self {
+        self.map(4)
+            .bin(b"__ndarray__")
+            .bool(true)
+            .bin(b"data")
+            .bin(data);
+        self.ndarray_tail("|u1", shape)
+    }
+
+    /// The `dtype` and `shape` entries that end an array's map.
+    fn ndarray_tail(&mut self, dtype: &str, shape: &[usize]) -> &mut Self {
         self.bin(b"dtype")
-            .str("<f4")
+            .str(dtype)
             .bin(b"shape")
             .array(shape.len() as u32);
         for d in shape {

@@ -96,18 +96,7 @@ impl Openpi {
 fn image(w: &mut Writer, shape: &[usize], fill: u8) {
     let n: usize = shape.iter().product();
     let data: Vec<u8> = (0..n).map(|i| fill.wrapping_add(i as u8)).collect();
-    w.map(4)
-        .bin(b"__ndarray__")
-        .bool(true)
-        .bin(b"data")
-        .bin(&data);
-    w.bin(b"dtype")
-        .str("|u1")
-        .bin(b"shape")
-        .array(shape.len() as u32);
-    for d in shape {
-        w.uint(*d as u64);
-    }
+    w.ndarray_u8(shape, &data);
 }
 
 /// An ALOHA-style observation frame.

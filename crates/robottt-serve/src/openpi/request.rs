@@ -383,18 +383,7 @@ mod tests {
 
     fn image(w: &mut Writer, shape: &[usize], fill: u8) {
         let n: usize = shape.iter().product();
-        w.map(4)
-            .bin(b"__ndarray__")
-            .bool(true)
-            .bin(b"data")
-            .bin(&vec![fill; n]);
-        w.bin(b"dtype")
-            .str("|u1")
-            .bin(b"shape")
-            .array(shape.len() as u32);
-        for d in shape {
-            w.uint(*d as u64);
-        }
+        w.ndarray_u8(shape, &vec![fill; n]);
     }
 
     /// An ALOHA-style observation; `extra` appends (key writer) entries.

@@ -666,19 +666,10 @@ mod tests {
     fn observation(state: &[f32]) -> Vec<u8> {
         let mut w = Writer::default();
         w.map(2).str("state").ndarray_f32(&[state.len()], state);
-        w.str("images").map(1).str("cam0");
-        w.map(4)
-            .bin(b"__ndarray__")
-            .bool(true)
-            .bin(b"data")
-            .bin(&[9; 12]);
-        w.bin(b"dtype")
-            .str("|u1")
-            .bin(b"shape")
-            .array(3)
-            .uint(3)
-            .uint(2)
-            .uint(2);
+        w.str("images")
+            .map(1)
+            .str("cam0")
+            .ndarray_u8(&[3, 2, 2], &[9; 12]);
         w.buf
     }
 
