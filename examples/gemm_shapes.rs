@@ -23,8 +23,8 @@ fn best_ns(reps: usize, mut f: impl FnMut()) -> f64 {
 fn main() {
     println!("kernel ISA: {:?}", kernels::isa());
     println!(
-        "{:>16} {:>12} {:>12} {:>12}",
-        "m x k x n", "faer GF/s", "rows GF/s", "packed GF/s"
+        "{:>16} {:>12} {:>12} {:>12} {:>12}",
+        "m x k x n", "faer GF/s", "rows GF/s", "packed GF/s", "faer panels"
     );
     for &(m, k, n) in &[
         (21, 64, 256),
@@ -33,6 +33,10 @@ fn main() {
         (21, 256, 768),
         (21, 256, 1024),
         (21, 1024, 256),
+        // The head's products over 8 episodes at once (`Policy::step_batch`, B = 8).
+        (168, 256, 768),
+        (168, 256, 1024),
+        (168, 1024, 256),
         (240, 256, 768),
         (240, 256, 1024),
         (240, 1024, 256),
@@ -59,16 +63,21 @@ fn main() {
         });
         let packed = kernels::PackedMatrix::pack(k, n, b.data());
         let t_packed = best_ns(reps, || {
-            packed.matmul_into(c.as_mut(), a.as_ref(), 1.0, false);
+            packed.matmul_kernel_into(c.as_mut(), a.as_ref(), 1.0, false);
+            black_box(&c);
+        });
+        let t_panels = best_ns(reps, || {
+            packed.matmul_faer_into(c.as_mut(), a.as_ref(), 1.0, false);
             black_box(&c);
         });
         let fl = 2.0 * (m * k * n) as f64;
         println!(
-            "{:>16} {:>12.1} {:>12.1} {:>12.1}",
+            "{:>16} {:>12.1} {:>12.1} {:>12.1} {:>12.1}",
             format!("{m}x{k}x{n}"),
             fl / t_faer,
             fl / t_eng,
-            fl / t_packed
+            fl / t_packed,
+            fl / t_panels
         );
     }
 }

@@ -29,7 +29,7 @@ pub use checkpoint::{Metadata, Normalization, Stats};
 pub use config::{PolicyConfig, StateAdvance, StepFlops};
 pub use error::{Error, Problems, Result};
 pub use policy::{
-    ActionChunk, Frame, NamedState, Observation, Policy, StateBytes, StateData, TensorRef,
+    ActionChunk, Episode, Frame, NamedState, Observation, Policy, StateBytes, StateData, TensorRef,
 };
 pub use ttt_core::MixerKind;
 

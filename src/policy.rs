@@ -11,8 +11,10 @@
 
 use std::path::{Path, PathBuf};
 
-use flow_head::sampler::sample;
-use flow_head::{EvalScratch, FlowHead, NoiseRng, TimeCond, euler_taus};
+use flow_head::sampler::{sample, sample_batch};
+use flow_head::{
+    BatchEpisode, BatchScratch, EvalScratch, FlowHead, NoiseRng, TimeCond, euler_taus,
+};
 use ttt_core::bytes::ByteReader;
 use ttt_core::weights::check_specs;
 use ttt_core::{
@@ -182,6 +184,33 @@ struct Runtime {
     steps: u64,
 }
 
+/// One episode's temporal state and noise generator, kept apart from the policy's weights,
+/// for [`Policy::step_batch`]: several robots on one daemon, or evaluation episodes, each
+/// with its own context. Made by [`Policy::new_episode`]; it belongs to the policy that made
+/// it (another policy refuses it).
+#[derive(Debug, Clone)]
+pub struct Episode {
+    rt: Runtime,
+    rng: NoiseRng,
+    /// This step's cross-attention keys/values, state token, chunk and spare updates.
+    cross: Vec<KvCache>,
+    tok: Matrix,
+    x: Matrix,
+    spare: Vec<Pending>,
+}
+
+impl Episode {
+    /// Steps since the episode's last reset (its context length).
+    pub fn context_len(&self) -> u64 {
+        self.rt.steps
+    }
+
+    /// Reseeds the noise generator used when an observation carries no noise.
+    pub fn set_seed(&mut self, seed: u64) {
+        self.rng = NoiseRng::new(seed);
+    }
+}
+
 const STATE_MAGIC: &[u8; 8] = b"RTTTPOL\0";
 const STATE_VERSION: u32 = 1;
 
@@ -205,6 +234,8 @@ pub struct Policy {
     cross: Vec<KvCache>,
     kv_scratch: AttentionScratch,
     x: Matrix,
+    /// Buffers of [`Policy::step_batch`]'s evaluations.
+    batch_scratch: BatchScratch,
     /// Normalized proprioception `[1, S]`, the state token `[1, D]` and its hidden buffer.
     q_hat: Matrix,
     tok: Matrix,
@@ -288,6 +319,7 @@ impl Policy {
         };
         Ok(Self {
             x: Matrix::zeros(cfg.horizon, cfg.action_dim),
+            batch_scratch: BatchScratch::default(),
             q_hat: Matrix::zeros(1, cfg.state_dim),
             tok: Matrix::default(),
             tok_hidden: Matrix::default(),
@@ -482,6 +514,24 @@ impl Policy {
         Ok(())
     }
 
+    /// The part of a step before the sampler: reset on `is_first`, encode, the state token
+    /// (into `self.tok`) and the noise (into `self.x`).
+    fn prepare(&mut self, obs: &Observation<'_>) -> Result<()> {
+        self.begin(obs.is_first)?;
+        self.encode(obs.images.data, obs.instruction)?;
+        let norm = &self.meta.normalization;
+        for (i, q) in self.q_hat.data_mut().iter_mut().enumerate() {
+            *q = (obs.state.data[i] - norm.state.mean[i]) / norm.state.std[i];
+        }
+        self.head
+            .state_token_into(&self.q_hat, &mut self.tok_hidden, &mut self.tok)?;
+        match &obs.noise {
+            Some(n) => self.x.data_mut().copy_from_slice(n.data),
+            None => self.rng.fill(self.x.data_mut()),
+        }
+        Ok(())
+    }
+
     /// One control step: the action chunk `[horizon, action_dim]` in physical units.
     pub fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk> {
         let c = &self.meta.config;
@@ -513,18 +563,7 @@ impl Policy {
                 got: format!("{}", out.len()),
             });
         }
-        self.begin(obs.is_first)?;
-        self.encode(obs.images.data, obs.instruction)?;
-        let norm = &self.meta.normalization;
-        for (i, q) in self.q_hat.data_mut().iter_mut().enumerate() {
-            *q = (obs.state.data[i] - norm.state.mean[i]) / norm.state.std[i];
-        }
-        self.head
-            .state_token_into(&self.q_hat, &mut self.tok_hidden, &mut self.tok)?;
-        match &obs.noise {
-            Some(n) => self.x.data_mut().copy_from_slice(n.data),
-            None => self.rng.fill(self.x.data_mut()),
-        }
+        self.prepare(obs)?;
         sample(
             &self.head,
             self.tok.data(),
@@ -563,6 +602,167 @@ impl Policy {
             &mut self.eval_scratch,
         )?;
         self.advance(frame.images.data)
+    }
+
+    /// A new episode for [`Policy::step_batch`]: the state at `W0`, no history, step 0,
+    /// its noise generator seeded with `seed`.
+    pub fn new_episode(&self, seed: u64) -> Episode {
+        let c = &self.meta.config;
+        let layers = self.head.new_states();
+        Episode {
+            rt: Runtime {
+                pendings: layers.iter().map(|_| Pending::new()).collect(),
+                fast: FastWeightState::new(layers),
+                history: vec![0; c.hist_frames * c.frame_len()],
+                history_valid: false,
+                steps: 0,
+            },
+            rng: NoiseRng::new(seed),
+            cross: Vec::new(),
+            tok: Matrix::default(),
+            x: Matrix::zeros(c.horizon, c.action_dim),
+            spare: (0..self.head.n_temporal())
+                .map(|_| Pending::new())
+                .collect(),
+        }
+    }
+
+    /// Forgets an episode of [`Policy::step_batch`] (as [`Policy::reset`] the policy's own).
+    pub fn reset_episode(&mut self, episode: &mut Episode) -> Result<()> {
+        self.check_episode(episode)?;
+        std::mem::swap(&mut self.rt, &mut episode.rt);
+        let r = self.reset();
+        std::mem::swap(&mut self.rt, &mut episode.rt);
+        r
+    }
+
+    fn check_episode(&self, e: &Episode) -> Result<()> {
+        let same = e.rt.fast.layers.len() == self.rt.fast.layers.len()
+            && e.rt.history.len() == self.rt.history.len()
+            && e.x.shape() == self.x.shape()
+            && e.rt
+                .fast
+                .layers
+                .iter()
+                .zip(&self.rt.fast.layers)
+                .all(|(a, b)| {
+                    a.kind() == b.kind()
+                        && a.tensors().len() == b.tensors().len()
+                        && a.tensors()
+                            .iter()
+                            .zip(b.tensors())
+                            .all(|(x, y)| x.shape == y.shape)
+                });
+        if !same {
+            return Err(Error::Setting(
+                "this episode was made by another policy (its state has another shape)".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// One control step of `episodes.len()` independent episodes at once (several robots,
+    /// or evaluation episodes): observation `b` steps episode `b`, and its chunk goes to
+    /// `out[b·H·A..(b+1)·H·A]`. Each episode's chunk and state are those
+    /// [`Policy::step_into`] gives it alone, bit for bit; the head's products run once over
+    /// every episode's tokens, so each weight is read once per evaluation for the batch
+    /// (docs/benchmarks.md, "Batched episodes"). Every observation is checked before any
+    /// episode changes: one bad observation is an [`Error::Observation`] naming its index
+    /// and no episode advances. The policy's own episode ([`Policy::step`]) is untouched.
+    pub fn step_batch(
+        &mut self,
+        episodes: &mut [Episode],
+        obs: &[Observation<'_>],
+        out: &mut [f32],
+    ) -> Result<()> {
+        let c = &self.meta.config;
+        let (s_dim, h, a) = (c.state_dim, c.horizon, c.action_dim);
+        let b = episodes.len();
+        if obs.len() != b || out.len() != b * h * a || b == 0 {
+            return Err(Error::Observation {
+                field: "batch",
+                expected: format!(
+                    "as many observations as episodes (at least one) and {} output values per episode",
+                    h * a
+                ),
+                got: format!(
+                    "{b} episodes, {} observations, {} output values",
+                    obs.len(),
+                    out.len()
+                ),
+            });
+        }
+        for (i, (o, e)) in obs.iter().zip(episodes.iter()).enumerate() {
+            self.check_episode(e)?;
+            let checked = self.check_images(&o.images).and_then(|()| {
+                Self::check_finite("state", &o.state, &[s_dim])?;
+                match &o.noise {
+                    Some(n) => Self::check_finite("noise", n, &[h, a]),
+                    None => Ok(()),
+                }
+            });
+            if let Err(Error::Observation {
+                field,
+                expected,
+                got,
+            }) = checked
+            {
+                return Err(Error::Observation {
+                    field,
+                    expected,
+                    got: format!("{got} (observation {i} of the batch)"),
+                });
+            }
+            checked?;
+        }
+        // Per episode: reset, encode, state token and noise, in the policy's buffers with
+        // the episode's state swapped in (O(1)), then kept in the episode's own.
+        for (o, e) in obs.iter().zip(episodes.iter_mut()) {
+            std::mem::swap(&mut self.rt, &mut e.rt);
+            std::mem::swap(&mut self.rng, &mut e.rng);
+            let r = self.prepare(o);
+            std::mem::swap(&mut self.rt, &mut e.rt);
+            std::mem::swap(&mut self.rng, &mut e.rng);
+            r?;
+            std::mem::swap(&mut self.cross, &mut e.cross);
+            e.tok.clone_from(&self.tok);
+            e.x.clone_from(&self.x);
+        }
+        let first = matches!(self.meta.config.state_advance, StateAdvance::First);
+        {
+            let mut batch: Vec<BatchEpisode<'_>> = Vec::with_capacity(b);
+            for e in episodes.iter_mut() {
+                batch.push(BatchEpisode {
+                    state_token: e.tok.data(),
+                    x: &mut e.x,
+                    cross: &e.cross,
+                    states: &e.rt.fast.layers,
+                    pendings: &mut e.rt.pendings,
+                    spare: if first { Some(&mut e.spare) } else { None },
+                });
+            }
+            sample_batch(
+                &self.head,
+                &mut batch,
+                &self.conds,
+                first,
+                &mut self.batch_scratch,
+            )?;
+        }
+        let norm = &self.meta.normalization;
+        for (e, chunk) in episodes.iter().zip(out.chunks_mut(h * a)) {
+            for (i, (v, x)) in chunk.iter_mut().zip(e.x.data()).enumerate() {
+                let j = i % a;
+                *v = x * norm.action.std[j] + norm.action.mean[j];
+            }
+        }
+        for (o, e) in obs.iter().zip(episodes.iter_mut()) {
+            std::mem::swap(&mut self.rt, &mut e.rt);
+            let r = self.advance(o.images.data);
+            std::mem::swap(&mut self.rt, &mut e.rt);
+            r?;
+        }
+        Ok(())
     }
 
     /// The temporal state as named tensors, as python's `PolicyState.to_flat_dict()`:

@@ -16,6 +16,7 @@ __version__ = "0.1.0"
 # the root, the episode-log errors under EpisodeLogError.
 _ENGINE_NAMES = (
     "Policy",
+    "Episode",
     "EngineError",
     "CheckpointError",
     "ObservationError",

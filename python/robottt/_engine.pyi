@@ -23,6 +23,7 @@ __all__ = [
     "LogIoError",
     "WriterClosedError",
     "Policy",
+    "Episode",
     "EpisodeLogWriter",
     "read_episode_raw",
     "recover_episode",
@@ -77,6 +78,16 @@ class _Observation(TypedDict, total=False):
     noise: Optional[npt.ArrayLike]  # float32 [horizon, action_dim], normalized units
 
 @final
+class Episode:
+    """One episode's temporal state for ``Policy.step_batch`` (``Policy.new_episode``)."""
+
+    @property
+    def context_len(self) -> int:
+        """Steps since the episode's last reset."""
+    def set_seed(self, seed: int) -> None:
+        """Reseed the episode's noise generator (used when an observation has no "noise")."""
+
+@final
 class Policy:
     """A loaded RoboTTT policy (Rust engine); mirrors ``robottt.model.RoboTTTPolicy``."""
 
@@ -90,6 +101,16 @@ class Policy:
     def step(self, obs: _Observation) -> npt.NDArray[np.float32]:
         """One control step; returns the action chunk [horizon, action_dim] (physical units).
         Raises ObservationError for a wrong-shaped or non-finite input (the state is unchanged)."""
+    def new_episode(self, seed: int = 0) -> Episode:
+        """A new episode for ``step_batch`` (W0, step 0), its noise seeded with ``seed``."""
+    def reset_episode(self, episode: Episode) -> None:
+        """Forget an episode of ``step_batch`` (as ``reset`` the policy's own)."""
+    def step_batch(
+        self, episodes: List[Episode], observations: List[_Observation]
+    ) -> npt.NDArray[np.float32]:
+        """One control step of independent episodes at once; returns the chunks [B, H, A],
+        each what ``step`` would give that episode alone. Raises ObservationError naming the
+        observation at fault (then no episode advances)."""
     def observe_context(self, obs: _Observation) -> None:
         """A context-only step ("images", "instruction", optional "is_first"): one evaluation
         at tau = 0; the temporal state advances, no action."""

@@ -245,6 +245,39 @@ def test_errors_have_their_classes(tmp_path):
         robottt.Policy.load(str(tmp_path / "nothing.safetensors"))
 
 
+def test_step_batch_steps_each_episode_as_step_does(tmp_path):
+    """Policy.step_batch: episode b's chunks are what a policy stepping it alone gives,
+    with the same seed; a bad observation names its index and advances no episode."""
+    path = str(write_checkpoint(tmp_path / "m.safetensors"))
+    batched = robottt.Policy.load(path)
+    alone = [robottt.Policy.load(path) for _ in range(3)]
+    for i, p in enumerate(alone):
+        p.set_seed(10 + i)
+    eps = [batched.new_episode(seed=10 + i) for i in range(3)]
+    assert isinstance(eps[0], robottt.Episode) and eps[0].context_len == 0
+    rng = np.random.default_rng(5)
+    for t in range(4):
+        batch = [obs(rng, first=t == 0 or (i == 1 and t == 2)) for i in range(3)]
+        chunks = batched.step_batch(eps, batch)
+        assert chunks.shape == (3, 4, 2) and chunks.dtype == np.float32
+        for i in range(3):
+            np.testing.assert_array_equal(chunks[i], alone[i].step(batch[i]))
+    assert [e.context_len for e in eps] == [4, 2, 4]
+    assert batched.context_len == 0, "the policy's own episode is not stepped"
+    bad = [obs(rng), obs(rng), obs(rng, state=np.array([0.0, np.nan, 1.0], np.float32))]
+    with pytest.raises(robottt.ObservationError, match="observation 2 of the batch"):
+        batched.step_batch(eps, bad)
+    assert [e.context_len for e in eps] == [4, 2, 4]
+    with pytest.raises(ValueError, match="appears twice"):
+        batched.step_batch([eps[0], eps[0]], bad[:2])
+    with pytest.raises(ValueError, match="one observation per episode"):
+        batched.step_batch(eps, bad[:2])
+    with pytest.raises(ValueError, match="not an Episode"):
+        batched.step_batch([eps[0], "x"], bad[:2])
+    batched.reset_episode(eps[1])
+    assert eps[1].context_len == 0
+
+
 def test_import_robottt_needs_no_torch():
     code = (
         "import sys; sys.modules['torch'] = None\n"

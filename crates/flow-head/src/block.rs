@@ -9,6 +9,7 @@
 //! `AdaLN(h) = LN₀(h)·(1 + scale) + shift`; the six (shift, scale) chunks come from
 //! `adaln(silu(c))` in the order sa, ca, ffn ([`crate::TimeCond`] holds them per τ).
 
+use ttt_core::attention::rows_into;
 use ttt_core::kernels::gelu_tanh_inplace;
 use ttt_core::{
     Attention, AttentionScratch, Gate, KvCache, LayerNorm, Linear, Matrix, Mixer, MixerConfig,
@@ -18,6 +19,7 @@ use ttt_core::{
 use crate::adaln::modulate_into;
 use crate::config::HeadConfig;
 use crate::error::{Error, Result};
+use crate::head::BatchEpisode;
 
 /// The gated temporal branch: `temporal_norm`, the mixer, `gate_alpha`.
 #[derive(Debug, Clone)]
@@ -42,6 +44,9 @@ pub struct BlockScratch {
     ff: Matrix,
     ff_out: Matrix,
     attn: AttentionScratch,
+    /// One episode's rows of a batch, into and out of its temporal mixer.
+    seq_x: Matrix,
+    seq_y: Matrix,
 }
 
 /// A DiT block.
@@ -157,29 +162,129 @@ impl DitBlock {
                 t.gate.add_to(h, &s.y)?;
             }
             (None, None) => {}
-            (t, _) => {
-                return Err(Error::Input {
-                    field: "temporal state",
-                    expected: if t.is_some() {
-                        "a state and pending for the temporal branch".into()
-                    } else {
-                        "none (the block has no temporal branch)".into()
-                    },
-                    got: if t.is_some() {
-                        "none".into()
-                    } else {
-                        "a state".into()
-                    },
-                });
-            }
+            (t, _) => return Err(temporal_mismatch(t.is_some(), "a state and pending")),
         }
-        // FFN.
-        modulate_into(h, 0..n, chunk(4), chunk(5), self.eps, &mut s.a)?;
+        self.ffn(h, chunk(4), chunk(5), s)
+    }
+
+    /// `h += fc2(gelu_tanh(fc1(AdaLN_ffn(h))))` over every row.
+    fn ffn(
+        &self,
+        h: &mut Matrix,
+        shift: &[f32],
+        scale: &[f32],
+        s: &mut BlockScratch,
+    ) -> Result<()> {
+        modulate_into(h, 0..h.rows(), shift, scale, self.eps, &mut s.a)?;
         self.fc1.forward_into(&s.a, &mut s.ff)?;
         gelu_tanh_inplace(s.ff.data_mut());
         self.fc2.forward_into(&s.ff, &mut s.ff_out)?;
         add_inplace(h, &s.ff_out);
         Ok(())
+    }
+
+    /// [`DitBlock::forward`] over `episodes.len()` independent episodes whose tokens are
+    /// stacked in `h` (n rows each): every product runs once over all rows, the attention
+    /// and the temporal mixer per episode (its own VL keys/values `cross[index]`, its own
+    /// state `states[slot]`, its own pending, or spare pending when `temporal` is `(slot,
+    /// true)`). Each episode's rows come out as
+    /// [`DitBlock::forward`] computes them alone.
+    ///
+    /// # Shapes: h [B·n, D], modulation [6D] → h [B·n, D]
+    pub fn forward_batch(
+        &self,
+        h: &mut Matrix,
+        modulation: &[f32],
+        episodes: &mut [BatchEpisode<'_>],
+        index: usize,
+        temporal: Option<(usize, bool)>,
+        s: &mut BlockScratch,
+    ) -> Result<()> {
+        let (d, b) = (self.d_model, episodes.len());
+        if modulation.len() != 6 * d || h.cols() != d || b == 0 || !h.rows().is_multiple_of(b) {
+            return Err(Error::Input {
+                field: "block input",
+                expected: format!("h [B·n, {d}] for B = {b} episodes, modulation [{}]", 6 * d),
+                got: format!("h {:?}, modulation [{}]", h.shape(), modulation.len()),
+            });
+        }
+        let chunk = |k: usize| &modulation[k * d..(k + 1) * d];
+        let (rows, n) = (h.rows(), h.rows() / b);
+        modulate_into(h, 0..rows, chunk(0), chunk(1), self.eps, &mut s.a)?;
+        self.self_attn
+            .forward_self_batch_into(&s.a, b, &mut s.y, &mut s.attn)?;
+        add_inplace(h, &s.y);
+        modulate_into(h, 0..rows, chunk(2), chunk(3), self.eps, &mut s.a)?;
+        for e in episodes.iter() {
+            if e.cross.len() <= index {
+                return Err(Error::Input {
+                    field: "cross keys/values",
+                    expected: format!("an entry for block {index}"),
+                    got: format!("{} entries", e.cross.len()),
+                });
+            }
+        }
+        self.cross_attn.forward_cross_batch_into(
+            &s.a,
+            b,
+            |i| &episodes[i].cross[index],
+            &mut s.y,
+            &mut s.attn,
+        )?;
+        add_inplace(h, &s.y);
+        match (&self.temporal, temporal) {
+            (Some(t), Some((slot, into_spare))) => {
+                s.a.clone_from(h);
+                t.norm.forward_inplace(&mut s.a)?;
+                if s.y.shape() != [rows, d] {
+                    s.y.reset_zeros(rows, d);
+                }
+                for (i, e) in episodes.iter_mut().enumerate() {
+                    let pending = match (into_spare, e.spare.as_deref_mut()) {
+                        (false, _) => e.pendings.get_mut(slot),
+                        (true, Some(spare)) => spare.get_mut(slot),
+                        (true, None) => None,
+                    };
+                    let (Some(state), Some(pending)) = (e.states.get(slot), pending) else {
+                        return Err(Error::Input {
+                            field: "temporal state",
+                            expected: format!("a state and a pending for temporal block {slot}"),
+                            got: format!(
+                                "{} states, {} pendings",
+                                e.states.len(),
+                                e.pendings.len()
+                            ),
+                        });
+                    };
+                    rows_into(&s.a, i * n, n, &mut s.seq_x);
+                    t.mixer
+                        .forward_into(&s.seq_x, state, pending, &mut s.seq_y)?;
+                    s.y.data_mut()[i * n * d..(i + 1) * n * d].copy_from_slice(s.seq_y.data());
+                }
+                t.gate.add_to(h, &s.y)?;
+            }
+            (None, None) => {}
+            (t, _) => return Err(temporal_mismatch(t.is_some(), "a temporal slot")),
+        }
+        self.ffn(h, chunk(4), chunk(5), s)
+    }
+}
+
+/// A temporal argument that does not match the block: `what` is missing for its branch,
+/// or given to a block without one.
+fn temporal_mismatch(has_branch: bool, what: &str) -> Error {
+    Error::Input {
+        field: "temporal state",
+        expected: if has_branch {
+            format!("{what} for the temporal branch")
+        } else {
+            "none (the block has no temporal branch)".into()
+        },
+        got: if has_branch {
+            "none".into()
+        } else {
+            what.into()
+        },
     }
 }
 

@@ -42,6 +42,35 @@ pub struct EvalScratch {
     v: Matrix,
 }
 
+/// One episode of a batched evaluation ([`FlowHead::evaluate_batch`]): its state token,
+/// its x_τ, its VL keys/values, its temporal state and where the updates go.
+#[derive(Debug)]
+pub struct BatchEpisode<'a> {
+    /// `state_mlp(q̂)` `[D]`.
+    pub state_token: &'a [f32],
+    /// x_τ `[H, A]` (the sampler integrates it in place between evaluations).
+    pub x: &'a mut Matrix,
+    /// Per block, the cross-attention keys/values of this episode's VL tokens.
+    pub cross: &'a [KvCache],
+    /// The state entering the step, one per temporal block (unchanged).
+    pub states: &'a [MixerState],
+    /// The updates of the evaluation that advances the state.
+    pub pendings: &'a mut [Pending],
+    /// Where the other evaluations' updates go (`state_advance = "first"`), if anywhere.
+    pub spare: Option<&'a mut [Pending]>,
+}
+
+/// Reusable buffers of [`FlowHead::evaluate_batch`].
+#[derive(Debug, Clone, Default)]
+pub struct BatchScratch {
+    one: EvalScratch,
+    h: Matrix,
+    block: BlockScratch,
+    seq: Matrix,
+    out_in: Matrix,
+    v: Matrix,
+}
+
 /// The DiT action head.
 #[derive(Debug, Clone)]
 pub struct FlowHead {
@@ -361,6 +390,81 @@ impl FlowHead {
     }
 }
 
+impl FlowHead {
+    /// [`FlowHead::evaluate`] of an acting step for `episodes.len()` independent episodes
+    /// at once: their tokens are stacked, so every product reads its weights once for the
+    /// batch, while the attention and the temporal mixers run per episode. Each episode's
+    /// updates go to its `pendings` (or its `spare` when `into_spare`). Returns the
+    /// velocities, episode `b`'s in rows `b·H..(b+1)·H`; each equals what
+    /// [`FlowHead::evaluate`] returns for that episode alone.
+    ///
+    /// # Shapes: per episode state token [D], x_τ [H, A] → v [B·H, A]
+    pub fn evaluate_batch<'s>(
+        &self,
+        episodes: &mut [BatchEpisode<'_>],
+        tc: &TimeCond,
+        into_spare: bool,
+        s: &'s mut BatchScratch,
+    ) -> Result<&'s Matrix> {
+        check_count("time conditioning", self.blocks.len(), tc.blocks.len())?;
+        if episodes.is_empty() {
+            return Err(Error::Input {
+                field: "episodes",
+                expected: "at least one episode".into(),
+                got: "0".into(),
+            });
+        }
+        for e in episodes.iter() {
+            check_count("cross keys/values", self.blocks.len(), e.cross.len())?;
+            check_count("states", self.n_temporal(), e.states.len())?;
+            check_count("pendings", self.n_temporal(), e.pendings.len())?;
+            if into_spare {
+                let spare = e.spare.as_deref().map_or(0, <[Pending]>::len);
+                check_count("spare pendings", self.n_temporal(), spare)?;
+            }
+        }
+        let (dm, hz, n, b) = (
+            self.cfg.d_model,
+            self.cfg.horizon,
+            self.cfg.n_tokens(),
+            episodes.len(),
+        );
+        if s.h.shape() != [b * n, dm] {
+            s.h.reset_zeros(b * n, dm);
+        }
+        for (i, e) in episodes.iter().enumerate() {
+            self.embed_tokens(Some((e.state_token, &*e.x)), tc, &mut s.one)?;
+            s.h.data_mut()[i * n * dm..(i + 1) * n * dm].copy_from_slice(s.one.h.data());
+        }
+        let mut t = 0;
+        for (i, blk) in self.blocks.iter().enumerate() {
+            let slot = blk.temporal().map(|_| {
+                t += 1;
+                (t - 1, into_spare)
+            });
+            blk.forward_batch(&mut s.h, &tc.blocks[i], episodes, i, slot, &mut s.block)?;
+        }
+        let (shift, scale) = tc.final_mod.split_at(dm);
+        if s.out_in.shape() != [b * hz, dm] {
+            s.out_in.reset_zeros(b * hz, dm);
+        }
+        for i in 0..b {
+            let end = (i + 1) * n;
+            modulate_into(
+                &s.h,
+                end - hz..end,
+                shift,
+                scale,
+                self.cfg.ln_eps,
+                &mut s.seq,
+            )?;
+            s.out_in.data_mut()[i * hz * dm..(i + 1) * hz * dm].copy_from_slice(s.seq.data());
+        }
+        self.action_out.forward_into(&s.out_in, &mut s.v)?;
+        Ok(&s.v)
+    }
+}
+
 fn check_count(field: &'static str, want: usize, got: usize) -> Result<()> {
     if want != got {
         return Err(Error::Input {
@@ -573,6 +677,121 @@ mod tests {
             assert_eq!(
                 x_first, x_last,
                 "{kind}: the chunk does not depend on which is kept"
+            );
+        }
+    }
+
+    #[test]
+    // One scenario read top to bottom (tests and benches are exempt from the length bound).
+    #[allow(clippy::too_many_lines)]
+    fn a_batch_of_episodes_steps_as_each_episode_alone() {
+        // Three episodes with their own VL tokens, states (advanced by different steps
+        // first) and noise: sample_batch gives each the chunk and the update that sample
+        // gives it alone, bit for bit, for every mixer and both state_advance rules.
+        use crate::sampler::sample_batch;
+        let cfg = small();
+        for kind in [
+            MixerKind::None,
+            MixerKind::TttMlp,
+            MixerKind::TttLinear,
+            MixerKind::Gdn,
+            MixerKind::KvAttention,
+        ] {
+            let head = random_head(&cfg, kind, 0.5);
+            let conds: Vec<TimeCond> = euler_taus(cfg.num_inference_steps)
+                .into_iter()
+                .map(|t| head.time_cond(t).unwrap())
+                .collect();
+            let b = 3;
+            let vls: Vec<Matrix> = (0..b)
+                .map(|e| {
+                    Matrix::from_fn(4 + e, cfg.d_model, |i, j| {
+                        ((i * 3 + j + 5 * e) as f32 * 0.17).sin()
+                    })
+                })
+                .collect();
+            let cross: Vec<Vec<KvCache>> = vls.iter().map(|v| head.cross_kv(v).unwrap()).collect();
+            let mut states: Vec<Vec<MixerState>> = Vec::new();
+            for e in 0..b {
+                let mut st = head.new_states();
+                run(&head, &mut st, &vls[e], e + 1);
+                states.push(st);
+            }
+            let toks: Vec<Vec<f32>> = (0..b)
+                .map(|e| {
+                    head.state_token(&[0.1 * e as f32, -0.2, 0.3, 0.05])
+                        .unwrap()
+                })
+                .collect();
+            let x0: Vec<Matrix> = (0..b)
+                .map(|e| {
+                    Matrix::from_fn(cfg.horizon, cfg.action_dim, |i, j| {
+                        ((i * 7 + j * 3 + 11 * e) as f32).sin()
+                    })
+                })
+                .collect();
+            for spare in [false, true] {
+                let nt = head.n_temporal();
+                let mut sc = EvalScratch::default();
+                let mut alone = Vec::new();
+                for e in 0..b {
+                    let mut x = x0[e].clone();
+                    let mut pend: Vec<Pending> = (0..nt).map(|_| Pending::new()).collect();
+                    let mut extra: Vec<Pending> = (0..nt).map(|_| Pending::new()).collect();
+                    let sp = if spare { Some(&mut extra[..]) } else { None };
+                    sample(
+                        &head, &toks[e], &mut x, &conds, &cross[e], &states[e], &mut pend, sp,
+                        &mut sc,
+                    )
+                    .unwrap();
+                    let mut st = states[e].clone();
+                    for (s, p) in st.iter_mut().zip(pend.iter_mut()) {
+                        s.commit(p).unwrap();
+                    }
+                    alone.push((x, st));
+                }
+                let mut xs = x0.clone();
+                let mut pends: Vec<Vec<Pending>> = (0..b)
+                    .map(|_| (0..nt).map(|_| Pending::new()).collect())
+                    .collect();
+                let mut extras: Vec<Vec<Pending>> = pends.clone();
+                let mut eps: Vec<BatchEpisode<'_>> = xs
+                    .iter_mut()
+                    .zip(pends.iter_mut())
+                    .zip(extras.iter_mut())
+                    .enumerate()
+                    .map(|(e, ((x, p), ex))| BatchEpisode {
+                        state_token: &toks[e],
+                        x,
+                        cross: &cross[e],
+                        states: &states[e],
+                        pendings: p,
+                        spare: if spare { Some(ex) } else { None },
+                    })
+                    .collect();
+                let mut bs = BatchScratch::default();
+                sample_batch(&head, &mut eps, &conds, spare, &mut bs).unwrap();
+                drop(eps);
+                for e in 0..b {
+                    let mut st = states[e].clone();
+                    for (s, p) in st.iter_mut().zip(pends[e].iter_mut()) {
+                        s.commit(p).unwrap();
+                    }
+                    assert_eq!(
+                        xs[e], alone[e].0,
+                        "{kind}, spare {spare}: chunk of episode {e}"
+                    );
+                    assert_eq!(
+                        st, alone[e].1,
+                        "{kind}, spare {spare}: state of episode {e}"
+                    );
+                }
+            }
+            // An empty batch is an error, not a panic.
+            let mut bs = BatchScratch::default();
+            assert!(
+                head.evaluate_batch(&mut [], &conds[0], false, &mut bs)
+                    .is_err()
             );
         }
     }

@@ -25,5 +25,5 @@ pub mod sampler;
 pub use block::DitBlock;
 pub use config::HeadConfig;
 pub use error::{Error, Result};
-pub use head::{EvalScratch, FlowHead, TimeCond};
+pub use head::{BatchEpisode, BatchScratch, EvalScratch, FlowHead, TimeCond};
 pub use sampler::{NoiseRng, euler_taus};

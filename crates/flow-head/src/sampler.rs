@@ -17,7 +17,7 @@ use ttt_core::init::SplitMix64;
 use ttt_core::{KvCache, Matrix, MixerState, Pending};
 
 use crate::error::{Error, Result};
-use crate::head::{EvalScratch, FlowHead, TimeCond};
+use crate::head::{BatchEpisode, BatchScratch, EvalScratch, FlowHead, TimeCond};
 
 /// The evaluation times `τ_k = k/K`, `k = 0 … K−1` (rounded to f32 from f64, as PyTorch
 /// fills a float32 tensor from a Python float).
@@ -97,15 +97,7 @@ pub fn sample(
     mut spare: Option<&mut [Pending]>,
     scratch: &mut EvalScratch,
 ) -> Result<()> {
-    let k = conds.len();
-    if k == 0 {
-        return Err(Error::Input {
-            field: "conds",
-            expected: "at least one Euler step".into(),
-            got: "0".into(),
-        });
-    }
-    let inv_k = k as f32;
+    let inv_k = euler_steps(conds)?;
     for (i, tc) in conds.iter().enumerate() {
         let into: &mut [Pending] = match spare.as_deref_mut() {
             Some(s) if i > 0 => s,
@@ -115,6 +107,46 @@ pub fn sample(
         // x ← x + v / K (division first, as the PyTorch reference computes it).
         for (xi, a) in x.data_mut().iter_mut().zip(v.data()) {
             *xi += a / inv_k;
+        }
+    }
+    Ok(())
+}
+
+/// K as f32, refusing K = 0.
+fn euler_steps(conds: &[TimeCond]) -> Result<f32> {
+    if conds.is_empty() {
+        return Err(Error::Input {
+            field: "conds",
+            expected: "at least one Euler step".into(),
+            got: "0".into(),
+        });
+    }
+    Ok(conds.len() as f32)
+}
+
+/// [`sample`] for independent episodes at once ([`FlowHead::evaluate_batch`]): each
+/// episode's `x` goes from its noise x_0 to its chunk, as [`sample`] takes it alone. With
+/// `spare` (`state_advance = "first"`) the first evaluation's updates go to `pendings` and
+/// the others' to each episode's `spare`.
+///
+/// # Shapes: per episode state token [D], x [H, A] → x [H, A]
+pub fn sample_batch(
+    head: &FlowHead,
+    episodes: &mut [BatchEpisode<'_>],
+    conds: &[TimeCond],
+    spare: bool,
+    scratch: &mut BatchScratch,
+) -> Result<()> {
+    let inv_k = euler_steps(conds)?;
+    for (i, tc) in conds.iter().enumerate() {
+        let v = head.evaluate_batch(episodes, tc, spare && i > 0, scratch)?;
+        let hz = v.rows() / episodes.len();
+        for (b, e) in episodes.iter_mut().enumerate() {
+            let rows = &v.data()[b * hz * v.cols()..(b + 1) * hz * v.cols()];
+            // x ← x + v / K, as `sample` computes it.
+            for (xi, a) in e.x.data_mut().iter_mut().zip(rows) {
+                *xi += a / inv_k;
+            }
         }
     }
     Ok(())

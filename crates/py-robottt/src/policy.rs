@@ -5,8 +5,9 @@ use std::path::PathBuf;
 
 use numpy::prelude::*;
 use numpy::{PyArray1, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArray};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict};
+use pyo3::types::{PyBytes, PyDict, PyList};
 use robottt::{Frame, Observation, StateData, TensorRef};
 
 use crate::errors::{observation, to_py};
@@ -96,6 +97,67 @@ fn is_first(obs: &Bound<'_, PyDict>) -> PyResult<bool> {
     }
 }
 
+/// One episode's temporal state for `Policy.step_batch` (made by `Policy.new_episode`).
+#[pyclass(name = "Episode", module = "robottt._engine")]
+pub struct PyEpisode {
+    /// `None` only while a batch step holds it.
+    inner: Option<robottt::Episode>,
+}
+
+#[pymethods]
+impl PyEpisode {
+    /// Steps since the episode's last reset.
+    #[getter]
+    fn context_len(&self) -> u64 {
+        self.inner.as_ref().map_or(0, robottt::Episode::context_len)
+    }
+
+    /// Reseeds the episode's noise generator (used when an observation has no "noise").
+    fn set_seed(&mut self, seed: u64) {
+        if let Some(e) = self.inner.as_mut() {
+            e.set_seed(seed);
+        }
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Episode(context_len={})", self.context_len())
+    }
+}
+
+/// One observation dict's arrays, borrowed for a call.
+struct ObsArrays<'py> {
+    images: Borrowed<'py, u8>,
+    state: Borrowed<'py, f32>,
+    noise: Option<Borrowed<'py, f32>>,
+    instruction: String,
+    first: bool,
+}
+
+impl<'py> ObsArrays<'py> {
+    fn read(obs: &Bound<'py, PyDict>) -> PyResult<Self> {
+        Ok(Self {
+            images: borrow::<u8>(&required(obs, "images")?, "images", "uint8", false)?,
+            state: borrow::<f32>(&required(obs, "state")?, "state", "float32", true)?,
+            noise: match obs.get_item("noise")? {
+                Some(n) if !n.is_none() => Some(borrow::<f32>(&n, "noise", "float32", true)?),
+                _ => None,
+            },
+            instruction: instruction(obs)?,
+            first: is_first(obs)?,
+        })
+    }
+
+    fn view(&self) -> Observation<'_> {
+        Observation {
+            images: self.images.view(),
+            state: self.state.view(),
+            instruction: &self.instruction,
+            is_first: self.first,
+            noise: self.noise.as_ref().map(|n| n.view()),
+        }
+    }
+}
+
 #[pymethods]
 impl PyPolicy {
     /// Loads a `model.safetensors` checkpoint; raises `CheckpointError` listing every
@@ -124,24 +186,97 @@ impl PyPolicy {
         py: Python<'py>,
         obs: &Bound<'py, PyDict>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
-        let images = borrow::<u8>(&required(obs, "images")?, "images", "uint8", false)?;
-        let state = borrow::<f32>(&required(obs, "state")?, "state", "float32", true)?;
-        let noise = match obs.get_item("noise")? {
-            Some(n) if !n.is_none() => Some(borrow::<f32>(&n, "noise", "float32", true)?),
-            _ => None,
-        };
-        let instruction = instruction(obs)?;
-        let first = is_first(obs)?;
-        let o = Observation {
-            images: images.view(),
-            state: state.view(),
-            instruction: &instruction,
-            is_first: first,
-            noise: noise.as_ref().map(|n| n.view()),
-        };
+        let arrays = ObsArrays::read(obs)?;
+        let o = arrays.view();
         let inner = &mut self.inner;
         let chunk = py.detach(|| inner.step(&o)).map_err(to_py)?;
         PyArray1::from_vec(py, chunk.values).reshape(vec![chunk.horizon, chunk.action_dim])
+    }
+
+    /// A new episode for `step_batch` (fast weights at W0, step 0), its noise generator
+    /// seeded with `seed`.
+    #[pyo3(signature = (seed = 0))]
+    fn new_episode(&self, seed: u64) -> PyEpisode {
+        PyEpisode {
+            inner: Some(self.inner.new_episode(seed)),
+        }
+    }
+
+    /// Forgets an episode of `step_batch` (as `reset` the policy's own).
+    fn reset_episode(&mut self, episode: &mut PyEpisode) -> PyResult<()> {
+        match episode.inner.as_mut() {
+            Some(e) => self.inner.reset_episode(e).map_err(to_py),
+            None => Err(PyValueError::new_err(
+                "this episode is in use by a batch step",
+            )),
+        }
+    }
+
+    /// One control step of several independent episodes at once (several robots, or
+    /// evaluation episodes): `observations[b]` (a dict as for `step`) steps `episodes[b]`.
+    /// Returns the chunks float32 [B, H, A], each what `step` would give that episode
+    /// alone; the head's products run once for the whole batch. Raises ObservationError
+    /// naming the observation at fault, and then no episode advances.
+    fn step_batch<'py>(
+        &mut self,
+        py: Python<'py>,
+        episodes: &Bound<'py, PyList>,
+        observations: &Bound<'py, PyList>,
+    ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+        let b = episodes.len();
+        if observations.len() != b || b == 0 {
+            return Err(PyValueError::new_err(format!(
+                "step_batch needs one observation per episode and at least one: got {b} episodes and {} observations",
+                observations.len()
+            )));
+        }
+        let arrays = observations
+            .iter()
+            .map(|o| {
+                let d = o
+                    .cast::<PyDict>()
+                    .map_err(|_| observation("observations", "a list of dicts", describe(&o)))?;
+                ObsArrays::read(d)
+            })
+            .collect::<PyResult<Vec<_>>>()?;
+        let mut refs = Vec::with_capacity(b);
+        for (i, item) in episodes.iter().enumerate() {
+            let ep = item.cast::<PyEpisode>().map_err(|_| {
+                PyValueError::new_err(format!(
+                    "episodes[{i}] is {}, not an Episode (Policy.new_episode)",
+                    describe(&item)
+                ))
+            })?;
+            let r = ep.try_borrow_mut().map_err(|_| {
+                PyValueError::new_err(format!("episodes[{i}] appears twice in the batch"))
+            })?;
+            refs.push(r);
+        }
+        let mut eps: Vec<robottt::Episode> = Vec::with_capacity(b);
+        for r in &mut refs {
+            match r.inner.take() {
+                Some(e) => eps.push(e),
+                None => {
+                    for (r, e) in refs.iter_mut().zip(eps.drain(..)) {
+                        r.inner = Some(e);
+                    }
+                    return Err(PyValueError::new_err(
+                        "an episode is in use by another batch step",
+                    ));
+                }
+            }
+        }
+        let c = self.inner.config();
+        let (h, a) = (c.horizon, c.action_dim);
+        let mut out = vec![0.0f32; b * h * a];
+        let obs: Vec<Observation<'_>> = arrays.iter().map(ObsArrays::view).collect();
+        let inner = &mut self.inner;
+        let r = py.detach(|| inner.step_batch(&mut eps, &obs, &mut out));
+        for (r, e) in refs.iter_mut().zip(eps) {
+            r.inner = Some(e);
+        }
+        r.map_err(to_py)?;
+        PyArray1::from_vec(py, out).reshape(vec![b, h, a])
     }
 
     /// A context-only step (e.g. a human-video frame): "images", "instruction", optional
@@ -249,5 +384,6 @@ impl PyPolicy {
 /// Adds this module's classes and functions to `robottt._engine`.
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyPolicy>()?;
+    m.add_class::<PyEpisode>()?;
     Ok(())
 }

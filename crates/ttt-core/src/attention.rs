@@ -158,6 +158,33 @@ pub struct AttentionScratch {
     att: Matrix,
     own: KvCache,
     attn: AttnScratch,
+    /// One sequence's rows of a batch (queries, keys, values, attention output).
+    seq_q: Matrix,
+    seq_k: Matrix,
+    seq_v: Matrix,
+    seq_att: Matrix,
+}
+
+/// Copies rows `start..start + n` of `src` into `dst` (reshaped to `[n, cols]`).
+pub fn rows_into(src: &Matrix, start: usize, n: usize, dst: &mut Matrix) {
+    let d = src.cols();
+    if dst.shape() != [n, d] {
+        dst.reset_zeros(n, d);
+    }
+    dst.data_mut()
+        .copy_from_slice(&src.data()[start * d..(start + n) * d]);
+}
+
+/// The rows per sequence of a batch of `b` sequences stacked in `x` (all of one length).
+fn rows_per_sequence(x: &Matrix, b: usize) -> Result<usize> {
+    if b == 0 || !x.rows().is_multiple_of(b) {
+        return Err(Error::Shape {
+            op: "batched attention".into(),
+            expected: format!("rows a multiple of the {b} sequences"),
+            got: format!("x {:?}", x.shape()),
+        });
+    }
+    Ok(x.rows() / b)
 }
 
 /// Multi-head attention with `q_proj, k_proj, v_proj, o_proj`.
@@ -303,6 +330,79 @@ impl Attention {
         s.own = own;
         r
     }
+
+    /// [`Attention::forward_cross_into`] over `b` independent sequences stacked in `x` (n
+    /// rows each), sequence `i` attending to `kv(i)`. The projections run once over
+    /// every row (each weight read once for the batch); the attention runs per sequence.
+    /// Each row's result is the single-sequence one (the products are row-independent).
+    ///
+    /// # Shapes: x [B·n, D], kv(i) of m_i keys → [B·n, D]
+    pub fn forward_cross_batch_into<'k>(
+        &self,
+        x: &Matrix,
+        b: usize,
+        kv: impl Fn(usize) -> &'k KvCache,
+        out: &mut Matrix,
+        s: &mut AttentionScratch,
+    ) -> Result<()> {
+        let n = rows_per_sequence(x, b)?;
+        self.q_proj.forward_into(x, &mut s.q)?;
+        prepare_att(s, b * n);
+        for i in 0..b {
+            attend_sequence(s, i, n, kv(i))?;
+        }
+        self.o_proj.forward_into(&s.att, out)
+    }
+
+    /// [`Attention::forward_self_into`] over `b` independent sequences stacked in `x`
+    /// (n rows each): each attends to its own rows only.
+    ///
+    /// # Shapes: x [B·n, D] → [B·n, D]
+    pub fn forward_self_batch_into(
+        &self,
+        x: &Matrix,
+        b: usize,
+        out: &mut Matrix,
+        s: &mut AttentionScratch,
+    ) -> Result<()> {
+        let n = rows_per_sequence(x, b)?;
+        self.k_proj.forward_into(x, &mut s.k)?;
+        self.v_proj.forward_into(x, &mut s.v)?;
+        self.q_proj.forward_into(x, &mut s.q)?;
+        prepare_att(s, b * n);
+        let mut own = std::mem::take(&mut s.own);
+        let mut r = Ok(());
+        for i in 0..b {
+            rows_into(&s.k, i * n, n, &mut s.seq_k);
+            rows_into(&s.v, i * n, n, &mut s.seq_v);
+            r = own
+                .fill(&s.seq_k, &s.seq_v, self.n_heads)
+                .and_then(|()| attend_sequence(s, i, n, &own));
+            if r.is_err() {
+                break;
+            }
+        }
+        s.own = own;
+        r?;
+        self.o_proj.forward_into(&s.att, out)
+    }
+}
+
+/// Shapes `s.att` for `rows` rows of `s.q`'s width.
+fn prepare_att(s: &mut AttentionScratch, rows: usize) {
+    let d = s.q.cols();
+    if s.att.shape() != [rows, d] {
+        s.att.reset_zeros(rows, d);
+    }
+}
+
+/// Rows `i·n..(i+1)·n` of `s.att` = the attention of the same rows of `s.q` to `kv`.
+fn attend_sequence(s: &mut AttentionScratch, i: usize, n: usize, kv: &KvCache) -> Result<()> {
+    let d = s.q.cols();
+    rows_into(&s.q, i * n, n, &mut s.seq_q);
+    attend_into(&s.seq_q, kv, &mut s.seq_att, &mut s.attn)?;
+    s.att.data_mut()[i * n * d..(i + 1) * n * d].copy_from_slice(s.seq_att.data());
+    Ok(())
 }
 
 #[cfg(test)]

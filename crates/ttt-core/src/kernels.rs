@@ -9,6 +9,9 @@
 //! at load into column panels of [`PANEL`]). Register tiles: AVX-512, 4 rows × 6 vectors
 //! (96 columns) or 7 × 3 when that wastes fewer rows; AVX2, 6 rows × 2 vectors.
 //!
+//! On AVX2 the products go through faer instead ([`faer_products`]): measured on AMD Zen 3,
+//! faer wins on every shape there even with the packing it does itself.
+//!
 //! The elementwise kernels (`exp`, `gelu_tanh`, its derivative, softmax) are plain Rust
 //! compiled three times (AVX-512F / AVX2+FMA / baseline) so LLVM vectorizes them; `exp`
 //! is a range-reduced polynomial (relative error < 2e-7 on the range used; tests below).
@@ -52,6 +55,33 @@ pub fn isa() -> Isa {
                 Ordering::Relaxed,
             );
             chosen
+        }
+    }
+}
+
+static FAER: AtomicU8 = AtomicU8::new(0);
+
+/// Whether the products go through faer rather than the hand-written GEMM kernels.
+///
+/// On AVX-512 the kernels win. On AVX2 (AMD Zen 3) faer beats them on every shape of
+/// the step, 21 to 240 rows, even reading the weights' packed panels in place
+/// (`cargo run --release --example gemm_shapes`, docs/benchmarks.md), so there it is
+/// faer. `ROBOTTT_GEMM=kernel|faer` chooses either, for comparing the paths on one
+/// machine. Without a kernel (scalar) it is always faer. The elementwise kernels are
+/// used either way.
+pub fn faer_products() -> bool {
+    match FAER.load(Ordering::Relaxed) {
+        1 => true,
+        2 => false,
+        _ => {
+            let choice = std::env::var("ROBOTTT_GEMM").unwrap_or_default();
+            let faer = match (isa(), choice.as_str()) {
+                (Isa::Scalar, _) | (_, "faer") => true,
+                (_, "kernel") => false,
+                (i, _) => i == Isa::Avx2,
+            };
+            FAER.store(if faer { 1 } else { 2 }, Ordering::Relaxed);
+            faer
         }
     }
 }
@@ -234,6 +264,50 @@ impl PackedMatrix {
         self.data.len() * 4
     }
 
+    fn check(&self, c: &faer::MatMut<'_, f32>, a: &faer::MatRef<'_, f32>) {
+        assert!(
+            a.ncols() == self.k && c.nrows() == a.nrows() && c.ncols() == self.n,
+            "PackedMatrix product: a {:?}, c {:?}, b [{}, {}]",
+            (a.nrows(), a.ncols()),
+            (c.nrows(), c.ncols()),
+            self.k,
+            self.n
+        );
+    }
+
+    /// [`PackedMatrix::matmul_into`] through faer, one product per panel (each panel is a
+    /// row-major `[k, w]` block, read in place).
+    ///
+    /// # Shapes: a [m, k], c [m, n]
+    pub fn matmul_faer_into(
+        &self,
+        mut c: faer::MatMut<'_, f32>,
+        a: faer::MatRef<'_, f32>,
+        alpha: f32,
+        add: bool,
+    ) {
+        self.check(&c, &a);
+        let accum = if add {
+            faer::Accum::Add
+        } else {
+            faer::Accum::Replace
+        };
+        for &(j0, w, off) in &self.panels {
+            let nc = (self.n - j0).min(w);
+            let panel =
+                faer::MatRef::from_row_major_slice(&self.data[off..off + self.k * w], self.k, w);
+            faer::linalg::matmul::matmul(
+                c.as_mut().subcols_mut(j0, nc),
+                accum,
+                a,
+                panel.subcols(0, nc),
+                alpha,
+                faer::Par::Seq,
+            );
+        }
+        crate::tensor::clear_simd_upper();
+    }
+
     /// `C = α·A·B` or `C += α·A·B` (`add`).
     ///
     /// # Shapes: a [m, k] (any strides), c [m, n] rows contiguous
@@ -244,15 +318,29 @@ impl PackedMatrix {
         alpha: f32,
         add: bool,
     ) {
+        self.check(&c, &a);
+        if a.nrows() == 0 || self.n == 0 {
+            return;
+        }
+        if isa() != Isa::Scalar && faer_products() {
+            return self.matmul_faer_into(c, a, alpha, add);
+        }
+        self.matmul_kernel_into(c, a, alpha, add);
+    }
+
+    /// [`PackedMatrix::matmul_into`] through the hand-written kernel whatever
+    /// [`faer_products`] says (faer only without a kernel), for comparing the two.
+    ///
+    /// # Shapes: a [m, k] (any strides), c [m, n] rows contiguous
+    pub fn matmul_kernel_into(
+        &self,
+        c: faer::MatMut<'_, f32>,
+        a: faer::MatRef<'_, f32>,
+        alpha: f32,
+        add: bool,
+    ) {
         let m = a.nrows();
-        assert!(
-            a.ncols() == self.k && c.nrows() == m && c.ncols() == self.n,
-            "PackedMatrix::matmul_into: a {:?}, c {:?}, b [{}, {}]",
-            (a.nrows(), a.ncols()),
-            (c.nrows(), c.ncols()),
-            self.k,
-            self.n
-        );
+        self.check(&c, &a);
         if m == 0 || self.n == 0 {
             return;
         }

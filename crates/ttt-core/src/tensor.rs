@@ -111,6 +111,9 @@ impl_real!(f32 {
         rhs: MatRef<'_, f32>,
         alpha: f32,
     ) -> bool {
+        if crate::kernels::faer_products() {
+            return false;
+        }
         let c = dst.as_ptr_mut() as *const f32;
         let src = matches!(accum, Accum::Add).then_some((c, dst.row_stride()));
         gemm_kernel(dst, src, lhs, rhs, alpha)

@@ -45,7 +45,9 @@ SIZES = {
         "steps": 300,
         "batch_size": 8,
         "context": WINDOW,
-        "segment": 64,
+        # One segment per window: which part goes first again is in the cue, 200 steps
+        # before the reinstall (docs/studies.md, memory-horizon: cuts defeat such memory).
+        "segment": WINDOW,
         "compile": True,
         "eval_episodes": 50,
     },

@@ -52,7 +52,9 @@ SIZES = {
         "steps": 600,
         "batch_size": 8,
         "context": WINDOW,
-        "segment": 64,
+        # One segment per window: a cut between the pre-roll and the robot's later stages
+        # leaves no gradient between them (docs/studies.md, memory-horizon).
+        "segment": WINDOW,
         "compile": True,
         "eval_episodes": 50,
     },
