@@ -68,7 +68,11 @@ fn main() {
     let b: usize = arg(&args, "--batch").map_or(8, |v| v.parse().expect("--batch"));
     let rounds: usize = arg(&args, "--rounds").map_or(30, |v| v.parse().expect("--rounds"));
     let sizes = arg(&args, "--sizes").unwrap_or_else(|| "tiny,small".into());
-    println!("B = {b}, {rounds} interleaved rounds; times per round of B episode-steps");
+    let threads: usize = arg(&args, "--threads").map_or(1, |v| v.parse().expect("--threads"));
+    robottt::ttt_core::kernels::set_threads(threads);
+    println!(
+        "B = {b}, {rounds} interleaved rounds, {threads} thread(s); times per round of B episode-steps"
+    );
     println!(
         "{:>6} {:>12} {:>22} {:>22} {:>22} {:>10}",
         "size",

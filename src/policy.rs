@@ -364,6 +364,26 @@ impl Policy {
         Ok(())
     }
 
+    /// Sets how many threads a step's large products may use (1, the default, runs the
+    /// step on the calling thread). The setting is process-wide (every policy in the
+    /// process), the threads are started once, and the chunks are the same bit for bit
+    /// whatever the count. On the 2-vCPU AMD machine two threads made the step slower
+    /// (docs/benchmarks.md, "Two threads"); 1 to 1024.
+    pub fn set_threads(&mut self, n: usize) -> Result<()> {
+        if !(1..=1024).contains(&n) {
+            return Err(Error::Setting(format!(
+                "threads must be 1 to 1024, got {n}"
+            )));
+        }
+        ttt_core::kernels::set_threads(n);
+        Ok(())
+    }
+
+    /// The thread count of [`Policy::set_threads`].
+    pub fn threads(&self) -> usize {
+        ttt_core::kernels::threads()
+    }
+
     /// λ of the state decay ([`Policy::set_state_decay`]).
     pub fn state_decay(&self) -> f32 {
         self.state_decay

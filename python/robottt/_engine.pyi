@@ -129,6 +129,11 @@ class Policy:
     @state_decay.setter
     def state_decay(self, value: float) -> None: ...
     @property
+    def threads(self) -> int:
+        """Threads a step's large products may use (process-wide; 1 by default)."""
+    @threads.setter
+    def threads(self, value: int) -> None: ...
+    @property
     def config(self) -> Dict[str, Any]:
         """The architecture (the checkpoint's ``robottt.config``)."""
     @property

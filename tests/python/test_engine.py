@@ -278,6 +278,29 @@ def test_step_batch_steps_each_episode_as_step_does(tmp_path):
     assert eps[1].context_len == 0
 
 
+def test_threads_is_a_checked_process_wide_setting(tmp_path):
+    """Policy.threads: 1 by default, the same chunks at 2, ValueError outside 1..1024."""
+    path = str(write_checkpoint(tmp_path / "m.safetensors"))
+    pol = robottt.Policy.load(path)
+    assert pol.threads == 1
+    rng = np.random.default_rng(2)
+    seq = [obs(rng, first=t == 0) for t in range(3)]
+    pol.set_seed(1)
+    one = [pol.step(o) for o in seq]
+    try:
+        pol.threads = 2
+        assert robottt.Policy.load(path).threads == 2, "the setting is process-wide"
+        pol.reset()
+        pol.set_seed(1)
+        np.testing.assert_array_equal(np.stack(one), np.stack([pol.step(o) for o in seq]))
+        for bad in (0, 1025):
+            with pytest.raises(ValueError, match="threads"):
+                pol.threads = bad
+        assert pol.threads == 2
+    finally:
+        pol.threads = 1
+
+
 def test_import_robottt_needs_no_torch():
     code = (
         "import sys; sys.modules['torch'] = None\n"

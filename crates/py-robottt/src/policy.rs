@@ -306,6 +306,19 @@ impl PyPolicy {
         self.inner.set_state_decay(lambda).map_err(to_py)
     }
 
+    /// Threads a step's large products may use (process-wide; 1, the default, is the
+    /// calling thread only; the chunks are the same bit for bit). Raises ValueError
+    /// outside 1 to 1024.
+    #[getter]
+    fn get_threads(&self) -> usize {
+        self.inner.threads()
+    }
+
+    #[setter]
+    fn set_threads(&mut self, n: usize) -> PyResult<()> {
+        self.inner.set_threads(n).map_err(to_py)
+    }
+
     /// A snapshot of the temporal state (fast weights, step counter, image history).
     fn state<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
         PyBytes::new(py, &self.inner.state())

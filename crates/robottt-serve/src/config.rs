@@ -127,6 +127,10 @@ pub struct Cli {
     /// trained recipe (docs/model.md "State decay") [default: 0].
     #[arg(long, value_name = "LAMBDA")]
     pub state_decay: Option<f32>,
+    /// Threads a step's large products may use (`Policy::set_threads`; on a 2-vCPU AMD
+    /// machine two were slower than one, docs/benchmarks.md) [default: 1].
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
     /// Null policy: cameras per observation [default: 3].
     #[arg(long, value_name = "N")]
     pub null_cameras: Option<u32>,
@@ -178,6 +182,7 @@ pub struct FileConfig {
     state_dir: Option<PathBuf>,
     state_every: Option<u64>,
     state_decay: Option<f32>,
+    threads: Option<usize>,
     null_cameras: Option<u32>,
     null_image_size: Option<u32>,
     null_state_dim: Option<u32>,
@@ -252,6 +257,8 @@ pub struct ServeConfig {
     pub state_every: u64,
     /// λ of the state decay (`Policy::set_state_decay`); 0 = off.
     pub state_decay: f32,
+    /// Threads of a step's products (`Policy::set_threads`), 1 to 1024.
+    pub threads: usize,
     /// The openpi endpoint; `None` = off.
     pub openpi: Option<OpenpiConfig>,
 }
@@ -360,6 +367,12 @@ impl ServeConfig {
                 "state_decay must be in [0, 1), got {state_decay}"
             )));
         }
+        let threads = pick!(threads).unwrap_or(1);
+        if !(1..=1024).contains(&threads) {
+            return Err(Error::Config(format!(
+                "threads must be 1 to 1024, got {threads}"
+            )));
+        }
         let spin_us = pick!(spin_us).unwrap_or(DEFAULT_SPIN_US);
         if spin_us > MAX_SPIN_US {
             return Err(Error::Config(format!(
@@ -386,6 +399,7 @@ impl ServeConfig {
             state_dir: pick!(state_dir),
             state_every,
             state_decay,
+            threads,
             openpi: openpi(cli, file)?,
         })
     }
@@ -545,6 +559,7 @@ mod tests {
         assert!(err(&["--policy", "null", "--state-decay=1"]).contains("state_decay"));
         assert!(err(&["--policy", "null", "--state-decay=nan"]).contains("state_decay"));
         assert!(err(&["--policy", "null", "--state-decay=-0.1"]).contains("state_decay"));
+        assert!(err(&["--policy", "null", "--threads=0"]).contains("threads"));
         assert!(err(&["--policy", "null", "--idle-end-s=-1"]).contains("idle_end_s"));
         assert!(err(&["--policy", "null", "--idle-end-s=nan"]).contains("idle_end_s"));
         assert!(err(&["--policy", "null", "--log-queue=4097"]).contains("log_queue"));

@@ -96,6 +96,18 @@ impl Engine {
         }
     }
 
+    /// Sets the thread count of the policy's products (`Policy::set_threads`); the null
+    /// policy computes nothing, so only 1 is accepted for it.
+    pub fn set_threads(&mut self, n: usize) -> Result<()> {
+        match self {
+            Engine::Policy { policy, .. } => Ok(policy.set_threads(n)?),
+            Engine::Null { .. } if n == 1 => Ok(()),
+            Engine::Null { .. } => Err(Error::Config(
+                "--threads needs a checkpoint: the null policy computes nothing".into(),
+            )),
+        }
+    }
+
     /// Sets the instruction of the following steps (an openpi episode's prompt).
     pub fn set_instruction(&mut self, text: &str) {
         match self {

@@ -63,6 +63,7 @@ pub fn load(cfg: &ServeConfig) -> Result<Loaded> {
         PolicyChoice::Checkpoint(p) => {
             let mut e = Engine::load(p, cfg.instruction.clone(), cfg.seed)?;
             e.set_state_decay(cfg.state_decay)?;
+            e.set_threads(cfg.threads)?;
             e
         }
         PolicyChoice::Null {

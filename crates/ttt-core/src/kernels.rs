@@ -16,7 +16,7 @@
 //! compiled three times (AVX-512F / AVX2+FMA / baseline) so LLVM vectorizes them; `exp`
 //! is a range-reduced polynomial (relative error < 2e-7 on the range used; tests below).
 
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
 
 /// The vector instruction set the kernels use on this CPU.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -60,6 +60,35 @@ pub fn isa() -> Isa {
 }
 
 static FAER: AtomicU8 = AtomicU8::new(0);
+static THREADS: AtomicUsize = AtomicUsize::new(1);
+
+/// Products of at least this many multiply-adds (m·k·n) are split across the threads of
+/// [`set_threads`]; smaller ones stay on the calling thread, where a hand-off would cost
+/// more than it saves (docs/benchmarks.md, "Two threads").
+pub const PAR_MIN_MACS: usize = 1 << 22;
+
+/// Sets how many threads one product may use (1, the default: the calling thread only).
+/// Process-wide; the threads are rayon's pool, started once on first use, so a step
+/// spawns nothing. Results are the same bit for bit: a product is split by output
+/// columns, never along k.
+pub fn set_threads(n: usize) {
+    THREADS.store(n.max(1), Ordering::Relaxed);
+}
+
+/// The thread count of [`set_threads`].
+pub fn threads() -> usize {
+    THREADS.load(Ordering::Relaxed)
+}
+
+/// faer's parallelism for an `m × k × n` product.
+pub fn par_for(m: usize, k: usize, n: usize) -> faer::Par {
+    let t = threads();
+    if t > 1 && m.saturating_mul(k).saturating_mul(n) >= PAR_MIN_MACS {
+        faer::Par::rayon(t)
+    } else {
+        faer::Par::Seq
+    }
+}
 
 /// Whether the products go through faer rather than the hand-written GEMM kernels.
 ///
@@ -294,6 +323,7 @@ impl PackedMatrix {
         };
         for &(j0, w, off) in &self.panels {
             let nc = (self.n - j0).min(w);
+            let par = par_for(a.nrows(), self.k, nc);
             let panel =
                 faer::MatRef::from_row_major_slice(&self.data[off..off + self.k * w], self.k, w);
             faer::linalg::matmul::matmul(
@@ -302,7 +332,7 @@ impl PackedMatrix {
                 a,
                 panel.subcols(0, nc),
                 alpha,
-                faer::Par::Seq,
+                par,
             );
         }
         crate::tensor::clear_simd_upper();

@@ -382,7 +382,8 @@ pub fn gemm<T: Real>(
     alpha: T,
 ) {
     if !T::gemm_fast(&mut dst, accum, lhs, rhs, alpha) {
-        faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
+        let par = crate::kernels::par_for(lhs.nrows(), lhs.ncols(), rhs.ncols());
+        faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, par);
     }
     clear_simd_upper();
 }
