@@ -1,6 +1,7 @@
 """The latency-vs-context report (issue 8): runs `cargo bench --bench latency_vs_context`,
 reads its per-step JSON, steps the same kind of checkpoint in PyTorch (eager and
-torch.compile) at 1K and 8K context, and writes a table, a plot and a summary.
+torch.compile) and ONNX Runtime at 1K and 8K context, and writes a table, a plot and a
+summary.
 
     .venv/bin/python benches/report.py                  # full bench (~15 min) + PyTorch (5-7 min)
     .venv/bin/python benches/report.py --quick          # smoke: contexts 32..256
@@ -23,9 +24,12 @@ PyTorch part: a random `small` checkpoint of the mixer (seed 0, tanh gates opene
 exported and loaded by the engine (`robottt._engine.Policy`). The engine really runs the
 context (context-only steps by default, `--torch-build step` for full steps); at each
 measured context its temporal state (`state_tensors()`) is loaded into the PyTorch
-policies (`PolicyState.load_flat_dict`), one more step with the same observation and
-noise must give the same action from all of them (checked to `--torch-tol`), then eager
-PyTorch (inference_mode), torch.compile'd PyTorch and the engine are stepped interleaved,
+policies (`PolicyState.load_flat_dict`) and into ONNX Runtime's buffers (the step exported
+by `robottt.onnx_step`, `ORT_ENABLE_ALL`, IO binding, the same intra-op thread count; not
+for kv_attention, whose cache has no fixed shape), one more step with the same observation
+and noise must give the same action from all of them (checked to `--torch-tol`), then eager
+PyTorch (inference_mode), torch.compile'd PyTorch (inductor, default mode), ONNX Runtime
+and the engine are stepped interleaved,
 step by step, on the same observations with the same thread count, and the engine's state
 is restored before the context grows further.
 """
@@ -50,7 +54,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MIXERS = ("ttt_mlp", "ttt_linear", "gdn", "kv_attention", "none")
 FLAT_MIXERS = ("ttt_mlp", "ttt_linear", "gdn")  # the fixed-size states: latency must stay flat
 BENCH_INSTRUCTION = "put the red part in the left socket"
-TARGET = dict(flat_ratio=1.03, tail=1.5, eager=5.0, compiled=2.0, peak_pct=40.0)
+TARGET = dict(flat_ratio=1.03, tail=1.5, eager=5.0, compiled=2.0, onnx=1.5, peak_pct=40.0)
 
 
 # ---- statistics and units -------------------------------------------------------------------
@@ -273,6 +277,7 @@ def evaluate_targets(rows: list, mixers: dict, torch_res: Optional[dict]) -> lis
     for key, name, goal in (
         ("eager", "eager PyTorch", TARGET["eager"]),
         ("compiled", "torch.compile", TARGET["compiled"]),
+        ("onnxruntime", "ONNX Runtime", TARGET["onnx"]),
     ):
         ratios = []
         for m, per_ctx in (torch_res or {}).get("results", {}).items():
@@ -285,6 +290,8 @@ def evaluate_targets(rows: list, mixers: dict, torch_res: Optional[dict]) -> lis
                 why = torch_res.get("compile_error") or (
                     None if torch_res.get("compile") else "--no-torch-compile"
                 )
+            if torch_res is not None and key == "onnxruntime":
+                why = torch_res.get("onnx_error") or (None if torch_res.get("onnx") else "--no-onnx")
             t.append(
                 dict(
                     target=f"engine ≥ {goal:g}× {name}",
@@ -337,8 +344,10 @@ def run_torch(
     tol: float,
     use_compile: bool,
     progress: bool = True,
+    use_onnx: bool = True,
 ) -> dict:
-    """Eager and compiled PyTorch against the engine at each context (see the module doc)."""
+    """Eager and compiled PyTorch, and ONNX Runtime, against the engine at each context (see
+    the module doc)."""
     import numpy as np
     import torch
     from robottt import _engine
@@ -371,6 +380,8 @@ def run_torch(
         "contexts": contexts,
         "compile": use_compile,
         "compile_error": None,
+        "onnx": use_onnx,
+        "onnx_error": None,
         "load_before": os.getloadavg(),
         "results": {},
         "engine_module": f"{_engine.__file__}, built {time.strftime('%Y-%m-%d %H:%M UTC', built)}",
@@ -426,6 +437,14 @@ def run_torch(
             except Exception as e:  # noqa: BLE001 - any compile failure is reported, not fatal
                 out["compile_error"] = compile_failure(e)
 
+        if use_onnx and mixer != "kv_attention":  # its growing cache has no fixed ONNX shape
+            try:
+                with tempfile.TemporaryDirectory() as d:  # the session holds the graph
+                    impls["onnxruntime"] = onnx_stepper(eager, cfg, threads, Path(d))
+                out.setdefault("onnx_settings", impls["onnxruntime"].settings)
+            except ImportError as e:
+                out["onnx_error"] = f"onnxruntime not installed ({e})"
+
         def step_or_drop(k: str, p, o: dict, impls: dict = impls):
             """A step of implementation k; a compiled policy that fails later is dropped,
             reported."""
@@ -459,7 +478,10 @@ def run_torch(
                 snap = eng.state()
                 flat = {k: torch.from_numpy(np.array(v)) for k, v in eng.state_tensors().items()}
                 steps_t = torch.full((1,), c, dtype=torch.long)
-                for p in impls.values():
+                for k, p in impls.items():
+                    if k == "onnxruntime":
+                        p.load_state({**eng.state_tensors(), "steps": np.array(c, np.int64)})
+                        continue
                     p.inference_state = dataclasses.replace(
                         p.initial_state(1).load_flat_dict(flat), steps=steps_t
                     )
@@ -502,13 +524,45 @@ def run_torch(
                     r[f"{k}_over_engine"] = (
                         r[f"{k}_p50_ms"] / r["engine_p50_ms"] if r["check_ok"] else None
                     )
-                r.setdefault("compiled_p50_ms", None)
-                r.setdefault("compiled_over_engine", None)
+                for k in ("compiled", "onnxruntime"):
+                    r.setdefault(f"{k}_p50_ms", None)
+                    r.setdefault(f"{k}_over_engine", None)
                 res[str(c)] = r
         bar.close()
     out["load_after"] = os.getloadavg()
     out["wall_s"] = time.perf_counter() - t_start
     return out
+
+
+class _OrtImpl:
+    """ONNX Runtime's step of a policy, shaped like the others in :func:`run_torch`."""
+
+    def __init__(self, stepper, settings: str):
+        self.stepper, self.settings = stepper, settings
+
+    def step(self, obs: dict):
+        return self.stepper.step(obs)
+
+    def load_state(self, flat: dict) -> None:
+        self.stepper.load_state(flat)
+
+
+def onnx_stepper(eager, cfg, threads: int, tmp: Path) -> _OrtImpl:
+    """The eager policy's step exported to ONNX (robottt.onnx_step) and run by ONNX Runtime
+    with its best CPU settings and ``threads`` intra-op threads."""
+    import onnxruntime  # noqa: F401 - ImportError here: the part is reported as not run
+    from robottt.model import RoboTTTPolicy
+    from robottt.onnx_step import OrtStepper, export_step, initial_state
+
+    hand = RoboTTTPolicy(cfg, inner_grad="hand").eval()  # the export traces the hand gradients
+    hand.load_state_dict(eager.state_dict())
+    path = export_step(hand, tmp / "step.onnx")
+    stepper = OrtStepper(path, initial_state(hand), threads=threads)
+    settings = (
+        f"onnxruntime {onnxruntime.__version__}, ORT_ENABLE_ALL, sequential, "
+        f"intra_op_num_threads {threads}, IO binding with the state in ORT's buffers"
+    )
+    return _OrtImpl(stepper, settings)
 
 
 def compile_failure(e: Exception) -> str:
@@ -684,6 +738,10 @@ def markdown(
             "rebuild it with `maturin develop --release` to time "
             "the same code as the cargo bench)."
         )
+        if torch_res.get("onnx_error"):
+            L.append(f"ONNX Runtime: n/a ({torch_res['onnx_error']}).")
+        elif torch_res.get("onnx_settings"):
+            L.append(f"ONNX Runtime: {torch_res['onnx_settings']}; not for kv_attention.")
         if not torch_res.get("compile"):
             L.append("torch.compile: not run (--no-torch-compile).")
         elif torch_res.get("compile_error"):
@@ -697,9 +755,10 @@ def markdown(
         bench = {(r["mixer"], r["context"]): r["p50_ms"] for r in rows}
         L += [
             "",
-            "| mixer | context | eager p50 ms | compile p50 ms | engine p50 ms | eager/engine | "
-            "compile/engine | engine p50 in cargo bench | check (max rel err) |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| mixer | context | eager p50 ms | compile p50 ms | ONNX Runtime p50 ms | "
+            "engine p50 ms | eager/engine | compile/engine | ORT/engine | "
+            "engine p50 in cargo bench | check (max rel err) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for m, per in torch_res["results"].items():
             for c, r in per.items():
@@ -708,9 +767,11 @@ def markdown(
                 errs += f"; from W0 instead: {r['check_rel_err_from_w0']:.1e}"
                 L.append(
                     f"| {m} | {context_label(int(c))} | {fmt(r['eager_p50_ms'])} | "
-                    f"{fmt(r['compiled_p50_ms'], none='n/a')} | {fmt(r['engine_p50_ms'])} | "
+                    f"{fmt(r['compiled_p50_ms'], none='n/a')} | "
+                    f"{fmt(r.get('onnxruntime_p50_ms'), none='n/a')} | {fmt(r['engine_p50_ms'])} | "
                     f"{ratio_cell(r['eager_over_engine'])} | "
                     f"{ratio_cell(r['compiled_over_engine'])} | "
+                    f"{ratio_cell(r.get('onnxruntime_over_engine'))} | "
                     f"{fmt(b, '.2f', 'not measured')} | "
                     f"{'ok' if r['check_ok'] else '**FAILED**'} ({errs}) |"
                 )
@@ -827,6 +888,12 @@ def main(argv: Optional[list] = None) -> int:
     )
     ap.add_argument("--torch-compile", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument(
+        "--onnx",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="time ONNX Runtime too, in the same interleaved rounds (default on)",
+    )
+    ap.add_argument(
         "--torch-tol", type=float, default=1e-4, help="state-transfer check, max rel err"
     )
     ap.add_argument("--no-progress", action="store_true")
@@ -854,6 +921,7 @@ def main(argv: Optional[list] = None) -> int:
             args.torch_tol,
             args.torch_compile,
             progress=not args.no_progress,
+            use_onnx=args.onnx,
         )
         if not all(r["check_ok"] for per in torch_res["results"].values() for r in per.values()):
             notes.append("the state-transfer check failed at some point: its ratios are left out")

@@ -283,6 +283,18 @@ class OrtStepper:
         self._cur = 1 - self._cur
         return self._actions.numpy().copy()
 
+    def load_state(self, flat: dict) -> None:
+        """Continue from a given state ({name: array}, :func:`state_names`; e.g. the Rust
+        engine's ``state_tensors()`` plus ``steps``): the next step reads it."""
+        missing = [k for k in self.state_names if k not in flat]
+        if missing:
+            raise ValueError(f"state without {missing}")
+        for k in self.state_names:
+            v = np.asarray(flat[k], dtype=self._init[k].dtype, order="C")
+            if v.shape != self._init[k].shape:
+                raise ValueError(f"state {k}: shape {v.shape}, the graph's {self._init[k].shape}")
+            self._bufs[self._cur][k].update_inplace(v)
+
     def state_tensors(self) -> dict:
         """The state after the last step as {name: ndarray} (copies)."""
         return {k: v.numpy().copy() for k, v in self._bufs[self._cur].items()}

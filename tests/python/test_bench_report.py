@@ -203,3 +203,6 @@ def test_torch_part_transfers_the_engine_state():
         assert r["eager_p50_ms"] > 0 and r["engine_p50_ms"] > 0
         assert r["eager_over_engine"] == pytest.approx(r["eager_p50_ms"] / r["engine_p50_ms"])
         assert r["compiled_p50_ms"] is None
+        if res["onnx_error"] is None:  # ONNX Runtime from the same state, same action
+            assert r["check_rel_err"]["onnxruntime"] <= 1e-4
+            assert r["onnxruntime_p50_ms"] > 0
