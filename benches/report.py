@@ -291,7 +291,9 @@ def evaluate_targets(rows: list, mixers: dict, torch_res: Optional[dict]) -> lis
                     None if torch_res.get("compile") else "--no-torch-compile"
                 )
             if torch_res is not None and key == "onnxruntime":
-                why = torch_res.get("onnx_error") or (None if torch_res.get("onnx") else "--no-onnx")
+                why = torch_res.get("onnx_error") or (
+                    None if torch_res.get("onnx") else "--no-onnx"
+                )
             t.append(
                 dict(
                     target=f"engine ≥ {goal:g}× {name}",
