@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 
 import pytest
-from robottt.study import STUDIES
+from robottt.study import EVAL_SEED, STUDIES
 from robottt.study.__main__ import main
 from robottt.study.plan import Run, wilson
 
@@ -68,6 +68,29 @@ def test_cli_names_bad_input(capsys):
     assert main(["memory-horizon", "--estimate"]) == 0
     out = capsys.readouterr().out
     assert "core-hours" in out and "ttt_mlp" in out
+
+
+def test_only_selects_cells_by_arm_setting_and_seed(capsys):
+    from robottt.study.__main__ import parse_selector, selected
+
+    mh = STUDIES["memory-horizon"].module
+    cells = mh.plan(mh.SIZES["full"], EVAL_SEED, None)
+    pick = [parse_selector("gdn/delay=256/s1")]
+    chosen = [c for c in cells if selected(c, pick)]
+    assert [(c.arm_name, c.run.setting, c.run.train_seed) for c in chosen] == [
+        ("gdn", {"delay": 256}, 1)
+    ]
+    every_gdn = [c for c in cells if selected(c, [parse_selector("gdn")])]
+    assert len(every_gdn) > 1 and all(c.arm_name == "gdn" for c in every_gdn)
+    assert parse_selector("ttt_mlp/s2") == ("ttt_mlp", None, 2)
+    for bad in ("", "gdn/delay", "gdn/x=1/s1/extra", "/s1"):
+        with pytest.raises(ValueError, match="--only"):
+            parse_selector(bad)
+    with pytest.raises(SystemExit):
+        main(["memory-horizon", "--only", "gdn/nonsense"])
+    assert "neither KEY=VALUE nor sSEED" in capsys.readouterr().err
+    assert main(["memory-horizon", "--only", "no_such_arm", "--no-train"]) == 2
+    assert "selects none" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name", sorted(STUDIES))

@@ -4,7 +4,10 @@ Runs one study end to end (docs/studies.md): record → train → evaluate → r
 stage reusing what the cache holds. ``--list`` names the studies; ``--estimate`` prints
 the plan's runs and their estimated machine time without running anything;
 ``--validation`` evaluates on the validation seeds (for choosing a recipe) instead of the
-held-out evaluation seeds.
+held-out evaluation seeds. ``--only SELECTOR ...`` trains only the runs of the cells it
+selects (and their parents): ``ARM``, ``ARM/KEY=VALUE`` (a setting) or ``ARM/KEY=VALUE/sSEED``
+(a training seed), e.g. ``--only gdn/delay=256/s1``; every cell already trained is
+evaluated and reported as usual.
 """
 
 from __future__ import annotations
@@ -50,6 +53,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument(
         "--no-train", action="store_true", help="evaluate and report only what is trained"
     )
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        metavar="SELECTOR",
+        help="train only these cells' runs: ARM, ARM/KEY=VALUE or ARM/KEY=VALUE/sSEED",
+    )
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     if not a.list and not a.name:
@@ -58,7 +67,38 @@ def parse_args(argv=None) -> argparse.Namespace:
         ap.error(f"unknown study {a.name!r}; known: {', '.join(STUDIES)}")
     if a.workers < 1:
         ap.error(f"--workers must be >= 1, got {a.workers}")
+    try:
+        a.only = [parse_selector(x) for x in a.only or []]
+    except ValueError as e:
+        ap.error(str(e))
     return a
+
+
+def parse_selector(text: str) -> tuple:
+    """``ARM[/KEY=VALUE][/sSEED]`` → (arm, setting or None, seed or None)."""
+    parts = text.split("/")
+    if not parts[0] or len(parts) > 3:
+        raise ValueError(f"--only {text!r}: expected ARM, ARM/KEY=VALUE or ARM/KEY=VALUE/sSEED")
+    setting, seed = None, None
+    for p in parts[1:]:
+        if p.startswith("s") and p[1:].isdigit():
+            seed = int(p[1:])
+        elif "=" in p and p.index("=") > 0:
+            k, v = p.split("=", 1)
+            setting = (k, v)
+        else:
+            raise ValueError(f"--only {text!r}: {p!r} is neither KEY=VALUE nor sSEED")
+    return parts[0], setting, seed
+
+
+def selected(cell, selectors: list) -> bool:
+    """Whether ``cell`` matches any selector (by its reported arm, a setting, the seed)."""
+    for arm, setting, seed in selectors:
+        if cell.arm_name != arm or (seed is not None and cell.run.train_seed != seed):
+            continue
+        if setting is None or str(cell.run.setting.get(setting[0])) == setting[1]:
+            return True
+    return False
 
 
 def estimate(study, cells) -> list:
@@ -107,7 +147,13 @@ def main(argv=None) -> int:
     # MuJoCo's EGL context (Mesa, its own LLVM) came first: import it before recording.
     import torch._dynamo  # noqa: F401
 
-    runs = _ordered([c.run for c in cells])
+    chosen = [c for c in cells if not a.only or selected(c, a.only)]
+    if not chosen:
+        print(
+            f"robottt.study: error: --only selects none of the {len(cells)} cells", file=sys.stderr
+        )
+        return 2
+    runs = _ordered([c.run for c in chosen])
     try:
         if not a.no_train:
             print("== record", flush=True)
