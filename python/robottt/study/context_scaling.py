@@ -46,8 +46,10 @@ SIZES = {
         "seeds": (0, 1, 2),
         "station": STATION,
         "train_episodes": 128,
-        "steps": 300,
-        "batch_by_context": 2048,  # B·T: B = 64, 16, 8
+        # Four times the optimizer steps at the same compute: the loss falls with optimizer
+        # steps, whatever B·T (experiments/2026-12-studies.md, "optimizer steps").
+        "steps": 1200,
+        "batch_by_context": 512,  # B·T: B = 16, 4, 2
         "segment": 256,  # one segment per window: memory-horizon's "D = 128, the cut"
         "compile": True,
         "eval_episodes": 50,

@@ -42,8 +42,10 @@ SIZES = {
         "seeds": (0, 1, 2),
         "station": STATION,
         "train_episodes": 96,
-        "steps": 300,
-        "batch_size": 8,
+        # Four times the optimizer steps at the same compute: the loss falls with optimizer
+        # steps, whatever B·T (experiments/2026-12-studies.md, "optimizer steps").
+        "steps": 1200,
+        "batch_size": 2,
         "context": WINDOW,
         # One segment per window: which part goes first again is in the cue, 200 steps
         # before the reinstall (docs/studies.md, memory-horizon: cuts defeat such memory).

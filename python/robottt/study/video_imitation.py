@@ -49,8 +49,10 @@ SIZES = {
         "seeds": (0, 1, 2),
         "station": STATION,
         "train_episodes": 128,
-        "steps": 600,
-        "batch_size": 8,
+        # Twice the optimizer steps at the same compute: the loss falls with optimizer
+        # steps, whatever B·T (experiments/2026-12-studies.md, "optimizer steps").
+        "steps": 1200,
+        "batch_size": 4,
         "context": WINDOW,
         # One segment per window: a cut between the pre-roll and the robot's later stages
         # leaves no gradient between them (docs/studies.md, memory-horizon).
