@@ -87,4 +87,5 @@ fuzz:
 bench: setup
 	cargo bench --bench ttt_step
 	cargo bench --bench policy_step
+	cargo bench --bench step_batch
 	$(PY) benches/report.py
