@@ -211,6 +211,20 @@ impl Episode {
     }
 }
 
+impl Runtime {
+    /// An episode start: every state at `W0`, no history, step 0.
+    fn new(head: &FlowHead, cfg: &PolicyConfig) -> Self {
+        let layers = head.new_states();
+        Self {
+            pendings: layers.iter().map(|_| Pending::new()).collect(),
+            fast: FastWeightState::new(layers),
+            history: vec![0; cfg.hist_frames * cfg.frame_len()],
+            history_valid: false,
+            steps: 0,
+        }
+    }
+}
+
 const STATE_MAGIC: &[u8; 8] = b"RTTTPOL\0";
 const STATE_VERSION: u32 = 1;
 
@@ -308,15 +322,8 @@ impl Policy {
             .map(|t| head.time_cond(t))
             .collect::<flow_head::Result<Vec<_>>>()?;
         let ctx_cond = head.time_cond(0.0)?;
-        let layers = head.new_states();
-        let n_temporal = layers.len();
-        let rt = Runtime {
-            pendings: layers.iter().map(|_| Pending::new()).collect(),
-            fast: FastWeightState::new(layers),
-            history: vec![0; cfg.hist_frames * cfg.frame_len()],
-            history_valid: false,
-            steps: 0,
-        };
+        let n_temporal = head.n_temporal();
+        let rt = Runtime::new(&head, &cfg);
         Ok(Self {
             x: Matrix::zeros(cfg.horizon, cfg.action_dim),
             batch_scratch: BatchScratch::default(),
@@ -464,6 +471,27 @@ impl Policy {
         Ok(())
     }
 
+    /// The images, the state and any noise of an acting observation, checked.
+    fn check_observation(&self, obs: &Observation<'_>) -> Result<()> {
+        let c = &self.meta.config;
+        self.check_images(&obs.images)?;
+        Self::check_finite("state", &obs.state, &[c.state_dim])?;
+        match &obs.noise {
+            Some(n) => Self::check_finite("noise", n, &[c.horizon, c.action_dim]),
+            None => Ok(()),
+        }
+    }
+
+    /// The chunk in physical units from x₁ (normalized), into `out`.
+    fn denormalize(&self, x: &[f32], out: &mut [f32]) {
+        let norm = &self.meta.normalization;
+        let a = self.meta.config.action_dim;
+        for (i, (o, v)) in out.iter_mut().zip(x).enumerate() {
+            let j = i % a;
+            *o = v * norm.action.std[j] + norm.action.mean[j];
+        }
+    }
+
     /// Resets on `is_first`.
     fn begin(&mut self, is_first: bool) -> Result<()> {
         if is_first {
@@ -570,12 +598,8 @@ impl Policy {
     /// [`Error::Observation`] and leaves the state unchanged.
     pub fn step_into(&mut self, obs: &Observation<'_>, out: &mut [f32]) -> Result<()> {
         let c = &self.meta.config;
-        let (s_dim, h, a) = (c.state_dim, c.horizon, c.action_dim);
-        self.check_images(&obs.images)?;
-        Self::check_finite("state", &obs.state, &[s_dim])?;
-        if let Some(n) = &obs.noise {
-            Self::check_finite("noise", n, &[h, a])?;
-        }
+        let (h, a) = (c.horizon, c.action_dim);
+        self.check_observation(obs)?;
         if out.len() != h * a {
             return Err(Error::Observation {
                 field: "out",
@@ -599,11 +623,7 @@ impl Policy {
             &mut self.eval_scratch,
         )?;
         self.advance(obs.images.data)?;
-        let norm = &self.meta.normalization;
-        for (i, (o, x)) in out.iter_mut().zip(self.x.data()).enumerate() {
-            let j = i % a;
-            *o = x * norm.action.std[j] + norm.action.mean[j];
-        }
+        self.denormalize(self.x.data(), out);
         Ok(())
     }
 
@@ -628,15 +648,8 @@ impl Policy {
     /// its noise generator seeded with `seed`.
     pub fn new_episode(&self, seed: u64) -> Episode {
         let c = &self.meta.config;
-        let layers = self.head.new_states();
         Episode {
-            rt: Runtime {
-                pendings: layers.iter().map(|_| Pending::new()).collect(),
-                fast: FastWeightState::new(layers),
-                history: vec![0; c.hist_frames * c.frame_len()],
-                history_valid: false,
-                steps: 0,
-            },
+            rt: Runtime::new(&self.head, c),
             rng: NoiseRng::new(seed),
             cross: Vec::new(),
             tok: Matrix::default(),
@@ -696,7 +709,7 @@ impl Policy {
         out: &mut [f32],
     ) -> Result<()> {
         let c = &self.meta.config;
-        let (s_dim, h, a) = (c.state_dim, c.horizon, c.action_dim);
+        let (h, a) = (c.horizon, c.action_dim);
         let b = episodes.len();
         if obs.len() != b || out.len() != b * h * a || b == 0 {
             return Err(Error::Observation {
@@ -714,13 +727,7 @@ impl Policy {
         }
         for (i, (o, e)) in obs.iter().zip(episodes.iter()).enumerate() {
             self.check_episode(e)?;
-            let checked = self.check_images(&o.images).and_then(|()| {
-                Self::check_finite("state", &o.state, &[s_dim])?;
-                match &o.noise {
-                    Some(n) => Self::check_finite("noise", n, &[h, a]),
-                    None => Ok(()),
-                }
-            });
+            let checked = self.check_observation(o);
             if let Err(Error::Observation {
                 field,
                 expected,
@@ -744,9 +751,10 @@ impl Policy {
             std::mem::swap(&mut self.rt, &mut e.rt);
             std::mem::swap(&mut self.rng, &mut e.rng);
             r?;
+            // The step's buffers move into the episode (each is written whole next time).
             std::mem::swap(&mut self.cross, &mut e.cross);
-            e.tok.clone_from(&self.tok);
-            e.x.clone_from(&self.x);
+            std::mem::swap(&mut self.tok, &mut e.tok);
+            std::mem::swap(&mut self.x, &mut e.x);
         }
         let first = matches!(self.meta.config.state_advance, StateAdvance::First);
         {
@@ -769,12 +777,8 @@ impl Policy {
                 &mut self.batch_scratch,
             )?;
         }
-        let norm = &self.meta.normalization;
         for (e, chunk) in episodes.iter().zip(out.chunks_mut(h * a)) {
-            for (i, (v, x)) in chunk.iter_mut().zip(e.x.data()).enumerate() {
-                let j = i % a;
-                *v = x * norm.action.std[j] + norm.action.mean[j];
-            }
+            self.denormalize(e.x.data(), chunk);
         }
         for (o, e) in obs.iter().zip(episodes.iter_mut()) {
             std::mem::swap(&mut self.rt, &mut e.rt);

@@ -9,7 +9,7 @@
 //! `AdaLN(h) = LN₀(h)·(1 + scale) + shift`; the six (shift, scale) chunks come from
 //! `adaln(silu(c))` in the order sa, ca, ffn ([`crate::TimeCond`] holds them per τ).
 
-use ttt_core::attention::rows_into;
+use ttt_core::attention::{rows_from, rows_into};
 use ttt_core::kernels::gelu_tanh_inplace;
 use ttt_core::{
     Attention, AttentionScratch, Gate, KvCache, LayerNorm, Linear, Matrix, Mixer, MixerConfig,
@@ -259,7 +259,7 @@ impl DitBlock {
                     rows_into(&s.a, i * n, n, &mut s.seq_x);
                     t.mixer
                         .forward_into(&s.seq_x, state, pending, &mut s.seq_y)?;
-                    s.y.data_mut()[i * n * d..(i + 1) * n * d].copy_from_slice(s.seq_y.data());
+                    rows_from(&mut s.y, i * n, &s.seq_y);
                 }
                 t.gate.add_to(h, &s.y)?;
             }

@@ -5,6 +5,7 @@
 //! `n = 1 + R + H`. On a context-only step the state token is `no_state` and the action
 //! tokens are `no_action + action_pos[h]` (evaluated at τ = 0).
 
+use ttt_core::attention::rows_from;
 use ttt_core::{
     AttentionScratch, KvCache, Linear, Matrix, MixerConfig, MixerKind, MixerState, Pending,
     TemporalMixer, Weights,
@@ -434,7 +435,7 @@ impl FlowHead {
         }
         for (i, e) in episodes.iter().enumerate() {
             self.embed_tokens(Some((e.state_token, &*e.x)), tc, &mut s.one)?;
-            s.h.data_mut()[i * n * dm..(i + 1) * n * dm].copy_from_slice(s.one.h.data());
+            rows_from(&mut s.h, i * n, &s.one.h);
         }
         let mut t = 0;
         for (i, blk) in self.blocks.iter().enumerate() {
@@ -458,7 +459,7 @@ impl FlowHead {
                 self.cfg.ln_eps,
                 &mut s.seq,
             )?;
-            s.out_in.data_mut()[i * hz * dm..(i + 1) * hz * dm].copy_from_slice(s.seq.data());
+            rows_from(&mut s.out_in, i * hz, &s.seq);
         }
         self.action_out.forward_into(&s.out_in, &mut s.v)?;
         Ok(&s.v)

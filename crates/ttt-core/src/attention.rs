@@ -175,6 +175,12 @@ pub fn rows_into(src: &Matrix, start: usize, n: usize, dst: &mut Matrix) {
         .copy_from_slice(&src.data()[start * d..(start + n) * d]);
 }
 
+/// Writes `src [n, cols]` over rows `start..start + n` of `dst` (same width).
+pub fn rows_from(dst: &mut Matrix, start: usize, src: &Matrix) {
+    let d = src.cols();
+    dst.data_mut()[start * d..(start + src.rows()) * d].copy_from_slice(src.data());
+}
+
 /// The rows per sequence of a batch of `b` sequences stacked in `x` (all of one length).
 fn rows_per_sequence(x: &Matrix, b: usize) -> Result<usize> {
     if b == 0 || !x.rows().is_multiple_of(b) {
@@ -398,10 +404,9 @@ fn prepare_att(s: &mut AttentionScratch, rows: usize) {
 
 /// Rows `i·n..(i+1)·n` of `s.att` = the attention of the same rows of `s.q` to `kv`.
 fn attend_sequence(s: &mut AttentionScratch, i: usize, n: usize, kv: &KvCache) -> Result<()> {
-    let d = s.q.cols();
     rows_into(&s.q, i * n, n, &mut s.seq_q);
     attend_into(&s.seq_q, kv, &mut s.seq_att, &mut s.attn)?;
-    s.att.data_mut()[i * n * d..(i + 1) * n * d].copy_from_slice(s.seq_att.data());
+    rows_from(&mut s.att, i * n, &s.seq_att);
     Ok(())
 }
 

@@ -348,14 +348,12 @@ impl PackedMatrix {
         alpha: f32,
         add: bool,
     ) {
-        self.check(&c, &a);
-        if a.nrows() == 0 || self.n == 0 {
-            return;
+        // Each path checks the shapes; without a kernel the layout is one plain panel.
+        if faer_products() {
+            self.matmul_faer_into(c, a, alpha, add);
+        } else {
+            self.matmul_kernel_into(c, a, alpha, add);
         }
-        if isa() != Isa::Scalar && faer_products() {
-            return self.matmul_faer_into(c, a, alpha, add);
-        }
-        self.matmul_kernel_into(c, a, alpha, add);
     }
 
     /// [`PackedMatrix::matmul_into`] through the hand-written kernel whatever
