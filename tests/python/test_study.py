@@ -4,6 +4,7 @@ smoke size of every study end to end (its table, JSON and plot exist and agree).
 import json
 import math
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -123,9 +124,11 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
     )
     again = json.loads((out / "results.json").read_text())
     assert [r["successes"] for r in again["records"]] == [r["successes"] for r in doc["records"]]
-    # A cell whose evaluation is gone is evaluated again; nothing else is redone.
+    # A cell whose evaluation is gone (from the cache and the store) is evaluated again;
+    # nothing else is redone.
     evals = sorted((out / "cache").glob("eval-*.json"))
     evals[0].unlink()
+    (out / "store" / evals[0].name).unlink()
     assert (
         main(
             [
@@ -145,6 +148,14 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
     assert evals[0].exists()
     third = json.loads((out / "results.json").read_text())
     assert [r["successes"] for r in third["records"]] == [r["successes"] for r in doc["records"]]
+    # A fresh checkout holds the store only: the report comes back whole without training.
+    shutil.rmtree(out / "cache")
+    capsys.readouterr()
+    assert main([name, "--size", "smoke", "--out", str(out), "--no-progress", "--no-train"]) == 0
+    assert "stored runs and evaluations copied" in capsys.readouterr().out
+    fourth = json.loads((out / "results.json").read_text())
+    assert fourth["cells_missing"] == 0
+    assert [r["successes"] for r in fourth["records"]] == [r["successes"] for r in doc["records"]]
 
 
 def test_video_imitation_holds_out_configurations_from_training():

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from robottt.export import load_safetensors
@@ -228,7 +229,7 @@ def test_torchrun_two_gloo_ranks_match_one_process(single_run, tmp_path):
 def test_init_starts_from_a_checkpoints_weights_with_a_fresh_optimizer(tmp_path):
     """``init``: a fresh run whose weights, config and normalization are another run's
     (fine-tuning, the studies' delay curriculum); a checkpoint of another mixer is refused."""
-    train(_cfg(tmp_path / "base"))
+    train(_cfg(tmp_path / "base", export=True))
     base = load_checkpoint(tmp_path / "base" / "ckpt.pt")
     tuned = train(_cfg(tmp_path / "tuned", init=str(tmp_path / "base" / "ckpt.pt"), stop_after=1))
     assert tuned["step"] == 1
@@ -240,6 +241,22 @@ def test_init_starts_from_a_checkpoints_weights_with_a_fresh_optimizer(tmp_path)
     fresh = load_checkpoint(tmp_path / "base" / "ckpt.pt")["optimizer"]["state"]
     assert all(int(s["step"]) == 1 for s in after["optimizer"]["state"].values())
     assert any(int(s["step"]) > 1 for s in fresh.values())
+    # The exported model.safetensors seeds the same run exactly (the studies' store keeps it only).
+    exported = train(
+        _cfg(tmp_path / "tuned-st", init=str(tmp_path / "base" / "model.safetensors"), stop_after=1)
+    )
+    assert exported["final_loss"] == tuned["final_loss"]
+    again = load_checkpoint(tmp_path / "tuned-st" / "ckpt.pt")
+    # the export holds the statistics as the policy does, in float32: the same after the cast
+    for part in ("state", "action"):
+        for stat in ("mean", "std"):
+            a32, b32 = (
+                np.asarray(c["normalization"][part][stat], np.float32) for c in (again, after)
+            )
+            assert np.array_equal(a32, b32), (part, stat)
+    assert again["config"] == after["config"]
+    for k, v in after["model"].items():
+        assert torch.equal(again["model"][k], v), k
     with pytest.raises(ValueError, match="is a 'ttt_mlp' policy, this run trains 'none'"):
         train(_cfg(tmp_path / "other", init=str(tmp_path / "base" / "ckpt.pt"), mixer="none"))
     with pytest.raises(ValueError, match="does not exist"):

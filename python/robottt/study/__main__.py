@@ -7,7 +7,8 @@ the plan's runs and their estimated machine time without running anything;
 held-out evaluation seeds. ``--only SELECTOR ...`` trains only the runs of the cells it
 selects (and their parents): ``ARM``, ``ARM/KEY=VALUE`` (a setting) or ``ARM/KEY=VALUE/sSEED``
 (a training seed), e.g. ``--only gdn/delay=256/s1``; every cell already trained is
-evaluated and reported as usual.
+evaluated and reported as usual. Finished runs and evaluations are copied into the store
+(``--store``, default ``<out>/store``), and a rerun on a fresh checkout starts from it.
 """
 
 from __future__ import annotations
@@ -25,10 +26,12 @@ from robottt.study.stages import (
     _ordered,
     evaluate_cells,
     git_commit,
+    hydrate,
     record_data,
     run_dir,
     run_done,
     source_hash,
+    sync_store,
     train_runs,
 )
 
@@ -41,6 +44,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--list", action="store_true", help="name the studies and exit")
     ap.add_argument("--out", help="output directory (default studies/<name>, or <name>-<size>)")
     ap.add_argument("--cache", help="cache directory (default <out>/cache)")
+    ap.add_argument(
+        "--store",
+        help="finished runs and evaluations to commit with the results (default <out>/store)",
+    )
+    ap.add_argument("--no-store", action="store_true", help="neither read nor write the store")
     ap.add_argument("--size", choices=("smoke", "full"), default="full")
     ap.add_argument("--workers", type=int, default=2, help="trainers (and rollout workers) at once")
     ap.add_argument(
@@ -127,6 +135,9 @@ def main(argv=None) -> int:
     default_out = f"studies/{a.name}" + ("" if a.size == "full" else f"-{a.size}")
     out = Path(a.out or default_out) / ("validation" if a.validation else "")
     cache = (Path(a.cache) if a.cache else Path(a.out or default_out) / "cache").resolve()
+    store = (
+        None if a.no_store else (Path(a.store or Path(a.out or default_out) / "store")).resolve()
+    )
     rows = estimate(study, cells)
     core_h = sum(r[4] for r in rows)
     print(
@@ -155,14 +166,18 @@ def main(argv=None) -> int:
         return 2
     runs = _ordered([c.run for c in chosen])
     try:
+        cache.mkdir(parents=True, exist_ok=True)
+        if n := hydrate(store, cache):
+            print(f"== {n} stored runs and evaluations copied from {store}", flush=True)
         if not a.no_train:
             print("== record", flush=True)
             recorded = [r.data for r in runs if isinstance(r.data, DataSpec)]
             record_data(cache, list({d.key(): d for d in recorded}.values()), a.workers, progress)
             print("== train", flush=True)
-            train_runs(cache, runs, a.workers, progress)
+            train_runs(cache, runs, a.workers, progress, store)
+        sync_store(cache, store, runs)
         print(f"== evaluate ({split} seeds from {seed0})", flush=True)
-        results = evaluate_cells(cache, cells, a.workers, progress)
+        results = evaluate_cells(cache, cells, a.workers, progress, store)
     except (ValueError, RuntimeError) as e:
         print(f"robottt.study: error: {e}", file=sys.stderr)
         return 2

@@ -8,6 +8,11 @@ Layout under the cache directory (``<out>/cache`` unless given):
     run-<arm>-<key>/ ckpt.pt (resumable), metrics.jsonl, model.safetensors, summary.json,
                     run.json (the run's arguments, its source hash and git commit), train.log
     eval-<key>.json  one cell's closed-loop results (robottt.rollout/1 with per-episode rows)
+
+The **store** (``<out>/store`` unless given) keeps what a study cannot cheaply redo, finished
+runs (``STORE_FILES``) and evaluations, in the same layout: committed with the results, it
+carries a study's training from one machine to the next (a rerun copies it into the cache
+and trains only what it lacks). Data sets are not stored: they are recorded again in minutes.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Sequence
+from typing import Dict, List, Optional, Sequence
 
 from robottt.study.plan import Cell, DataSpec, RolloutSpec, Run
 
@@ -151,6 +156,65 @@ def record_rollouts(cache: Path, spec: RolloutSpec, workers: int, progress: bool
     return summary
 
 
+# ---- store -----------------------------------------------------------------------------------
+
+# What a finished run leaves for its evaluation and its children (model.safetensors: `init`
+# reads its weights, config and normalization) and its report (summary, run.json, metrics).
+STORE_FILES = ("model.safetensors", "summary.json", "run.json", "metrics.jsonl")
+
+
+def hydrate(store: Optional[Path], cache: Path) -> int:
+    """Copies into ``cache`` the stored runs and evaluations it lacks; returns how many."""
+    if store is None or not store.is_dir():
+        return 0
+    n = 0
+    for src in sorted(store.glob("run-*")):
+        dst = cache / src.name
+        if (dst / "model.safetensors").exists() and (dst / "summary.json").exists():
+            continue
+        missing = [f for f in STORE_FILES if not (src / f).exists()]
+        if missing:
+            raise ValueError(f"stored run {src} lacks {missing}")
+        dst.mkdir(parents=True, exist_ok=True)
+        for f in STORE_FILES:
+            shutil.copy2(src / f, dst / f)
+        n += 1
+    for src in sorted(store.glob("eval-*.json")):
+        if not (cache / src.name).exists():
+            shutil.copy2(src, cache / src.name)
+            n += 1
+    return n
+
+
+def _publish_run(cache: Path, store: Optional[Path], run: Run) -> None:
+    """A finished run's ``STORE_FILES`` into the store (model.safetensors last: it marks the
+    stored run whole, as it does in the cache)."""
+    if store is None:
+        return
+    src, dst = run_dir(cache, run), store / run_dir(cache, run).name
+    dst.mkdir(parents=True, exist_ok=True)
+    for f in sorted(STORE_FILES, key=lambda f: f == "model.safetensors"):
+        shutil.copy2(src / f, dst / f)
+
+
+def sync_store(cache: Path, store: Optional[Path], runs: Sequence[Run]) -> int:
+    """Every finished run of ``runs`` that the store lacks, copied into it; returns how many
+    (a run trained by an older version of the study, or before the store was given)."""
+    n = 0
+    for run in runs:
+        stored = store / run_dir(cache, run).name / "model.safetensors" if store else None
+        if stored is not None and run_done(cache, run) and not stored.exists():
+            _publish_run(cache, store, run)
+            n += 1
+    return n
+
+
+def _publish_eval(store: Optional[Path], path: Path) -> None:
+    if store is not None:
+        store.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(path, store / path.name)
+
+
 # ---- train -----------------------------------------------------------------------------------
 
 
@@ -229,14 +293,16 @@ def _train_here(cache: Path, run: Run) -> None:
 def _targs(cache: Path, run: Run, ckpt_every: int) -> dict:
     targs = dict(run.train_args(), data=str(data_dir(cache, run.data)), ckpt_every=ckpt_every)
     if run.parent is not None:
-        targs["init"] = str(run_dir(cache, run.parent) / "ckpt.pt")
+        targs["init"] = str(run_dir(cache, run.parent) / "model.safetensors")
     return targs
 
 
-def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -> None:
+def train_runs(
+    cache: Path, runs: Sequence[Run], workers: int, progress: bool, store: Optional[Path] = None
+) -> None:
     """Train every run not yet done, ``workers`` at a time (a run waits for its parent),
-    each resumable from its last checkpoint; a failure stops the others and raises with
-    the end of its log."""
+    each resumable from its last checkpoint and copied into ``store`` once finished; a
+    failure stops the others and raises with the end of its log."""
     from tqdm import tqdm
 
     from robottt.train.metrics import read_jsonl
@@ -249,6 +315,7 @@ def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -
             if isinstance(run.data, RolloutSpec):
                 record_rollouts(cache, run.data, workers, progress)
             _train_here(cache, run)
+            _publish_run(cache, store, run)
         return
     ctx = mp.get_context("spawn")
     active: Dict[Run, tuple] = {}
@@ -295,16 +362,23 @@ def train_runs(cache: Path, runs: Sequence[Run], workers: int, progress: bool) -
             bar.close()
             slots.append(pos)
             del active[run]
-            if proc.exitcode != 0 or not run_done(cache, run):
-                for other, _, _ in active.values():
-                    other.terminate()
-                tail = (run_dir(cache, run) / "train.log").read_text()[-3000:]
-                raise RuntimeError(
-                    f"training {run.arm} {run.setting} failed (exit {proc.exitcode}); "
-                    f"end of {run_dir(cache, run) / 'train.log'}:\n{tail}"
-                )
+            _finished(cache, store, run, proc.exitcode, [p for p, _, _ in active.values()])
             total.update(1)
     total.close()
+
+
+def _finished(cache: Path, store: Optional[Path], run: Run, exitcode, others: list) -> None:
+    """A trainer process has ended: its run into the store, or the others stopped and its
+    failure raised with the end of its log."""
+    if exitcode != 0 or not run_done(cache, run):
+        for other in others:
+            other.terminate()
+        tail = (run_dir(cache, run) / "train.log").read_text()[-3000:]
+        raise RuntimeError(
+            f"training {run.arm} {run.setting} failed (exit {exitcode}); "
+            f"end of {run_dir(cache, run) / 'train.log'}:\n{tail}"
+        )
+    _publish_run(cache, store, run)
 
 
 def _ordered(runs: Sequence[Run]) -> List[Run]:
@@ -346,9 +420,12 @@ def eval_path(cache: Path, cell: Cell) -> Path:
     return cache / f"eval-{cell.key()}.json"
 
 
-def evaluate_cells(cache: Path, cells: Sequence[Cell], workers: int, progress: bool) -> Dict:
+def evaluate_cells(
+    cache: Path, cells: Sequence[Cell], workers: int, progress: bool, store: Optional[Path] = None
+) -> Dict:
     """Closed-loop results of every cell whose run is trained, in process on the Rust
-    engine (the PyTorch policy where the engine is not built); cached per cell."""
+    engine (the PyTorch policy where the engine is not built); cached per cell and copied
+    into ``store``."""
     from robottt.rollout.evaluate import evaluate, write_results
 
     out = {}
@@ -361,6 +438,8 @@ def evaluate_cells(cache: Path, cells: Sequence[Cell], workers: int, progress: b
         if p.exists():
             cached = json.loads(p.read_text())
             if cached.get("checkpoint_sha256") == sha:
+                if store is not None and not (store / p.name).exists():
+                    _publish_eval(store, p)
                 out[cell.key()] = cached
                 continue  # else the run was trained anew since: evaluate again
         res = evaluate(
@@ -382,5 +461,6 @@ def evaluate_cells(cache: Path, cells: Sequence[Cell], workers: int, progress: b
         tmp = p.with_suffix(".part")
         write_results(res, tmp)
         tmp.replace(p)  # a cell's result appears whole or not at all
+        _publish_eval(store, p)
         out[cell.key()] = res
     return out

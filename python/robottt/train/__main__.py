@@ -112,7 +112,8 @@ def parse_args(argv: Optional[List[str]] = None):
     p.add_argument(
         "--init",
         metavar="CKPT",
-        help="start from this ckpt.pt's weights, config and normalization (fresh optimizer)",
+        help="start from this ckpt.pt's (or model.safetensors') weights, config and normalization "
+        "(fresh optimizer)",
     )
     p.add_argument(
         "--ckpt-every",

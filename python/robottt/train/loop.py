@@ -304,6 +304,20 @@ def _load_resume(cfg: TrainConfig, ckpt_path: Path, info) -> Optional[dict]:
     return resume
 
 
+def _init_from_safetensors(path: Path) -> dict:
+    """An exported ``model.safetensors`` as ``init`` reads a ``ckpt.pt``: the weights, the
+    config and the normalization (the export holds the checkpoint's weights exactly)."""
+    from robottt.export import load_safetensors
+
+    policy = load_safetensors(path)
+    # the statistics as the policy holds them (float32), as every later export writes them
+    return {
+        "config": policy.cfg.to_dict(),
+        "normalization": policy.normalization,
+        "model": policy.state_dict(),
+    }
+
+
 def _load_init(cfg: TrainConfig) -> Optional[dict]:
     """The checkpoint a fresh run starts its weights from (``init``), checked against the recipe."""
     if cfg.init is None:
@@ -311,7 +325,7 @@ def _load_init(cfg: TrainConfig) -> Optional[dict]:
     path = Path(cfg.init)
     if not path.is_file():
         raise ValueError(f"init checkpoint {path} does not exist")
-    init = load_checkpoint(path)
+    init = _init_from_safetensors(path) if path.suffix == ".safetensors" else load_checkpoint(path)
     saved = init["config"]
     if saved.get("mixer") != cfg.mixer:
         raise ValueError(
