@@ -669,6 +669,21 @@ impl Policy {
         r
     }
 
+    /// A context-only step of an episode of [`Policy::step_batch`] (as
+    /// [`Policy::observe_context`] for the policy's own): the video pre-roll of one evaluation
+    /// episode among a batch. Context-only steps are few, so they run one episode at a time.
+    pub fn observe_context_episode(
+        &mut self,
+        episode: &mut Episode,
+        frame: &Frame<'_>,
+    ) -> Result<()> {
+        self.check_episode(episode)?;
+        std::mem::swap(&mut self.rt, &mut episode.rt);
+        let r = self.observe_context(frame);
+        std::mem::swap(&mut self.rt, &mut episode.rt);
+        r
+    }
+
     fn check_episode(&self, e: &Episode) -> Result<()> {
         let same = e.rt.fast.layers.len() == self.rt.fast.layers.len()
             && e.rt.history.len() == self.rt.history.len()

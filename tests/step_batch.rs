@@ -1,10 +1,13 @@
 //! `Policy::step_batch` steps independent episodes at once as each would step alone: the
 //! same chunks and the same states, bit for bit, for every mixer, both `state_advance`
-//! rules and an image history, with episodes that start and reset at different steps;
-//! a bad observation anywhere in the batch advances no episode.
+//! rules and an image history, with episodes that start and reset at different steps and
+//! take context-only steps of their own; a bad observation anywhere in the batch advances
+//! no episode.
 
 use robottt::checkpoint::random_policy;
-use robottt::{Error, MixerKind, Observation, Policy, PolicyConfig, StateAdvance, TensorRef};
+use robottt::{
+    Error, Frame, MixerKind, Observation, Policy, PolicyConfig, StateAdvance, TensorRef,
+};
 
 fn policy(mixer: MixerKind, hist_frames: usize, state_advance: StateAdvance) -> Policy {
     let cfg = PolicyConfig {
@@ -73,8 +76,24 @@ fn a_batch_steps_each_episode_as_it_steps_alone() {
             let batch: Vec<_> = (0..b)
                 .map(|e| obs(&cfg, &data[e].0, &data[e].1, first(e)))
                 .collect();
-            batched.step_batch(&mut episodes, &batch, &mut out).unwrap();
-            for e in 0..b {
+            // At step 2 episode 0 takes a context-only step (a video pre-roll) on its own.
+            let from = usize::from(t == 2);
+            if from == 1 {
+                let frame = Frame {
+                    images: batch[0].images,
+                    instruction: batch[0].instruction,
+                    is_first: false,
+                };
+                batched
+                    .observe_context_episode(&mut episodes[0], &frame)
+                    .unwrap();
+                alone[0].observe_context(&frame).unwrap();
+                assert_eq!(episodes[0].context_len(), alone[0].context_len());
+            }
+            batched
+                .step_batch(&mut episodes[from..], &batch[from..], &mut out[from * ha..])
+                .unwrap();
+            for e in from..b {
                 alone[e].step_into(&batch[e], &mut want).unwrap();
                 assert_eq!(
                     &out[e * ha..(e + 1) * ha],
@@ -138,6 +157,12 @@ fn a_bad_observation_in_a_batch_advances_no_episode() {
         .unwrap_err();
     assert!(err.to_string().contains("another policy"), "{err}");
     assert!(p.reset_episode(&mut foreign[0]).is_err());
+    let frame = Frame {
+        images: good[0].images,
+        instruction: "pick the cube",
+        is_first: false,
+    };
+    assert!(p.observe_context_episode(&mut foreign[0], &frame).is_err());
     p.reset_episode(&mut episodes[0]).unwrap();
     assert_eq!(episodes[0].context_len(), 0);
 }

@@ -111,9 +111,10 @@ class Policy:
         """One control step of independent episodes at once; returns the chunks [B, H, A],
         each what ``step`` would give that episode alone. Raises ObservationError naming the
         observation at fault (then no episode advances)."""
-    def observe_context(self, obs: _Observation) -> None:
+    def observe_context(self, obs: _Observation, episode: Optional[Episode] = None) -> None:
         """A context-only step ("images", "instruction", optional "is_first"): one evaluation
-        at tau = 0; the temporal state advances, no action."""
+        at tau = 0; the temporal state advances, no action. With ``episode``, that episode
+        of ``step_batch`` takes the step instead of the policy's own."""
     def state(self) -> bytes:
         """Snapshot of the temporal state (fast weights, step counter, image history)."""
     def restore(self, snapshot: bytes) -> None:

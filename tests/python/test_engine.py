@@ -276,6 +276,16 @@ def test_step_batch_steps_each_episode_as_step_does(tmp_path):
         batched.step_batch([eps[0], "x"], bad[:2])
     batched.reset_episode(eps[1])
     assert eps[1].context_len == 0
+    # A context-only step of one episode (a video pre-roll frame), then a step of all three.
+    frame = obs(rng)
+    batched.observe_context({"images": frame["images"], "instruction": "x"}, eps[0])
+    alone[0].observe_context({"images": frame["images"], "instruction": "x"})
+    assert [e.context_len for e in eps] == [5, 0, 4] and batched.context_len == 0
+    alone[1].reset()
+    batch = [obs(rng, first=i == 1) for i in range(3)]
+    chunks = batched.step_batch(eps, batch)
+    for i in range(3):
+        np.testing.assert_array_equal(chunks[i], alone[i].step(batch[i]))
 
 
 def test_threads_is_a_checked_process_wide_setting(tmp_path):

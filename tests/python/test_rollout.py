@@ -302,6 +302,37 @@ def test_parallel_workers_match_one_worker(checkpoint, tmp_path):
     assert strip(one) == strip(two)
 
 
+@pytest.mark.parametrize(
+    "task,kw",
+    [
+        ("reach-cued", {**FAST, "act_steps": 3}),
+        # the video pre-roll: context-only steps taken one episode at a time within the batch
+        ("sequence-recall", {"k": 1, "n_pads": 4, "video_preroll": True, "delay_steps": 3}),
+    ],
+)
+def test_batched_episodes_match_one_at_a_time(checkpoint, task, kw):
+    """``batch``: a worker's episodes stepped together by ``Policy.step_batch`` give each
+    episode the chunks, actions and outcome it has alone (five episodes, batches of 3 and 2)."""
+    try:
+        engine_policy_class()
+    except DriverUnavailable as e:
+        pytest.skip(f"no Rust engine in this build: {e}")
+    args = dict(episodes=5, seed=80, execute=2, engine="rust", workers=1, task_kwargs=kw)
+    one = evaluate(checkpoint, task, progress=False, keep_episodes=True, **args)
+    batched = evaluate(checkpoint, task, progress=False, keep_episodes=True, batch=3, **args)
+    strip = lambda r: [{k: v for k, v in e.items() if k != "latency_ms"} for e in r["per_episode"]]  # noqa: E731
+    assert strip(batched) == strip(one)
+    if task == "sequence-recall":
+        assert all(e.context_only.any() for e in one["_episodes"])
+    for a, b in zip(one["_episodes"], batched["_episodes"]):
+        np.testing.assert_array_equal(a.action_chunk, b.action_chunk)
+        np.testing.assert_array_equal(a.action, b.action)
+    with pytest.raises(ValueError, match="Rust engine"):
+        evaluate(checkpoint, task, progress=False, **{**args, "engine": "torch"}, batch=2)
+    with pytest.raises(ValueError, match="batch must be"):
+        evaluate(checkpoint, task, progress=False, **args, batch=0)
+
+
 def test_driver_errors_are_clear(checkpoint, tmp_path):
     try:
         import robottt.client  # noqa: F401

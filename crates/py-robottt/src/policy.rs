@@ -280,8 +280,15 @@ impl PyPolicy {
     }
 
     /// A context-only step (e.g. a human-video frame): "images", "instruction", optional
-    /// "is_first"; the temporal state advances, no action.
-    fn observe_context(&mut self, py: Python<'_>, obs: &Bound<'_, PyDict>) -> PyResult<()> {
+    /// "is_first"; the temporal state advances, no action. With `episode`, that episode of
+    /// `step_batch` takes the step instead of the policy's own.
+    #[pyo3(signature = (obs, episode = None))]
+    fn observe_context(
+        &mut self,
+        py: Python<'_>,
+        obs: &Bound<'_, PyDict>,
+        episode: Option<&mut PyEpisode>,
+    ) -> PyResult<()> {
         let images = borrow::<u8>(&required(obs, "images")?, "images", "uint8", false)?;
         let instruction = instruction(obs)?;
         let f = Frame {
@@ -290,7 +297,17 @@ impl PyPolicy {
             is_first: is_first(obs)?,
         };
         let inner = &mut self.inner;
-        py.detach(|| inner.observe_context(&f)).map_err(to_py)
+        match episode {
+            None => py.detach(|| inner.observe_context(&f)).map_err(to_py),
+            Some(ep) => match ep.inner.as_mut() {
+                Some(e) => py
+                    .detach(|| inner.observe_context_episode(e, &f))
+                    .map_err(to_py),
+                None => Err(PyValueError::new_err(
+                    "this episode is in use by a batch step",
+                )),
+            },
+        }
     }
 
     /// λ of the state decay after every step, `W ← W0 + (1 − λ)(W − W0)` for the TTT

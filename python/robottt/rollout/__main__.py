@@ -45,6 +45,12 @@ def parse_args(argv=None):
     )
     p.add_argument("--workers", type=int, default=2, help="worker processes, one policy each")
     p.add_argument(
+        "--batch",
+        type=int,
+        default=1,
+        help="episodes a worker steps together (Rust engine, Policy.step_batch)",
+    )
+    p.add_argument(
         "--out", type=Path, default=Path("rollout_out"), help="results.json and episodes/ go here"
     )
     p.add_argument("--n-targets", type=int, help="reach-cued: number of pads")
@@ -101,6 +107,7 @@ def main(argv=None) -> int:
             task_kwargs=kw,
             progress=not a.no_progress,
             robots=a.robot,
+            batch=a.batch,
         )
     except (ValueError, DriverUnavailable) as e:
         print(f"robottt.rollout: error: {e}", file=sys.stderr)

@@ -146,6 +146,50 @@ class EngineDriver(_NoiseMixin):
         pass
 
 
+class BatchEngineDriver:
+    """The Rust engine stepping several evaluation episodes at once (``Policy.step_batch``):
+    each slot holds one episode's state and noise stream, seeded as :class:`EngineDriver`
+    seeds its own, so that every episode runs as it would alone (``run_batch``)."""
+
+    name = "rust"
+
+    def __init__(self, checkpoint, slots: int):
+        if slots < 1:
+            raise ValueError(f"a batch needs at least one slot, got {slots}")
+        info = checkpoint_info(checkpoint)
+        self.policy = engine_policy_class().load(str(checkpoint))
+        cfg = info["config"]
+        self.horizon, self.action_dim = int(cfg["horizon"]), int(cfg["action_dim"])
+        self.episodes = [self.policy.new_episode() for _ in range(slots)]
+        self._noise = [_NoiseMixin() for _ in range(slots)]
+        for n in self._noise:
+            n._init_noise(self.horizon, self.action_dim, 0)
+
+    def start(self, slot: int, seed: int) -> None:
+        """Slot ``slot`` begins an episode: its state forgotten, its noise seeded with ``seed``."""
+        self.policy.reset_episode(self.episodes[slot])
+        self._noise[slot].seed(seed)
+
+    def step(self, slots, observations) -> np.ndarray:
+        """One step of the episodes in ``slots``; their chunks ``[len(slots), H, A]``."""
+        obs = [self._noise[s]._with_noise(o) for s, o in zip(slots, observations)]
+        chunks = np.asarray(
+            self.policy.step_batch([self.episodes[s] for s in slots], obs), dtype=np.float32
+        )
+        if chunks.shape != (len(slots), self.horizon, self.action_dim):
+            raise ValueError(
+                f"engine returned chunks of shape {chunks.shape}, expected "
+                f"({len(slots)}, {self.horizon}, {self.action_dim})"
+            )
+        return chunks
+
+    def observe_context(self, slot: int, obs: dict) -> None:
+        self.policy.observe_context(obs, self.episodes[slot])
+
+    def close(self) -> None:
+        pass
+
+
 def daemon_client_class():
     """``robottt.client.RobotClient``, or :class:`DriverUnavailable`."""
     try:

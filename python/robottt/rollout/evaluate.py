@@ -20,8 +20,13 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from robottt.rollout.drivers import checkpoint_info, make_driver, resolve_engine
-from robottt.rollout.runner import EpisodeResult, run_episode
+from robottt.rollout.drivers import (
+    BatchEngineDriver,
+    checkpoint_info,
+    make_driver,
+    resolve_engine,
+)
+from robottt.rollout.runner import EpisodeResult, run_batch, run_episode
 
 RESULTS_FORMAT = "robottt.rollout/1"
 #: Keys every results dict has (tests check them).
@@ -104,36 +109,43 @@ def _worker_init(spec: dict, robots=None) -> None:
     torch.set_num_threads(1)
     from robottt.sim import make
 
-    _W["env"] = make(
-        spec["task"],
-        seed=0,
-        cameras=tuple(spec["cameras"]),
-        image_size=spec["image_size"],
-        **spec["task_kwargs"],
-    )
+    _W["envs"] = [
+        make(
+            spec["task"],
+            seed=0,
+            cameras=tuple(spec["cameras"]),
+            image_size=spec["image_size"],
+            **spec["task_kwargs"],
+        )
+        for _ in range(spec["batch"])
+    ]
     robot = robots.get(timeout=60) if spec["via_daemon"] else None
-    _W["driver"] = make_driver(
-        spec["checkpoint"], engine=spec["engine"], via_daemon=spec["via_daemon"], robot=robot
-    )
+    if spec["batch"] > 1:
+        _W["driver"] = BatchEngineDriver(spec["checkpoint"], spec["batch"])
+    else:
+        _W["driver"] = make_driver(
+            spec["checkpoint"], engine=spec["engine"], via_daemon=spec["via_daemon"], robot=robot
+        )
     _W["writer"] = episode_writer()[0] if spec["log_dir"] else None
     _W["spec"] = spec
 
 
-def _worker_job(seed: int):
+def _worker_job(seeds: Sequence[int]) -> list:
+    """The episodes ``seeds`` (one, or a batch stepped together): ``[(result, episode)]``."""
     spec = _W["spec"]
-    episode, result = run_episode(
-        _W["env"],
-        _W["driver"],
-        seed,
-        execute=spec["execute"],
-        handover=spec.get("handover"),
-        preroll=spec.get("preroll"),
-    )
-    if _W["writer"] is not None:
-        path = Path(spec["log_dir"]) / f"{spec['task']}_{seed:06d}.mcap"
-        _W["writer"](str(path), episode)
-        result.log_path = str(path)
-    return result, (episode if spec["keep_episodes"] else None)
+    options = dict(execute=spec["execute"], handover=spec["handover"], preroll=spec["preroll"])
+    if spec["batch"] > 1:
+        done = run_batch(_W["envs"], _W["driver"], list(seeds), **options)
+    else:
+        done = [run_episode(_W["envs"][0], _W["driver"], s, **options) for s in seeds]
+    out = []
+    for seed, (episode, result) in zip(seeds, done):
+        if _W["writer"] is not None:
+            path = Path(spec["log_dir"]) / f"{spec['task']}_{seed:06d}.mcap"
+            _W["writer"](str(path), episode)
+            result.log_path = str(path)
+        out.append((result, episode if spec["keep_episodes"] else None))
+    return out
 
 
 def _run_jobs(spec: dict, seeds: Sequence[int], workers: int, progress: bool, desc: str):
@@ -144,15 +156,18 @@ def _run_jobs(spec: dict, seeds: Sequence[int], workers: int, progress: bool, de
     out = []
     bar = tqdm(total=len(seeds), desc=desc, unit="ep", disable=not progress, dynamic_ncols=True)
     ok = 0
+    b = spec["batch"]
+    jobs = [seeds[i : i + b] for i in range(0, len(seeds), b)]
     if workers == 1:
         robots = queue.Queue()
         robots.put(spec["robots"][0])
         _worker_init(spec, robots)
         try:
-            for s in seeds:
-                out.append(_worker_job(s))
-                ok += out[-1][0].success
-                bar.update(1)
+            for job in jobs:
+                done = _worker_job(job)
+                out += done
+                ok += sum(r.success for r, _ in done)
+                bar.update(len(done))
                 bar.set_postfix(success=f"{ok}/{len(out)}")
         finally:
             if "driver" in _W:
@@ -164,10 +179,10 @@ def _run_jobs(spec: dict, seeds: Sequence[int], workers: int, progress: bool, de
         for r in spec["robots"][:workers]:
             robots.put(r)
         with ctx.Pool(workers, initializer=_worker_init, initargs=(spec, robots)) as pool:
-            for r in pool.imap_unordered(_worker_job, list(seeds)):
-                out.append(r)
-                ok += r[0].success
-                bar.update(1)
+            for done in pool.imap_unordered(_worker_job, jobs):
+                out += done
+                ok += sum(r.success for r, _ in done)
+                bar.update(len(done))
                 bar.set_postfix(success=f"{ok}/{len(out)}")
     bar.close()
     out.sort(key=lambda r: r[0].seed)
@@ -224,6 +239,7 @@ def evaluate(
     handover: Optional[str] = None,
     preroll: Optional[str] = None,
     seeds: Optional[Sequence[int]] = None,
+    batch: int = 1,
 ) -> dict:
     """Evaluate ``checkpoint`` closed loop; returns the results dict (and, with
     ``keep_episodes``, the in-memory episodes under ``"_episodes"``, not written to JSON).
@@ -237,7 +253,9 @@ def evaluate(
     then, the policy after (each episode row says where, and for ``"removal"`` whether
     the removed part was reinstalled). ``preroll`` (``robottt.rollout.runner.PREROLLS``):
     what the video pre-roll shows instead of the episode's own configuration. ``seeds``:
-    the episode seeds (default ``seed .. seed + episodes - 1``).
+    the episode seeds (default ``seed .. seed + episodes - 1``). ``batch``: episodes a worker
+    steps together through the Rust engine's ``step_batch`` (each as it would run alone:
+    the same results; the policy's latency is then the batch's).
     """
     from robottt.rollout.runner import check_episode_options
     from robottt.sim import TASK_NAMES
@@ -250,12 +268,16 @@ def evaluate(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
     task_kwargs = dict(task_kwargs or {})
     info = checkpoint_info(checkpoint)
     cfg = info["config"]
     if not 1 <= execute <= cfg["horizon"]:
         raise ValueError(f"execute must be in [1, horizon={cfg['horizon']}], got {execute}")
     engine_name = "daemon" if via_daemon else resolve_engine(engine)
+    if batch > 1 and engine_name != "rust":
+        raise ValueError(f"batch > 1 steps episodes on the Rust engine, not {engine_name!r}")
     robots = list(robots) if robots else ["yam-bimanual"]
     if via_daemon:
         workers = min(workers, len(robots))
@@ -288,6 +310,7 @@ def evaluate(
         "robots": robots,
         "handover": handover,
         "preroll": preroll,
+        "batch": int(batch),
     }
     seeds = list(seeds) if seeds is not None else list(range(seed, seed + episodes))
     if not seeds:

@@ -153,13 +153,79 @@ def run_episode(
     ``policy``, not supervised) and an :class:`EpisodeResult`. ``clock`` (seconds) times
     each policy call; pass a fake one in tests.
     """
-    check_episode_options(handover, preroll)
-    options = {"preroll_cue": PREROLLS[preroll](env, seed)} if preroll is not None else None
-    obs, info = env.reset(seed=seed, options=options)
     if hasattr(driver, "seed"):
         driver.seed(seed)
     driver.reset()
-    horizon = int(driver.horizon)
+    steps = episode_steps(env, seed, int(driver.horizon), execute, handover, preroll)
+    request = next(steps)
+    while True:
+        context_only, obs = request
+        t0 = clock()
+        if context_only:
+            driver.observe_context(obs)
+            chunk = None
+        else:
+            chunk = driver.step(obs)
+        try:
+            request = steps.send((chunk, (clock() - t0) * 1e3))
+        except StopIteration as done:
+            return done.value
+
+
+def run_batch(envs, driver, seeds, execute: int = 1, clock=time.perf_counter, **options) -> list:
+    """``run_episode`` for the episodes ``seeds`` at once, one per environment of ``envs``
+    (``len(seeds) <= len(envs)``), their policy steps batched by ``driver``
+    (:class:`~robottt.rollout.drivers.BatchEngineDriver`: ``start(slot, seed)``,
+    ``step(slots, observations)``, ``observe_context(slot, obs)``). Each episode's chunks,
+    actions and result are those ``run_episode`` gives it alone; its latency is the batched
+    call's. An episode that ends leaves the batch. Returns ``[(episode, result)]`` in
+    ``seeds``' order. ``options``: ``handover``, ``preroll``, as for ``run_episode``."""
+    if len(seeds) > len(envs):
+        raise ValueError(f"{len(seeds)} episodes need as many environments, got {len(envs)}")
+    live, out = {}, [None] * len(seeds)
+    for slot, seed in enumerate(seeds):
+        driver.start(slot, seed)
+        steps = episode_steps(envs[slot], seed, int(driver.horizon), execute, **options)
+        live[slot] = (steps, next(steps))
+    while live:
+        answers = {}
+        for slot, (_, (context_only, obs)) in live.items():
+            if context_only:  # a pre-roll frame: few, so one episode at a time
+                t0 = clock()
+                driver.observe_context(slot, obs)
+                answers[slot] = (None, (clock() - t0) * 1e3)
+        acting = [slot for slot in live if slot not in answers]
+        if acting:
+            t0 = clock()
+            chunks = driver.step(acting, [live[slot][1][1] for slot in acting])
+            ms = (clock() - t0) * 1e3
+            answers.update({slot: (chunk, ms) for slot, chunk in zip(acting, chunks)})
+        for slot, answer in answers.items():
+            steps = live[slot][0]
+            try:
+                live[slot] = (steps, steps.send(answer))
+            except StopIteration as done:
+                out[slot] = done.value
+                del live[slot]
+    return out
+
+
+def episode_steps(
+    env,
+    seed: int,
+    horizon: int,
+    execute: int = 1,
+    handover: Optional[str] = None,
+    preroll: Optional[str] = None,
+):
+    """One episode as a generator, apart from the policy that answers it: it yields
+    ``(context_only, obs)`` for every control step and is sent back ``(chunk, latency_ms)``
+    (``chunk`` None on a context-only step); it returns ``(episode, result)`` as
+    :func:`run_episode` does (which drives it with one policy; :func:`run_batch` with a
+    batch)."""
+    check_episode_options(handover, preroll)
+    options = {"preroll_cue": PREROLLS[preroll](env, seed)} if preroll is not None else None
+    obs, info = env.reset(seed=seed, options=options)
     executor = ChunkExecutor(execute, horizon)
     keys = ("images", "state", "action", "chunk", "is_first", "context_only", "source", "stage")
     rows = {k: [] for k in keys}
@@ -172,13 +238,8 @@ def run_episode(
         context_only = bool(obs.get("context_only", False))
         if expert_acts and HANDOVERS[handover](env):
             expert_acts, handover_step = False, len(rows["state"])
-        t0 = clock()
-        if context_only:
-            driver.observe_context(obs)
-            chunk = None
-        else:
-            chunk = driver.step(obs)
-        latency.append((clock() - t0) * 1e3)
+        chunk, ms = yield context_only, obs
+        latency.append(ms)
         if chunk is None:
             action = np.asarray(env.last_action, dtype=np.float32)  # the env holds home here anyway
         elif expert_acts:

@@ -158,6 +158,9 @@ def record_rollouts(cache: Path, spec: RolloutSpec, workers: int, progress: bool
 
 # ---- store -----------------------------------------------------------------------------------
 
+#: Evaluation episodes a worker steps together (``Policy.step_batch``).
+EVAL_BATCH = 8
+
 # What a finished run leaves for its evaluation and its children (model.safetensors: `init`
 # reads its weights, config and normalization) and its report (summary, run.json, metrics).
 STORE_FILES = ("model.safetensors", "summary.json", "run.json", "metrics.jsonl")
@@ -426,6 +429,7 @@ def evaluate_cells(
     """Closed-loop results of every cell whose run is trained, in process on the Rust
     engine (the PyTorch policy where the engine is not built); cached per cell and copied
     into ``store``."""
+    from robottt.rollout.drivers import resolve_engine
     from robottt.rollout.evaluate import evaluate, write_results
 
     out = {}
@@ -449,8 +453,10 @@ def evaluate_cells(
             seed=cell.seed,
             seeds=list(cell.seeds) or None,
             execute=cell.execute,
-            # a rollout worker process pays for itself from about 8 episodes on
+            # a rollout worker process pays for itself from about 8 episodes on; each steps
+            # 8 at once (the same results: 1.15-1.29x faster, docs/studies.md "Budget")
             workers=max(1, min(workers, cell.episodes // 8)),
+            batch=EVAL_BATCH if resolve_engine("auto") == "rust" else 1,
             out_dir=None,
             task_kwargs=cell.task_kwargs,
             progress=progress,
