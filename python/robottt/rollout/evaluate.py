@@ -316,6 +316,7 @@ def evaluate(
     if not seeds:
         raise ValueError("seeds must hold at least one episode seed")
     episodes = len(seeds)
+    spec["batch"] = min(spec["batch"], episodes)  # no more environments than episodes
     t0 = time.perf_counter()
     runs = _run_jobs(
         spec, seeds, min(workers, episodes), progress, desc or f"rollout {cfg['mixer']}"
