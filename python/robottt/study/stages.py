@@ -158,12 +158,10 @@ def record_rollouts(cache: Path, spec: RolloutSpec, workers: int, progress: bool
 
 # ---- store -----------------------------------------------------------------------------------
 
-#: Evaluation episodes a worker steps together (``Policy.step_batch``).
-EVAL_BATCH = 8
-
 # What a finished run leaves for its evaluation and its children (model.safetensors: `init`
-# reads its weights, config and normalization) and its report (summary, run.json, metrics).
-STORE_FILES = ("model.safetensors", "summary.json", "run.json", "metrics.jsonl")
+# reads its weights, config and normalization) and its report (summary, run.json, metrics);
+# model.safetensors last, as it marks a run whole.
+STORE_FILES = ("summary.json", "run.json", "metrics.jsonl", "model.safetensors")
 
 
 def hydrate(store: Optional[Path], cache: Path) -> int:
@@ -173,7 +171,7 @@ def hydrate(store: Optional[Path], cache: Path) -> int:
     n = 0
     for src in sorted(store.glob("run-*")):
         dst = cache / src.name
-        if (dst / "model.safetensors").exists() and (dst / "summary.json").exists():
+        if _dir_done(dst):
             continue
         missing = [f for f in STORE_FILES if not (src / f).exists()]
         if missing:
@@ -190,13 +188,12 @@ def hydrate(store: Optional[Path], cache: Path) -> int:
 
 
 def _publish_run(cache: Path, store: Optional[Path], run: Run) -> None:
-    """A finished run's ``STORE_FILES`` into the store (model.safetensors last: it marks the
-    stored run whole, as it does in the cache)."""
+    """A finished run's ``STORE_FILES`` into the store."""
     if store is None:
         return
     src, dst = run_dir(cache, run), store / run_dir(cache, run).name
     dst.mkdir(parents=True, exist_ok=True)
-    for f in sorted(STORE_FILES, key=lambda f: f == "model.safetensors"):
+    for f in STORE_FILES:
         shutil.copy2(src / f, dst / f)
 
 
@@ -232,7 +229,10 @@ def _ready(cache: Path, run: Run) -> bool:
 
 
 def run_done(cache: Path, run: Run) -> bool:
-    d = run_dir(cache, run)
+    return _dir_done(run_dir(cache, run))
+
+
+def _dir_done(d: Path) -> bool:
     return (d / "model.safetensors").exists() and (d / "summary.json").exists()
 
 
@@ -417,6 +417,10 @@ def _sha256(path: Path) -> str:
     import hashlib
 
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+#: Evaluation episodes a worker steps together (``Policy.step_batch``).
+EVAL_BATCH = 8
 
 
 def eval_path(cache: Path, cell: Cell) -> Path:
