@@ -663,10 +663,7 @@ impl Policy {
     /// Forgets an episode of [`Policy::step_batch`] (as [`Policy::reset`] the policy's own).
     pub fn reset_episode(&mut self, episode: &mut Episode) -> Result<()> {
         self.check_episode(episode)?;
-        std::mem::swap(&mut self.rt, &mut episode.rt);
-        let r = self.reset();
-        std::mem::swap(&mut self.rt, &mut episode.rt);
-        r
+        self.with_episode(episode, Self::reset)
     }
 
     /// A context-only step of an episode of [`Policy::step_batch`] (as
@@ -678,9 +675,21 @@ impl Policy {
         frame: &Frame<'_>,
     ) -> Result<()> {
         self.check_episode(episode)?;
+        self.with_episode(episode, |p| p.observe_context(frame))
+    }
+
+    /// Runs `f` on the policy with `episode`'s state and noise generator swapped in for its
+    /// own (O(1), no copy), so that the one-episode steps serve an episode of a batch.
+    fn with_episode<T>(
+        &mut self,
+        episode: &mut Episode,
+        f: impl FnOnce(&mut Self) -> Result<T>,
+    ) -> Result<T> {
         std::mem::swap(&mut self.rt, &mut episode.rt);
-        let r = self.observe_context(frame);
+        std::mem::swap(&mut self.rng, &mut episode.rng);
+        let r = f(self);
         std::mem::swap(&mut self.rt, &mut episode.rt);
+        std::mem::swap(&mut self.rng, &mut episode.rng);
         r
     }
 
@@ -760,12 +769,7 @@ impl Policy {
         // Per episode: reset, encode, state token and noise, in the policy's buffers with
         // the episode's state swapped in (O(1)), then kept in the episode's own.
         for (o, e) in obs.iter().zip(episodes.iter_mut()) {
-            std::mem::swap(&mut self.rt, &mut e.rt);
-            std::mem::swap(&mut self.rng, &mut e.rng);
-            let r = self.prepare(o);
-            std::mem::swap(&mut self.rt, &mut e.rt);
-            std::mem::swap(&mut self.rng, &mut e.rng);
-            r?;
+            self.with_episode(e, |p| p.prepare(o))?;
             // The step's buffers move into the episode (each is written whole next time).
             std::mem::swap(&mut self.cross, &mut e.cross);
             std::mem::swap(&mut self.tok, &mut e.tok);
@@ -796,10 +800,7 @@ impl Policy {
             self.denormalize(e.x.data(), chunk);
         }
         for (o, e) in obs.iter().zip(episodes.iter_mut()) {
-            std::mem::swap(&mut self.rt, &mut e.rt);
-            let r = self.advance(o.images.data);
-            std::mem::swap(&mut self.rt, &mut e.rt);
-            r?;
+            self.with_episode(e, |p| p.advance(o.images.data))?;
         }
         Ok(())
     }

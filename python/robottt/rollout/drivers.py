@@ -55,19 +55,35 @@ def checkpoint_info(path) -> dict:
     }
 
 
+class _Noise:
+    """One episode's stream of flow-matching start noise, N(0, 1) of shape (H, A), restarted
+    with the episode seed so that every engine starts from the same draws."""
+
+    def __init__(self, horizon: int, action_dim: int, seed: int = 0):
+        self.shape = (int(horizon), int(action_dim))
+        self.seed(seed)
+
+    def seed(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def add(self, obs: dict) -> dict:
+        """A copy of ``obs`` with its ``noise`` drawn from the stream."""
+        return {**obs, "noise": self._rng.standard_normal(self.shape).astype(np.float32)}
+
+
 class _NoiseMixin:
+    """A one-episode driver's noise stream (:class:`_Noise`) and its ``horizon``."""
+
     def _init_noise(self, horizon: int, action_dim: int, seed: int) -> None:
         self.horizon, self.action_dim = int(horizon), int(action_dim)
-        self._rng = np.random.default_rng(seed)
+        self._noise = _Noise(horizon, action_dim, seed)
 
     def seed(self, seed: int) -> None:
         """Restart the noise stream (the rollout calls it with the episode seed)."""
-        self._rng = np.random.default_rng(seed)
+        self._noise.seed(seed)
 
     def _with_noise(self, obs: dict) -> dict:
-        out = dict(obs)
-        out["noise"] = self._rng.standard_normal((self.horizon, self.action_dim)).astype(np.float32)
-        return out
+        return self._noise.add(obs)
 
 
 class TorchDriver(_NoiseMixin):
@@ -161,9 +177,7 @@ class BatchEngineDriver:
         cfg = info["config"]
         self.horizon, self.action_dim = int(cfg["horizon"]), int(cfg["action_dim"])
         self.episodes = [self.policy.new_episode() for _ in range(slots)]
-        self._noise = [_NoiseMixin() for _ in range(slots)]
-        for n in self._noise:
-            n._init_noise(self.horizon, self.action_dim, 0)
+        self._noise = [_Noise(self.horizon, self.action_dim) for _ in range(slots)]
 
     def start(self, slot: int, seed: int) -> None:
         """Slot ``slot`` begins an episode: its state forgotten, its noise seeded with ``seed``."""
@@ -172,7 +186,7 @@ class BatchEngineDriver:
 
     def step(self, slots, observations) -> np.ndarray:
         """One step of the episodes in ``slots``; their chunks ``[len(slots), H, A]``."""
-        obs = [self._noise[s]._with_noise(o) for s, o in zip(slots, observations)]
+        obs = [self._noise[s].add(o) for s, o in zip(slots, observations)]
         chunks = np.asarray(
             self.policy.step_batch([self.episodes[s] for s in slots], obs), dtype=np.float32
         )
