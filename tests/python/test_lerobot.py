@@ -490,7 +490,10 @@ def test_av1_with_episodes_shorter_than_its_look_ahead(station_episodes, tmp_pat
             "stamp_ns": ep.stamp_ns[:5],
         }
     )
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
     export_episodes([short, short], tmp_path / "ds", codec="av1", progress=False)
+    # SVT-AV1 makes a root caller's thread SCHED_FIFO 99; the writer puts it back.
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
     back = load_lerobot(tmp_path / "ds", progress=False)
     assert [len(e) for e in back] == [5, 5]
     assert _psnr(back[0].images, short.images) > 25

@@ -37,6 +37,20 @@ def _quiet_svt() -> None:
     os.environ.setdefault("SVT_LOG", "1")
 
 
+def _scheduling():
+    """The calling thread's scheduling policy and parameters (None where the OS has none)."""
+    if not hasattr(os, "sched_getscheduler"):
+        return None
+    return os.sched_getscheduler(0), os.sched_getparam(0)
+
+
+def _restore_scheduling(saved) -> None:
+    # SVT-AV1 run as root makes the thread that starts its encoder SCHED_FIFO at priority 99
+    # (docs/lerobot.md, "Videos"): a writer must not leave its caller's process real-time.
+    if saved is not None and os.sched_getscheduler(0) != saved[0]:
+        os.sched_setscheduler(0, *saved)
+
+
 def video_encoder(codec: str) -> tuple:
     """The encoder settings of a codec name of :data:`CODECS`, checked against this PyAV."""
     import av
@@ -68,6 +82,7 @@ class VideoWriter:
         self._stream.pix_fmt = pix_fmt
         self._stream.options = dict(options)
         self._shape = (int(height), int(width), 3)
+        self._sched = _scheduling()
 
     def write(self, frames: Iterable[np.ndarray]) -> None:
         import av
@@ -80,14 +95,19 @@ class VideoWriter:
                 )
             vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
             vf.pts = self.frames
-            for packet in self._stream.encode(vf):
+            packets = self._stream.encode(vf)
+            _restore_scheduling(self._sched)
+            for packet in packets:
                 self._container.mux(packet)
             self.frames += 1
 
     def close(self) -> None:
-        for packet in self._stream.encode():
+        packets = self._stream.encode()
+        _restore_scheduling(self._sched)
+        for packet in packets:
             self._container.mux(packet)
         self._container.close()
+        _restore_scheduling(self._sched)
 
 
 def _rate(fps: float):
