@@ -107,7 +107,6 @@ class VideoWriter:
         for packet in packets:
             self._container.mux(packet)
         self._container.close()
-        _restore_scheduling(self._sched)
 
 
 def _rate(fps: float):
