@@ -6,7 +6,7 @@ on its own clock, as real arms are); the bridge runs here, reading both follower
 station's camera over portal on loopback, stepping the policy and commanding both arms.
 
     .venv/bin/python benches/yam_bridge.py [--minutes 10] [--cameras top] [--image-size 64]
-        [--phase-ms 0] [--json benches/out/yam_bridge.json]
+        [--phase-ms 0] [--realtime 0] [--json benches/out/yam_bridge.json]
     .venv/bin/python benches/yam_bridge.py --checkpoint model.safetensors \\
         --task-kwargs '{"n_targets": 4, ...}' --episodes 10 [--execute 8]
 
@@ -85,6 +85,7 @@ def config(a, ports: dict, policy: dict) -> yam.BridgeConfig:
             "policy": policy,
             "timing": {
                 "command_phase_ms": a.phase_ms,
+                "realtime_priority": a.realtime,
                 "read_timeout_ms": a.read_timeout_ms,
                 "camera_timeout_ms": a.read_timeout_ms + 5.0,
                 "policy_deadline_ms": a.policy_deadline_ms,
@@ -146,6 +147,7 @@ def main() -> int:
     p.add_argument("--cameras", default="top", help="the station's cameras, comma-separated")
     p.add_argument("--image-size", type=int, default=64, help="null policy's image size")
     p.add_argument("--phase-ms", type=float, default=0.0, help="[timing] command_phase_ms")
+    p.add_argument("--realtime", type=int, default=0, help="[timing] realtime_priority")
     p.add_argument("--read-timeout-ms", type=float, default=10.0, help="[timing], cameras +5")
     p.add_argument("--policy-deadline-ms", type=float, default=25.0, help="[timing]")
     p.add_argument("--json", default=str(ROOT / "benches" / "out" / "yam_bridge.json"))
@@ -202,7 +204,7 @@ def main() -> int:
         "wall_s": wall,
         "policy": policy["kind"],
         "minutes": None if a.checkpoint else a.minutes,
-        "cameras": a.cameras.split(","),
+        "realtime_priority": a.realtime,
         "image_size": image_size,
         "command_phase_ms": a.phase_ms,
         "read_timeout_ms": a.read_timeout_ms,

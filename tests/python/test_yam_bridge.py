@@ -11,6 +11,7 @@ its own thread at 30 Hz.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import uuid
 from pathlib import Path
@@ -27,7 +28,12 @@ from robottt.export import save_policy  # noqa: E402
 from robottt.model import PolicyConfig, RoboTTTPolicy  # noqa: E402
 from robottt.robots import safety, yam  # noqa: E402
 from robottt.robots.cameras import FilesCamera, OpenCVCamera, fit  # noqa: E402
-from robottt.robots.errors import CameraError, ConfigError, FollowerError  # noqa: E402
+from robottt.robots.errors import (  # noqa: E402
+    CameraError,
+    ConfigError,
+    FollowerError,
+    FollowerTimeout,
+)
 from robottt.robots.follower import parse_observations  # noqa: E402
 from robottt.robots.sim_follower import SimStation  # noqa: E402
 from robottt.sim import yam as station_yam  # noqa: E402
@@ -312,6 +318,9 @@ class StubFollower:
         self.commands.append(np.array(q))
         return True
 
+    def command_answered(self, timeout_s):
+        return True
+
     def finish_command(self, timeout_s):
         pass
 
@@ -433,6 +442,83 @@ def test_a_command_phase_evens_the_command_period():
         assert bridge.summary()["missed_deadlines"] == 0
     assert np.ptp(periods[0.0]) > 10  # sent as soon as ready: the policy's time shows
     np.testing.assert_allclose(periods[18.0], 1e3 / 30)  # at a fixed phase: none of it
+
+
+class SlowAckFollower(StubFollower):
+    """A stub arm whose acknowledgement of each command comes ``ack_s`` after it was sent."""
+
+    def __init__(self, name, q, clock, ack_s):
+        super().__init__(name, q)
+        self.clock, self.ack_s, self.sent_at, self.timeouts = clock, ack_s, None, 0
+
+    def start_command(self, q):
+        self.sent_at = self.clock()
+        return super().start_command(q)
+
+    def command_answered(self, timeout_s):
+        left = self.sent_at + self.ack_s - self.clock()
+        self.clock.sleep(min(max(0.0, left), max(0.0, timeout_s)))
+        return self.clock() >= self.sent_at + self.ack_s - 1e-12
+
+    def finish_command(self, timeout_s):
+        if self.clock() < self.sent_at + self.ack_s - 1e-12:
+            self.timeouts += 1
+            raise FollowerTimeout("follower: no answer to command_joint_pos by its deadline")
+
+
+def test_a_slow_acknowledgement_never_delays_a_tick():
+    # Acks come 45 ms after each command, more than the period and less than the timeout:
+    # each is taken at a later settle, every tick starts at its own slot.
+    bridge, followers, policy, clock = stub_bridge([], command_timeout_ms=60.0)
+    home = station_yam.home_action(gripper=0.5)
+    for k, side in enumerate(SIDES):
+        followers[side] = SlowAckFollower(side, home[7 * k : 7 * k + 7], clock, ack_s=0.045)
+    bridge.followers = followers
+    t_start = clock()
+    ep = bridge.run_episode(seed=0, steps=12)
+    assert ep["status"] == "done" and "overrun" not in ep["events"], ep
+    starts = np.array([t.t for t in bridge.ticks]) - t_start
+    np.testing.assert_allclose(starts, np.arange(12) / 30, atol=1e-9)
+    assert followers["left"].timeouts == 0 and "follower_timeout" not in ep["events"]
+    # An ack later than the timeout is still a follower timeout.
+    bridge, followers, policy, clock = stub_bridge([], command_timeout_ms=30.0)
+    for k, side in enumerate(SIDES):
+        followers[side] = SlowAckFollower(side, home[7 * k : 7 * k + 7], clock, ack_s=0.045)
+    bridge.followers = followers
+    ep = bridge.run_episode(seed=0, steps=6)
+    assert ep["events"].get("follower_timeout", 0) >= 2 * 5 and "overrun" not in ep["events"]
+
+
+def test_realtime_priority_holds_for_the_loop_only():
+    with pytest.raises(ConfigError, match="realtime_priority"):
+        yam.BridgeConfig.from_dict(
+            {
+                "followers": {"left": {"address": "h:1"}, "right": {"address": "h:2"}},
+                "policy": {"kind": "null"},
+                "timing": {"realtime_priority": 100},
+            }
+        )
+    with pytest.raises(ConfigError, match="realtime_priority must be >= 0"):
+        yam.BridgeConfig.from_dict(
+            {
+                "followers": {"left": {"address": "h:1"}, "right": {"address": "h:2"}},
+                "policy": {"kind": "null"},
+                "timing": {"realtime_priority": -1},
+            }
+        )
+    bridge, followers, policy, clock = stub_bridge([], realtime_priority=20)
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    try:
+        bridge.connect()
+    except ConfigError as e:  # a user the OS refuses real time: the reason, before anything moves
+        assert "realtime_priority" in str(e) and "SCHED_FIFO" in str(e)
+        return
+    seen = []
+    step = policy.step
+    policy.step = lambda obs, t: seen.append(os.sched_getscheduler(0)) or step(obs, t)
+    ep = bridge.run_episode(seed=0, steps=3)
+    assert ep["status"] == "done" and seen == [os.SCHED_FIFO] * 3
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
 
 
 def test_speed_limit_and_a_follower_error_on_stub_arms():
@@ -662,3 +748,21 @@ def test_an_episode_through_the_daemon(ckpt):
             assert all(t.chunk is not None and t.chunk.shape == (8, 14) for t in bridge.ticks)
     finally:
         daemon.stop()
+
+
+def test_the_documented_config_is_a_valid_config():
+    import re
+
+    try:
+        import tomllib
+    except ImportError:  # Python < 3.11
+        import tomli as tomllib
+    text = (Path(__file__).resolve().parents[2] / "docs" / "robots.md").read_text()
+    block = re.search(r"```toml\n# bridge.toml\n(.*?)```", text, re.S)
+    assert block, "docs/robots.md lost its bridge.toml example"
+    cfg = yam.BridgeConfig.from_dict(tomllib.loads(block.group(1)))
+    assert cfg.realtime_priority == 50 and cfg.command_phase_ms == 30
+    assert cfg.left.address == "192.168.1.20:1235" and [c.name for c in cfg.cameras] == [
+        "top",
+        "left_wrist",
+    ]

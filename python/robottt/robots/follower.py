@@ -8,9 +8,9 @@ as the minimum_gello server gives) and ``command_joint_pos(q7)``.
 
 At most one call per method is in flight: while an earlier call has not been answered, a new
 one is not sent but fails at once with :class:`FollowerTimeout`, so a follower that stops
-answering never gets a backlog of stale commands to play back when it wakes up. The portal
-client does not reconnect on its own (``autoconn=False``: it would resend the requests in
-flight, old commands among them); after a lost connection each call asks it to reconnect and
+answering never gets a backlog of stale commands to play back when it wakes up. The client is
+:mod:`robottt.robots.portal_wire` (portal's protocol in the caller's thread, no socket thread);
+it never resends: after a lost connection each call starts a reconnection without waiting and
 fails with :class:`FollowerDown` until the connection is back.
 """
 
@@ -22,6 +22,7 @@ from typing import Dict, Optional
 import numpy as np
 
 from robottt.robots.errors import ConfigError, FollowerDown, FollowerError, FollowerTimeout
+from robottt.robots.portal_wire import Call, Connection, Disconnected, RemoteError, WireError
 from robottt.robots.safety import ARM_DOF, N_JOINTS
 
 READ_METHODS = ("get_observations", "get_joint_pos")
@@ -38,7 +39,8 @@ def import_portal():
         import portal
     except ImportError as e:
         raise ConfigError(
-            f"the YAM bridge needs the portal package ({e}): pip install portal==3.8.3 "
+            f"the simulated station's servers need the portal package ({e}): "
+            "pip install portal==3.8.3 "
             "(or the robots extra: pip install 'py-robottt[robots]')"
         ) from None
     if before is None and multiprocessing.get_start_method(allow_none=True) is not None:
@@ -93,78 +95,69 @@ def parse_observations(value, where: str) -> np.ndarray:
 
 
 class PortalPeer:
-    """A portal client of the server at ``address`` (``host:port``) whose calls each have a
-    deadline and of which at most one per method is in flight (see the module docstring)."""
+    """A client of the portal server at ``address`` (``host:port``) whose calls each have a
+    deadline and of which at most one per method is in flight (see the module docstring).
+    It speaks portal's protocol itself (:mod:`robottt.robots.portal_wire`), in the caller's
+    thread: nothing runs between calls."""
 
     def __init__(self, label: str, address: str):
-        parse_address(address, f"{label} address")
+        self.host, self.port = parse_address(address, f"{label} address")
         self.name = self.label = label
         self.address = address
-        self._client = None
-        self._pending: Dict[str, object] = {}
-        self._started: Dict[str, Optional[object]] = {}
+        self._conn: Optional[Connection] = None
+        self._pending: Dict[str, Call] = {}
+        self._started: Dict[str, Optional[Call]] = {}
         self._start_error: Dict[str, Optional[FollowerError]] = {}
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.label} at {self.address})"
 
     def open(self, timeout_s: float) -> bool:
-        """Opens the portal client; whether it connected within ``timeout_s``."""
-        portal = import_portal()
-        if self._client is None:
-            self._client = portal.Client(
-                self.address, name=self.label, autoconn=False, logging=False
-            )
-        return bool(self._client.connect(timeout=timeout_s))
+        """Connects; whether it connected within ``timeout_s``."""
+        if self._conn is None:
+            self._conn = Connection(self.host, self.port)
+        return self._conn.open(timeout_s)
 
     def close(self) -> None:
-        if self._client is not None:
-            for method in list(self._pending):
-                self._drop(method)
-            self._client.close(timeout=1.0)
-            self._client = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+        self._pending.clear()
 
     # ---- calls ------------------------------------------------------------------------
 
-    def _drop(self, method: str) -> None:
-        """Forgets a finished call; its error is taken so portal does not raise it later."""
-        fut = self._pending.pop(method, None)
-        if fut is not None:
-            try:
-                fut.result(timeout=0)
-            except Exception:  # the call's own error: already reported when it was awaited
-                pass
-
-    def _send(self, method: str, *args):
-        if self._client is None:
+    def _send(self, method: str, *args) -> Call:
+        conn = self._conn
+        if conn is None:
             raise FollowerDown(f"{self.label} at {self.address} is not connected")
         fut = self._pending.get(method)
-        if fut is not None and not fut.done():
+        if fut is not None and not fut.done() and not fut.wait(0.0):
             raise FollowerTimeout(
                 f"{self.label} at {self.address}: the previous {method} is still unanswered"
             )
-        self._drop(method)
-        if not self._client.connected:
-            self._client.connect(timeout=0)  # ask the socket thread to reconnect
-            raise FollowerDown(f"{self.label} at {self.address}: connection lost")
+        self._pending.pop(method, None)
+        if not conn.connected and not conn.poll_connect():
+            conn.start_reconnect()  # a lost server may be back: asked again by every call
+            if not conn.poll_connect():
+                raise FollowerDown(f"{self.label} at {self.address}: connection lost")
         try:
-            fut = self._client.call(method, *args)
-        except Exception as e:  # portal's Disconnected, or an earlier call's error
+            fut = conn.call(method, *args)
+        except (Disconnected, WireError) as e:
             raise FollowerDown(
                 f"{self.label} at {self.address}: {method} not sent ({type(e).__name__}: {e})"
             ) from None
         self._pending[method] = fut
         return fut
 
-    def _wait(self, method: str, fut, timeout_s: float):
-        try:
-            return fut.result(timeout=max(0.0, timeout_s))
-        except TimeoutError:
+    def _wait(self, method: str, fut: Call, timeout_s: float):
+        if not fut.wait(max(0.0, timeout_s)):
             raise FollowerTimeout(
                 f"{self.label} at {self.address}: no answer to {method} by its deadline "
                 f"(waited {max(0.0, timeout_s) * 1e3:.1f} ms more)"
-            ) from None
-        except Exception as e:  # the server's error (its message), or Disconnected
+            )
+        try:
+            return fut.result()
+        except (RemoteError, Disconnected, WireError) as e:  # the server's message, or the link
             self._pending.pop(method, None)
             raise FollowerError(
                 f"{self.label} at {self.address}: {method} failed ({type(e).__name__}: {e})"
@@ -184,6 +177,14 @@ class PortalPeer:
             self._start_error[method] = e
             return False
         return True
+
+    def call_answered(self, method: str, timeout_s: float) -> bool:
+        """Whether the call :meth:`start_call` sent is answered (or failed) within
+        ``timeout_s``; the answer stays for :meth:`finish_call`."""
+        if self._start_error.get(method) is not None:
+            return True
+        fut = self._started.get(method)
+        return fut is None or fut.wait(max(0.0, timeout_s))
 
     def finish_call(self, method: str, timeout_s: float):
         """The answer to the call :meth:`start_call` sent, awaited up to ``timeout_s``."""
@@ -242,6 +243,10 @@ class Follower(PortalPeer):
         """Sends ``command_joint_pos(q)`` (q: 7 floats, rad and gripper units); whether it
         went out."""
         return self.start_call("command_joint_pos", np.asarray(q, dtype=np.float64))
+
+    def command_answered(self, timeout_s: float) -> bool:
+        """Whether the last command is acknowledged (or failed) within ``timeout_s``."""
+        return self.call_answered("command_joint_pos", timeout_s)
 
     def finish_command(self, timeout_s: float) -> None:
         """Waits for the follower's acknowledgement of the last command."""

@@ -62,6 +62,7 @@ from robottt.robots.errors import (
 from robottt.robots.follower import READ_METHODS, Follower, parse_address
 from robottt.robots.safety import ARM_DOF, SafetyLimits, reading_problem, safe_command
 from robottt.rollout.runner import ChunkExecutor
+from robottt.sched import MAX_PRIORITY, RealtimeError, realtime
 
 log = logging.getLogger("robottt.robots.yam")
 
@@ -69,6 +70,8 @@ SIDES = ("left", "right")
 POLICY_KINDS = ("engine", "torch", "daemon", "null")
 CAMERA_SOURCES = ("opencv", "files", "sim")
 LOSS_ACTIONS = ("stop", "hold")
+#: How long before the next tick's slot the wait for acknowledgements ends (s).
+SETTLE_MARGIN_S = 1e-3
 #: Event kinds (each counted in the summary).
 EVENT_KINDS = (
     "daemon_hold",
@@ -144,6 +147,7 @@ class BridgeConfig:
     read_timeout_ms: float = 10.0
     command_timeout_ms: float = 25.0
     command_phase_ms: float = 0.0
+    realtime_priority: int = 0
     camera_timeout_ms: float = 15.0
     policy_deadline_ms: float = 25.0
     connect_timeout_s: float = 10.0
@@ -210,6 +214,11 @@ class BridgeConfig:
                 f"{where}: [faults] on_follower_loss must be one of {LOSS_ACTIONS}, "
                 f"got {self.on_follower_loss!r}"
             )
+        if self.realtime_priority > MAX_PRIORITY:
+            raise ConfigError(
+                f"{where}: [timing] realtime_priority must be 0 (off) or 1..{MAX_PRIORITY}, "
+                f"got {self.realtime_priority}"
+            )
         names = [c.name for c in self.cameras]
         if len(set(names)) != len(names):
             raise ConfigError(f"{where}: camera names repeat: {names}")
@@ -230,6 +239,7 @@ _TABLES = {
         "read_timeout_ms": ("read_timeout_ms", _NUM, 0.0),
         "command_timeout_ms": ("command_timeout_ms", _NUM, 0.0),
         "command_phase_ms": ("command_phase_ms", _NUM, -1.0),
+        "realtime_priority": ("realtime_priority", _INT, -1.0),
         "camera_timeout_ms": ("camera_timeout_ms", _NUM, 0.0),
         "policy_deadline_ms": ("policy_deadline_ms", _NUM, 0.0),
         "connect_timeout_s": ("connect_timeout_s", _NUM, 0.0),
@@ -572,7 +582,13 @@ class Bridge:
     # ---- lifetime -------------------------------------------------------------------
 
     def connect(self) -> None:
-        """Connects to both followers and opens every camera (:class:`BridgeError` if not)."""
+        """Connects to both followers and opens every camera (:class:`BridgeError` if not);
+        checks that the OS grants ``realtime_priority``, before anything moves."""
+        try:
+            with realtime(self.cfg.realtime_priority):
+                pass
+        except RealtimeError as e:
+            raise ConfigError(f"[timing] realtime_priority: {e}") from None
         for side in SIDES:
             self.followers[side].connect(self.cfg.connect_timeout_s)
         for cam in self.cameras:
@@ -689,26 +705,35 @@ class Bridge:
         tick.action = ep["executor"].offer(answer.chunk)
         return tick
 
-    def _settle(self, step: int, ep: dict) -> None:
-        """Takes the acknowledgements of the last commands (each awaited until
-        ``command_timeout_ms`` after it was sent; usually long in by the next tick)."""
+    def _settle(self, step: int, ep: dict, until: Optional[float] = None) -> None:
+        """Takes the acknowledgements of the last commands, each awaited until
+        ``command_timeout_ms`` after it was sent but not past ``until`` (the next tick's
+        slot): one still within its timeout then is taken by a later settle, so that a slow
+        acknowledgement never delays a tick (while it is out, that arm's next command is not
+        sent: at most one call per method in flight, robottt.robots.follower)."""
         timeout = self.cfg.command_timeout_ms * 1e-3
         for side in SIDES:
-            sent_at = ep["unacked"].pop(side, None)
+            sent_at = ep["unacked"].get(side)
             if sent_at is None:
                 continue
+            end = sent_at + timeout
+            limit = end if until is None else min(end, until)
+            follower = self.followers[side]
+            if not follower.command_answered(limit - self.clock()) and limit < end:
+                continue
+            del ep["unacked"][side]
             try:
-                self.followers[side].finish_command(timeout - (self.clock() - sent_at))
+                follower.finish_command(end - self.clock())
             except FollowerTimeout as e:
                 self._event(step, "follower_timeout", str(e), side)
             except FollowerError as e:
                 self._event(step, "follower_error", str(e), side)
 
-    def _command(self, tick: Tick, readings: dict, ep: dict) -> None:
+    def _command(self, tick: Tick, readings: dict, ep: dict, due: float) -> None:
         """Sends each live arm its safe command (the last one again on a hold), at
-        ``command_phase_ms`` into the tick when the tick is done before that."""
+        ``command_phase_ms`` after the tick's slot (``due``) when the tick is done before."""
         dt = self.cfg.period_s
-        wait = tick.t + self.cfg.command_phase_ms * 1e-3 - self.clock()
+        wait = due + self.cfg.command_phase_ms * 1e-3 - self.clock()
         if wait > 0:
             self.sleep(wait)
         for k, side in enumerate(SIDES):
@@ -802,22 +827,24 @@ class Bridge:
         if ep is None:
             status = "stopped: could not start (no good reading from both arms, or the policy)"
         period, t_start = self.cfg.period_s, self.clock()
-        slot = 0
+        slot, due = 0, t_start
         try:
-            while ep is not None and n < steps:
-                self._settle(n, ep)  # the last tick's commands are in before stop() is asked
-                if stop is not None and stop():
-                    break
-                if on_tick is not None:
-                    on_tick(n)
-                why = self._tick(n, ep)
-                n += 1
-                if why is not None:
-                    status = f"stopped: {why}"
-                    break
-                slot = self._wait_next(n, slot, t_start, period)
+            with realtime(self.cfg.realtime_priority if ep is not None else 0):
+                while ep is not None and n < steps:
+                    if stop is not None and stop():
+                        break
+                    if on_tick is not None:
+                        on_tick(n)
+                    why = self._tick(n, ep, due)
+                    n += 1
+                    if why is not None:
+                        status = f"stopped: {why}"
+                        break
+                    slot, due = self._wait_next(n, slot, t_start, period, ep)
         except KeyboardInterrupt:
             status = "interrupted"
+        except RealtimeError as e:  # connect() checks it; a bridge run without connect() may not
+            status = f"stopped: could not start ({e})"
         if ep is not None:
             self._settle(n, ep)  # the last commands' acknowledgements
         result = {
@@ -833,7 +860,7 @@ class Bridge:
         log.info("episode seed %d: %s after %d steps, %d holds", seed, status, n, result["holds"])
         return result
 
-    def _tick(self, n: int, ep: dict) -> Optional[str]:
+    def _tick(self, n: int, ep: dict, due: float) -> Optional[str]:
         t0 = self.clock()
         readings = self._read(n, t0, ep["live"])
         why = self._liveness(n, t0, readings, ep)
@@ -846,7 +873,7 @@ class Bridge:
             ep["hold_since"] = t0 if ep["hold_since"] is None else ep["hold_since"]
         else:
             ep["hold_since"] = None
-        self._command(tick, readings, ep)
+        self._command(tick, readings, ep, due)
         tick.work_s = self.clock() - t0
         self._work.append(tick.work_s)
         if self.keep_ticks:
@@ -856,18 +883,24 @@ class Bridge:
             return f"held for {t0 - held:.2f} s ({tick.hold})"
         return None
 
-    def _wait_next(self, n: int, slot: int, t_start: float, period: float) -> int:
-        """Sleeps until the next tick's slot; an overrun skips the slots it missed."""
+    def _wait_next(
+        self, n: int, slot: int, t_start: float, period: float, ep: dict
+    ) -> Tuple[int, float]:
+        """Takes the commands' acknowledgements that come before the next tick's slot, then
+        sleeps until it; an overrun skips the slots it missed. Returns the slot and its time."""
         slot += 1
-        now = self.clock()
         due = t_start + slot * period
+        # the last tick's commands are in before stop() is asked; the wait ends SETTLE_MARGIN_S
+        # before the slot, the most a wake-up was seen to take (docs/robots.md, "Timing")
+        self._settle(n, ep, until=due - SETTLE_MARGIN_S)
+        now = self.clock()
         if now > due:
             missed = int((now - due) // period) + 1
             self._event(n, "overrun", f"tick work ran {((now - due) * 1e3):.1f} ms past its slot")
             slot += missed
             due = t_start + slot * period
         self.sleep(max(0.0, due - now))
-        return slot
+        return slot, due
 
     # ---- the summary ----------------------------------------------------------------
 

@@ -18,6 +18,7 @@ from typing import Iterable, Tuple
 import numpy as np
 
 from robottt.data.lerobot.layout import LeRobotFormatError
+from robottt.sched import restore_thread_scheduling, thread_scheduling
 
 #: Codec name → (encoder, pixel format, encoder options, the codec LeRobot's info names).
 CODECS = {
@@ -35,20 +36,6 @@ RESIZE_MODES = ("squash", "crop")
 def _quiet_svt() -> None:
     # SVT-AV1 prints its configuration to stderr unless told otherwise.
     os.environ.setdefault("SVT_LOG", "1")
-
-
-def _scheduling():
-    """The calling thread's scheduling policy and parameters (None where the OS has none)."""
-    if not hasattr(os, "sched_getscheduler"):
-        return None
-    return os.sched_getscheduler(0), os.sched_getparam(0)
-
-
-def _restore_scheduling(saved) -> None:
-    # SVT-AV1 run as root makes the thread that starts its encoder SCHED_FIFO at priority 99
-    # (docs/lerobot.md, "Videos"): a writer must not leave its caller's process real-time.
-    if saved is not None and os.sched_getscheduler(0) != saved[0]:
-        os.sched_setscheduler(0, *saved)
 
 
 def video_encoder(codec: str) -> tuple:
@@ -82,7 +69,9 @@ class VideoWriter:
         self._stream.pix_fmt = pix_fmt
         self._stream.options = dict(options)
         self._shape = (int(height), int(width), 3)
-        self._sched = _scheduling()
+        # SVT-AV1 run as root makes the thread that starts its encoder SCHED_FIFO at priority
+        # 99 (docs/lerobot.md, "Videos"): a writer must not leave its caller real-time.
+        self._sched = thread_scheduling()
 
     def write(self, frames: Iterable[np.ndarray]) -> None:
         import av
@@ -96,14 +85,14 @@ class VideoWriter:
             vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
             vf.pts = self.frames
             packets = self._stream.encode(vf)
-            _restore_scheduling(self._sched)
+            restore_thread_scheduling(self._sched)
             for packet in packets:
                 self._container.mux(packet)
             self.frames += 1
 
     def close(self) -> None:
         packets = self._stream.encode()
-        _restore_scheduling(self._sched)
+        restore_thread_scheduling(self._sched)
         for packet in packets:
             self._container.mux(packet)
         self._container.close()
