@@ -94,6 +94,31 @@ def test_only_selects_cells_by_arm_setting_and_seed(capsys):
     assert "selects none" in capsys.readouterr().err
 
 
+def check_step_loss(cache, tmp_path, capsys):
+    """robottt.study.step_loss on a fine-tune of the smoke cache: its parent's per-step loss on
+    the fine-tune's first batch, whose mean is the fine-tune's first logged loss."""
+    from robottt.study import step_loss
+
+    runs = [d for d in sorted(cache.glob("run-*")) if "init" in read_run(d)["train_args"]]
+    assert runs, "the smoke memory-horizon has no curriculum fine-tune"
+    child = runs[0]
+    first = json.loads((child / "metrics.jsonl").read_text().splitlines()[0])["loss"]
+    capsys.readouterr()
+    js, png = tmp_path / "step_loss.json", tmp_path / "step_loss.png"
+    assert step_loss.main([str(child), "--json", str(js), "--plot", str(png)]) == 0
+    doc = json.loads(js.read_text())
+    assert doc["ranges"][0]["loss"] == pytest.approx(first, rel=0.02)
+    parent = read_run(Path(read_run(child)["train_args"]["init"]).parent)
+    cue = STUDIES["memory-horizon"].module.STATION["cue_steps"]
+    assert cue + parent["setting"]["delay"] in doc["edges"]
+    assert png.stat().st_size > 1000 and "steps [" in capsys.readouterr().out
+    assert step_loss.main([str(tmp_path)]) == 2  # not a run directory: said, nothing written
+
+
+def read_run(d):
+    return json.loads((Path(d) / "run.json").read_text())
+
+
 @pytest.mark.parametrize("name", sorted(STUDIES))
 def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, capsys):
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -117,6 +142,7 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
     assert (out / "success.png").stat().st_size > 1000
     if name == "memory-horizon":  # per cue and the touch rate, a table of their own
         assert "touch any pad" in table and "; touched " in table
+        check_step_loss(out / "cache", tmp_path, capsys)
     # A rerun trains and evaluates nothing: the same records from the cache.
     capsys.readouterr()
     assert (
