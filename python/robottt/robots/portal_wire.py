@@ -107,7 +107,7 @@ def _fill(structure, leaves):
 
 
 def unpack(buf: memoryview):
-    """A packed value back (arrays are read-only views of ``buf``)."""
+    """A packed value back (arrays are views of ``buf``)."""
     import msgpack
 
     try:
@@ -340,7 +340,7 @@ class Connection:
                 return
             if len(buf) - at - 8 < size:
                 break
-            body = memoryview(bytes(buf[at + 8 : at + 8 + size]))
+            body = memoryview(buf[at + 8 : at + 8 + size])  # one copy, out of the stream
             at += 8 + size
             reqnum, status = _U64.unpack_from(body, 0)[0], _U64.unpack_from(body, 8)[0]
             call = self._calls.pop(reqnum, None)
