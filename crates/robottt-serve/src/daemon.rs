@@ -18,7 +18,7 @@ use robot_io::payload::{
     Reason, STATUS_HOLD, STATUS_OK,
 };
 
-use crate::engine::{Engine, Shape};
+use crate::engine::{Engine, Images, Shape};
 use crate::error::{Error, Result};
 use crate::logger::{Logger, StepLog};
 use crate::resume::{DaemonState, ResumeState, ResumeWriter};
@@ -316,13 +316,13 @@ impl<C: Clock> Daemon<C> {
         self.episode_steps += 1;
     }
 
-    fn image_buffer(&self, images: &[u8]) -> Vec<u8> {
+    fn image_buffer(&self, images: Images<'_>) -> Vec<u8> {
         let mut b = self
             .logger
             .as_ref()
             .map(Logger::image_buffer)
             .unwrap_or_default();
-        b.extend_from_slice(images);
+        images.extend_into(&mut b);
         b
     }
 
@@ -332,11 +332,11 @@ impl<C: Clock> Daemon<C> {
     pub fn handle_observation(
         &mut self,
         h: &ObservationHeader,
-        payload: &[u8],
+        images: Images<'_>,
         t_recv: u64,
         publish: &mut Publish<'_>,
     ) {
-        self.serve_observation(h, payload, t_recv, publish);
+        self.serve_observation(h, images, t_recv, publish);
         if let Some(r) = &mut self.resume {
             r.since += 1;
             if r.since >= r.every {
@@ -372,12 +372,21 @@ impl<C: Clock> Daemon<C> {
     fn serve_observation(
         &mut self,
         h: &ObservationHeader,
-        payload: &[u8],
+        payload: Images<'_>,
         t_recv: u64,
         publish: &mut Publish<'_>,
     ) {
         self.counters.observations += 1;
-        if let Err(reason) = self.check(h, payload.len()) {
+        // Per-camera images must be one per camera, all of one size, to count as a payload.
+        let len = match payload {
+            Images::Cameras(c)
+                if c.len() != self.shape.spec.n_cams as usize || !payload.uniform() =>
+            {
+                usize::MAX
+            }
+            _ => payload.len(),
+        };
+        if let Err(reason) = self.check(h, len) {
             self.answer_hold(h, reason, t_recv, publish);
             return;
         }
@@ -790,7 +799,7 @@ mod tests {
             Ok(())
         };
         let t = d.clock().now_ns();
-        d.handle_observation(h, &vec![0u8; len], t, &mut publish);
+        d.handle_observation(h, Images::Packed(&vec![0u8; len]), t, &mut publish);
         assert_eq!(got.len(), 1, "exactly one answer per observation");
         got.remove(0)
     }
@@ -932,6 +941,35 @@ mod tests {
     }
 
     #[test]
+    fn per_camera_images_must_be_one_per_camera() {
+        let mut d = daemon(None);
+        let mut got = Vec::new();
+        let mut publish = |a: &ActionHeader, _: &[f32]| {
+            got.push(*a);
+            Ok(())
+        };
+        let px = [0u8; 12];
+        let two = [&px[..6], &px[6..]];
+        d.handle_observation(
+            &obs(1, 0, FLAG_IS_FIRST),
+            Images::Cameras(&two),
+            0,
+            &mut publish,
+        );
+        d.handle_observation(
+            &obs(2, 0, FLAG_IS_FIRST),
+            Images::Cameras(&[&px]),
+            0,
+            &mut publish,
+        );
+        assert_eq!(got[0].reason, Reason::PayloadLengthMismatch.code());
+        assert_eq!(
+            (got[1].status, got[1].reason),
+            (STATUS_OK, Reason::Ok.code())
+        );
+    }
+
+    #[test]
     fn a_failing_publisher_is_counted_not_fatal() {
         let mut d = daemon(None);
         let mut publish = |_: &ActionHeader, _: &[f32]| {
@@ -940,7 +978,12 @@ mod tests {
                 reason: "no shared memory".into(),
             })
         };
-        d.handle_observation(&obs(1, 0, FLAG_IS_FIRST), &[0u8; 12], 0, &mut publish);
+        d.handle_observation(
+            &obs(1, 0, FLAG_IS_FIRST),
+            Images::Packed(&[0u8; 12]),
+            0,
+            &mut publish,
+        );
         assert_eq!(d.counters().publish_errors, 1);
         assert!(d.take_error().unwrap().contains("no shared memory"));
     }

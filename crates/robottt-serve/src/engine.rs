@@ -23,6 +23,64 @@ pub struct Shape {
     pub camera_names: Vec<String>,
 }
 
+/// An observation's camera images, uint8 `(H, W, 3)` at the served size, in the policy's
+/// camera order: the iceoryx2 payload as it lies in shared memory, or an openpi frame's
+/// arrays where msgpack put them. Only a checkpoint needs them in one buffer, so the
+/// gather happens there (docs/robots.md "Cameras").
+#[derive(Debug, Clone, Copy)]
+pub enum Images<'a> {
+    /// `[n_cams, H, W, 3]`, contiguous.
+    Packed(&'a [u8]),
+    /// One `[H, W, 3]` slice per camera.
+    Cameras(&'a [&'a [u8]]),
+}
+
+impl<'a> Images<'a> {
+    /// Bytes in all.
+    pub fn len(&self) -> usize {
+        match self {
+            Images::Packed(b) => b.len(),
+            Images::Cameras(c) => c.iter().map(|b| b.len()).sum(),
+        }
+    }
+
+    /// Whether there are no bytes.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Whether every camera has the same size (always for a packed buffer).
+    pub fn uniform(&self) -> bool {
+        match self {
+            Images::Packed(_) => true,
+            Images::Cameras(c) => c.windows(2).all(|w| w[0].len() == w[1].len()),
+        }
+    }
+
+    /// Appends the images, packed, to `out`.
+    pub fn extend_into(&self, out: &mut Vec<u8>) {
+        match self {
+            Images::Packed(b) => out.extend_from_slice(b),
+            Images::Cameras(c) => c.iter().for_each(|b| out.extend_from_slice(b)),
+        }
+    }
+
+    /// The images in one buffer: the packed one itself, or the cameras gathered into `buf`.
+    pub fn packed<'b>(&self, buf: &'b mut Vec<u8>) -> &'b [u8]
+    where
+        'a: 'b,
+    {
+        match *self {
+            Images::Packed(b) => b,
+            Images::Cameras(_) => {
+                buf.clear();
+                self.extend_into(buf);
+                buf
+            }
+        }
+    }
+}
+
 /// A policy or the null policy. `Clone` copies the weights with the state: the engine
 /// keeps both in one `Policy` (see [`Engine::fork`]).
 #[derive(Clone)]
@@ -39,6 +97,8 @@ pub enum Engine {
         /// The current episode's noise seed, applied at start, at every `is_first` step
         /// and at every reset; a reset sets it to its own seed or back to `seed`.
         episode_seed: u64,
+        /// Per-camera images gathered into the policy's `[n_cams, H, W, 3]`.
+        packed: Vec<u8>,
     },
     /// Answers the observed state (when it has the action's dimension) or zeros.
     Null {
@@ -64,6 +124,7 @@ impl Engine {
             instruction,
             seed,
             episode_seed: seed,
+            packed: Vec::new(),
         })
     }
 
@@ -159,7 +220,7 @@ impl Engine {
     /// shapes and that the state is finite.
     pub fn step(
         &mut self,
-        images: &[u8],
+        images: Images<'_>,
         state: &[f32],
         is_first: bool,
         out: &mut [f32],
@@ -169,8 +230,10 @@ impl Engine {
                 policy,
                 instruction,
                 episode_seed,
+                packed,
                 ..
             } => {
+                let images = images.packed(packed);
                 if is_first {
                     // The episode's noise stream from its start, whoever marks the start.
                     policy.set_seed(*episode_seed);
@@ -207,14 +270,16 @@ impl Engine {
     }
 
     /// A context-only step (images only): the state advances, no action.
-    pub fn observe_context(&mut self, images: &[u8], is_first: bool) -> Result<()> {
+    pub fn observe_context(&mut self, images: Images<'_>, is_first: bool) -> Result<()> {
         match self {
             Engine::Policy {
                 policy,
                 instruction,
                 episode_seed,
+                packed,
                 ..
             } => {
+                let images = images.packed(packed);
                 if is_first {
                     policy.set_seed(*episode_seed);
                 }
@@ -309,7 +374,7 @@ impl Engine {
                     return Err(context(format!("after {fed} steps fed: {e}")));
                 }
             };
-            self.observe_context(&step.images, false)
+            self.observe_context(Images::Packed(&step.images), false)
                 .map_err(|e| context(format!("step {}: {e}", step.index)))?;
             fed += 1;
         }
@@ -360,5 +425,29 @@ impl Engine {
                 "the null policy has no state to restore".into(),
             )),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn images_pack_only_when_they_are_per_camera() {
+        let whole = [1u8, 2, 3, 4, 5, 6];
+        let mut buf = Vec::new();
+        let packed = Images::Packed(&whole);
+        assert_eq!(packed.packed(&mut buf).as_ptr(), whole.as_ptr());
+        assert!(buf.is_empty() && packed.uniform() && packed.len() == 6);
+        let (a, b) = whole.split_at(3);
+        let cams = [b, a];
+        let per_cam = Images::Cameras(&cams);
+        assert_eq!(per_cam.packed(&mut buf), &[4, 5, 6, 1, 2, 3]);
+        assert!(per_cam.uniform() && per_cam.len() == 6);
+        let uneven = [&whole[..2], &whole[2..]];
+        assert!(!Images::Cameras(&uneven).uniform());
+        let mut log = vec![9];
+        per_cam.extend_into(&mut log);
+        assert_eq!(log, [9, 4, 5, 6, 1, 2, 3]);
     }
 }

@@ -28,7 +28,7 @@ use robot_io::service::{
 
 use crate::config::{PolicyChoice, ServeConfig};
 use crate::daemon::Daemon;
-use crate::engine::{Engine, Shape};
+use crate::engine::{Engine, Images, Shape};
 use crate::error::{Error, Result};
 use crate::logger::{LogTarget, Logger, run_name};
 use crate::openpi::server::{Factory, Server};
@@ -362,7 +362,7 @@ fn drain<C: Clock>(
         if newer && Daemon::<C>::skippable(h) {
             daemon.skip_observation(h, t_recv, publish);
         } else {
-            daemon.handle_observation(h, sample.payload(), t_recv, publish);
+            daemon.handle_observation(h, Images::Packed(sample.payload()), t_recv, publish);
         }
     }
     if let Err(e) = control.serve_pending(|req| daemon.handle_control(req)) {

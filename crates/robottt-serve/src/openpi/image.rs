@@ -77,6 +77,11 @@ impl<'a> ImageIn<'a> {
         }
     }
 
+    /// Whether the image is already HWC of `height × width` (then it needs no conversion).
+    pub fn is_hwc(&self, height: usize, width: usize) -> bool {
+        self.layout == Layout::Hwc && (self.height, self.width) == (height, width)
+    }
+
     /// Writes the image as HWC of `height × width` into `out` (`3 × height × width`
     /// bytes); `scratch` holds the resize's intermediate rows between calls.
     pub fn write_hwc(&self, height: usize, width: usize, out: &mut [u8], scratch: &mut Vec<f64>) {

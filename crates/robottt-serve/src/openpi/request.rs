@@ -15,6 +15,7 @@ use robot_io::payload::{
 use super::CameraMap;
 use super::image::ImageIn;
 use crate::daemon::Daemon;
+use crate::engine::Images;
 use crate::error::{Error, Result};
 use crate::msgpack::{self, NdArray, Value, Writer};
 use crate::stats::LatencyWindow;
@@ -157,6 +158,24 @@ pub fn parse<'f>(v: &Value<'f>, map: &CameraMap, n_cams: usize) -> Result<Obs<'f
     Ok(obs)
 }
 
+/// Each camera's `h × w` HWC image: the frame's own bytes where `images` holds it so,
+/// else its converted copy in `payload` (`[n_cams, h, w, 3]`), into `out`.
+fn cameras<'s>(
+    images: &[Option<ImageIn<'s>>],
+    payload: &'s [u8],
+    h: usize,
+    w: usize,
+    out: &mut [&'s [u8]],
+) {
+    let len = h * w * 3;
+    for (i, (o, img)) in out.iter_mut().zip(images).enumerate() {
+        *o = match img {
+            Some(img) if img.is_hwc(h, w) => img.data,
+            _ => &payload[i * len..(i + 1) * len],
+        };
+    }
+}
+
 /// One connection's episode state and buffers.
 pub struct Session<C: Clock> {
     daemon: Daemon<C>,
@@ -219,8 +238,10 @@ impl<C: Clock> Session<C> {
     /// before unless the policy itself failed).
     pub fn handle(&mut self, frame: &[u8], t_in: u64) -> Result<&[u8]> {
         let v = msgpack::decode(frame)?;
-        let shape = self.daemon.shape().clone();
-        let spec = shape.spec;
+        let (spec, horizon, action_dim) = {
+            let s = self.daemon.shape();
+            (s.spec, s.horizon, s.action_dim)
+        };
         let obs = parse(&v, &self.map, spec.n_cams as usize)?;
         let state = match obs.state {
             Some(s) => {
@@ -246,19 +267,7 @@ impl<C: Clock> Session<C> {
                 )));
             }
         };
-        let (h, w) = (spec.height as usize, spec.width as usize);
-        let frame_len = h * w * 3;
-        for (i, img) in obs.images.iter().enumerate() {
-            let img = img.ok_or_else(|| {
-                bad(format!(
-                    "no image from camera {:?} (the policy's {:?})",
-                    self.map.sources()[i],
-                    shape.camera_names[i]
-                ))
-            })?;
-            let out = &mut self.payload[i * frame_len..(i + 1) * frame_len];
-            img.write_hwc(h, w, out, &mut self.scratch);
-        }
+        self.convert_images(&obs.images)?;
         let instruction = obs.prompt.unwrap_or(&self.default_instruction);
         if !obs.reset && !self.next_first && instruction != self.daemon.instruction() {
             return Err(bad(format!(
@@ -284,7 +293,7 @@ impl<C: Clock> Session<C> {
                 0
             };
         let t_step = self.daemon.clock().now_ns();
-        let answer = self.step(&header, t_in);
+        let answer = self.step(&header, &obs.images, t_in);
         let t_done = self.daemon.clock().now_ns();
         let answer = answer.ok_or_else(|| bad("the daemon gave no answer".into()))?;
         let acted = answer.status == STATUS_OK;
@@ -302,7 +311,7 @@ impl<C: Clock> Session<C> {
         w.map(if acted { 3 } else { 2 });
         if acted {
             w.str("actions")
-                .ndarray_f32(&[shape.horizon, shape.action_dim], &self.chunk);
+                .ndarray_f32(&[horizon, action_dim], &self.chunk);
         }
         // policy: the daemon's step (validate, policy, guard, log queue); server: from the
         // frame's arrival (decode and images too) to the end of that step.
@@ -321,14 +330,55 @@ impl<C: Clock> Session<C> {
         Ok(&self.reply.buf)
     }
 
-    /// One step of the daemon: its one answer's header, the chunk in `self.chunk`.
-    fn step(&mut self, header: &ObservationHeader, t_in: u64) -> Option<ActionHeader> {
+    /// Checks that every camera sent its image and converts those not already HWC at the
+    /// policy's size into their slot of `self.payload` (the rest are served where they
+    /// lie in the frame).
+    fn convert_images(&mut self, images: &[Option<ImageIn<'_>>]) -> Result<()> {
+        let spec = self.daemon.shape().spec;
+        let (h, w) = (spec.height as usize, spec.width as usize);
+        let frame_len = h * w * 3;
+        for (i, img) in images.iter().enumerate() {
+            let img = img.ok_or_else(|| {
+                bad(format!(
+                    "no image from camera {:?} (the policy's {:?})",
+                    self.map.sources()[i],
+                    self.daemon.shape().camera_names[i]
+                ))
+            })?;
+            if !img.is_hwc(h, w) {
+                let out = &mut self.payload[i * frame_len..(i + 1) * frame_len];
+                img.write_hwc(h, w, out, &mut self.scratch);
+            }
+        }
+        Ok(())
+    }
+
+    /// One step of the daemon: its one answer's header, the chunk in `self.chunk`. Each
+    /// camera's image is the frame's own bytes where `images` holds it at the policy's
+    /// size and layout, else the converted copy in `self.payload`.
+    fn step(
+        &mut self,
+        header: &ObservationHeader,
+        images: &[Option<ImageIn<'_>>],
+        t_in: u64,
+    ) -> Option<ActionHeader> {
         let Self {
             daemon,
             chunk,
             payload,
             ..
         } = self;
+        let spec = daemon.shape().spec;
+        let (h, w) = (spec.height as usize, spec.width as usize);
+        let mut few: [&[u8]; 8] = [&[]; 8];
+        let mut many: Vec<&[u8]>;
+        let cams: &mut [&[u8]] = if images.len() <= few.len() {
+            &mut few[..images.len()]
+        } else {
+            many = vec![&[]; images.len()];
+            &mut many
+        };
+        cameras(images, payload, h, w, cams);
         let mut answer = None;
         let mut publish = |a: &ActionHeader, c: &[f32]| {
             answer = Some(*a);
@@ -336,7 +386,7 @@ impl<C: Clock> Session<C> {
             chunk.extend_from_slice(c);
             Ok(())
         };
-        daemon.handle_observation(header, payload, t_in, &mut publish);
+        daemon.handle_observation(header, Images::Cameras(cams), t_in, &mut publish);
         answer
     }
 }
@@ -431,8 +481,16 @@ mod tests {
         // The null policy repeats the state; the guard passes it (in limits, first step).
         assert_eq!(actions(&reply).unwrap(), q.repeat(2));
         // cam_left_wrist (fill 2) feeds cam0, cam_high (fill 1) cam1; cam_low is ignored.
-        assert!(s.payload[..48].iter().all(|v| *v == 2));
-        assert!(s.payload[48..].iter().all(|v| *v == 1));
+        // cam0 is HWC at the policy's size: served from the frame itself, no copy.
+        let frame = obs(&q, &CAMS, &[]);
+        let v = msgpack::decode(&frame).unwrap();
+        let o = parse(&v, &s.map, 2).unwrap();
+        let mut cams: [&[u8]; 2] = [&[]; 2];
+        cameras(&o.images, &s.payload, 4, 4, &mut cams);
+        assert!(cams[0].len() == 48 && cams[0].iter().all(|v| *v == 2));
+        assert!(frame.as_ptr_range().contains(&cams[0].as_ptr()));
+        assert!(cams[1].len() == 48 && cams[1].iter().all(|v| *v == 1));
+        assert_eq!(cams[1].as_ptr(), s.payload[48..].as_ptr());
         s.written(5_000, 4_000);
         let reply = s.handle(&obs(&q, &CAMS, &[]), 2_000).unwrap().to_vec();
         let v = msgpack::decode(&reply).unwrap();
