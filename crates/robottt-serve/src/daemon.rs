@@ -377,15 +377,7 @@ impl<C: Clock> Daemon<C> {
         publish: &mut Publish<'_>,
     ) {
         self.counters.observations += 1;
-        // Per-camera images must be one per camera, all of one size, to count as a payload.
-        let len = match payload {
-            Images::Cameras(c)
-                if c.len() != self.shape.spec.n_cams as usize || !payload.uniform() =>
-            {
-                usize::MAX
-            }
-            _ => payload.len(),
-        };
+        let len = payload.payload_len(self.shape.spec.n_cams as usize);
         if let Err(reason) = self.check(h, len) {
             self.answer_hold(h, reason, t_recv, publish);
             return;

@@ -49,11 +49,17 @@ impl<'a> Images<'a> {
         self.len() == 0
     }
 
-    /// Whether every camera has the same size (always for a packed buffer).
-    pub fn uniform(&self) -> bool {
+    /// The length to check against a payload of `n_cams` cameras: [`Images::len`], or
+    /// `usize::MAX` (no payload's) when per-camera images are not one per camera, all
+    /// of one size.
+    pub fn payload_len(&self, n_cams: usize) -> usize {
         match self {
-            Images::Packed(_) => true,
-            Images::Cameras(c) => c.windows(2).all(|w| w[0].len() == w[1].len()),
+            Images::Cameras(c)
+                if c.len() != n_cams || c.windows(2).any(|w| w[0].len() != w[1].len()) =>
+            {
+                usize::MAX
+            }
+            _ => self.len(),
         }
     }
 
@@ -438,14 +444,15 @@ mod tests {
         let mut buf = Vec::new();
         let packed = Images::Packed(&whole);
         assert_eq!(packed.packed(&mut buf).as_ptr(), whole.as_ptr());
-        assert!(buf.is_empty() && packed.uniform() && packed.len() == 6);
+        assert!(buf.is_empty() && packed.payload_len(1) == 6 && packed.len() == 6);
         let (a, b) = whole.split_at(3);
         let cams = [b, a];
         let per_cam = Images::Cameras(&cams);
         assert_eq!(per_cam.packed(&mut buf), &[4, 5, 6, 1, 2, 3]);
-        assert!(per_cam.uniform() && per_cam.len() == 6);
+        assert!(per_cam.payload_len(2) == 6 && per_cam.len() == 6);
+        assert_eq!(per_cam.payload_len(3), usize::MAX);
         let uneven = [&whole[..2], &whole[2..]];
-        assert!(!Images::Cameras(&uneven).uniform());
+        assert_eq!(Images::Cameras(&uneven).payload_len(2), usize::MAX);
         let mut log = vec![9];
         per_cam.extend_into(&mut log);
         assert_eq!(log, [9, 4, 5, 6, 1, 2, 3]);
