@@ -69,10 +69,15 @@ fn openpi() {
 }
 
 #[test]
+fn websocket() {
+    short("websocket", 6000, "2 closed by the client");
+}
+
+#[test]
 fn every_target_is_tested() {
     assert_eq!(
         targets::NAMES.len(),
-        8,
+        9,
         "add a short run above for a new target"
     );
 }

@@ -12,12 +12,13 @@ pub mod mcap;
 pub mod openpi;
 pub mod payload;
 pub mod snapshot;
+pub mod websocket;
 
 use crate::engine::Target;
 use crate::error::{Error, Result};
 
 /// Every target, in the order `make fuzz` runs them.
-pub const NAMES: [&str; 8] = [
+pub const NAMES: [&str; 9] = [
     "checkpoint",
     "mcap",
     "recover",
@@ -26,6 +27,7 @@ pub const NAMES: [&str; 8] = [
     "control",
     "config",
     "openpi",
+    "websocket",
 ];
 
 /// The target called `name`.
@@ -39,6 +41,7 @@ pub fn make(name: &str) -> Result<Box<dyn Target>> {
         "control" => Box::new(payload::Control),
         "config" => Box::new(config::Config),
         "openpi" => Box::new(openpi::Openpi::new()?),
+        "websocket" => Box::new(websocket::Websocket),
         other => return Err(Error::UnknownTarget(other.into(), NAMES.join(", "))),
     })
 }

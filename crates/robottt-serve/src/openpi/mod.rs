@@ -13,6 +13,7 @@
 pub mod image;
 pub mod request;
 pub mod server;
+pub mod ws;
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;

@@ -1,8 +1,8 @@
 //! The openpi endpoint's sockets (docs/robots.md "openpi clients"): one acceptor thread
-//! and a thread per connection (the daemon is synchronous; tungstenite's websocket is
-//! blocking). The HTTP request head is read here (httparse) rather than by tungstenite's
-//! handshake, so that `GET /healthz` (200, no upgrade) and a refusal past
-//! `openpi_max_connections` (HTTP 503 with the reason) are answered before any websocket.
+//! and a thread per connection (the daemon is synchronous; the sockets block). The HTTP
+//! request head is read here (httparse) and the upgrade answered here, so that
+//! `GET /healthz` (200, no upgrade) and a refusal past `openpi_max_connections` (HTTP 503
+//! with the reason) are answered before any websocket; the frames are [`super::ws`]'s.
 //!
 //! A connection: the upgrade, the metadata frame, then request/reply through its
 //! [`Session`]. An observation that cannot be served gets a text frame with the reason
@@ -15,19 +15,16 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use robot_io::clock::Clock;
-use robot_io::guard::ActionGuard;
-use tungstenite::protocol::frame::coding::CloseCode;
-use tungstenite::protocol::{CloseFrame, Role, WebSocketConfig};
-use tungstenite::{Message, WebSocket};
-
 use super::request::Session;
+use super::ws::{Conn, Message, WsError};
 use super::{CameraMap, OpenpiConfig};
 use crate::daemon::Daemon;
 use crate::engine::Engine;
 use crate::error::{Error, Result};
 use crate::logger::{LogTarget, Logger};
 use crate::stats::fmt_ns;
+use robot_io::clock::Clock;
+use robot_io::guard::ActionGuard;
 
 /// Where the endpoint's lines go (stderr in the binary); called from its threads.
 pub type Report = Arc<dyn Fn(&str) + Send + Sync>;
@@ -95,7 +92,7 @@ impl<C: Clock + Clone> Factory<C> {
 struct Shared<C> {
     factory: Factory<C>,
     max_connections: usize,
-    ws_config: WebSocketConfig,
+    max_message_bytes: usize,
     stop: AtomicBool,
     active: AtomicUsize,
     handshaking: AtomicUsize,
@@ -127,9 +124,7 @@ impl<C: Clock + Clone + Send + Sync + 'static> Server<C> {
         let shared = Arc::new(Shared {
             factory,
             max_connections: cfg.max_connections,
-            ws_config: WebSocketConfig::default()
-                .max_message_size(Some(cfg.max_message_bytes))
-                .max_frame_size(Some(cfg.max_message_bytes)),
+            max_message_bytes: cfg.max_message_bytes,
             stop: AtomicBool::new(false),
             active: AtomicUsize::new(0),
             handshaking: AtomicUsize::new(0),
@@ -462,17 +457,22 @@ fn route<C: Clock + Clone + Send + Sync + 'static>(
         (shared.report)(&format!("openpi: {peer}: socket options: {e}"));
         return;
     }
-    let ws = WebSocket::from_partially_read(stream, rest, Role::Server, Some(shared.ws_config));
+    let ws = Conn::new(stream, &rest, shared.max_message_bytes);
     let id = shared.next_session.fetch_add(1, Ordering::SeqCst);
     serve_ws(shared, ws, id, peer);
     drop(slot);
 }
 
-/// Sends `reason` as a text frame, then close 1011, and waits (bounded) for the client's
-/// close: what openpi's server does with an exception. `readable`: false after a
-/// capacity error, where tungstenite must not be read again (its frame reader then
-/// trips a debug assertion), so the socket is drained raw instead.
-fn close_with_error(ws: &mut WebSocket<TcpStream>, reason: &str, readable: bool) {
+/// Close code 1011: the server could not serve the request (RFC 6455 §7.4.1).
+pub const CLOSE_ERROR: u16 = 1011;
+/// Close code 1002: a websocket protocol error.
+pub const CLOSE_PROTOCOL: u16 = 1002;
+
+/// Sends `reason` as a text frame, then close `code` (1011 for an observation not served),
+/// and waits (bounded) for the client's close: what openpi's server does with an
+/// exception. `readable`: false where the socket is mid-frame (a message over the limit, a
+/// protocol error), so it is drained raw instead of read as frames.
+fn close_with_error(ws: &mut Conn<TcpStream>, code: u16, reason: &str, readable: bool) {
     let mut text = reason.to_owned();
     if text.len() > MAX_ERROR_TEXT {
         let mut cut = MAX_ERROR_TEXT;
@@ -481,19 +481,17 @@ fn close_with_error(ws: &mut WebSocket<TcpStream>, reason: &str, readable: bool)
         }
         text.truncate(cut);
     }
-    let _ = ws.send(Message::text(text));
-    let _ = ws.close(Some(CloseFrame {
-        code: CloseCode::Error,
-        reason: "robottt-serve: the observation was not served; the reason is in the previous \
-                 frame"
-            .into(),
-    }));
+    let _ = ws.send_text(&text);
+    let _ = ws.send_close(
+        code,
+        "robottt-serve: the observation was not served; the reason is in the previous frame",
+    );
     let _ = ws.get_mut().set_read_timeout(Some(HANDSHAKE_TIMEOUT));
     if readable {
         for _ in 0..16 {
             match ws.read() {
+                Ok(Message::Close(_)) | Err(WsError::Eof) => return,
                 Ok(_) => {}
-                Err(tungstenite::Error::ConnectionClosed) => return,
                 Err(_) => break,
             }
         }
@@ -515,7 +513,7 @@ fn close_with_error(ws: &mut WebSocket<TcpStream>, reason: &str, readable: bool)
 
 fn serve_ws<C: Clock + Clone + Send + Sync + 'static>(
     shared: &Shared<C>,
-    mut ws: WebSocket<TcpStream>,
+    mut ws: Conn<TcpStream>,
     id: u64,
     peer: &str,
 ) {
@@ -526,6 +524,7 @@ fn serve_ws<C: Clock + Clone + Send + Sync + 'static>(
             report(&format!("cannot open a session: {e}"));
             close_with_error(
                 &mut ws,
+                CLOSE_ERROR,
                 &format!("robottt-serve: cannot open a session: {e}"),
                 true,
             );
@@ -534,7 +533,7 @@ fn serve_ws<C: Clock + Clone + Send + Sync + 'static>(
     };
     report("opened, a new episode");
     let clock = shared.factory.clock.clone();
-    let end = if let Err(e) = ws.send(Message::binary(shared.factory.metadata.clone())) {
+    let end = if let Err(e) = ws.send_binary(&shared.factory.metadata) {
         format!("lost before the metadata was sent ({e})")
     } else {
         request_loop(shared, &mut ws, &mut session, &clock)
@@ -554,55 +553,49 @@ fn serve_ws<C: Clock + Clone + Send + Sync + 'static>(
 /// Request/reply until the connection ends; returns how it ended.
 fn request_loop<C: Clock + Clone + Send + Sync + 'static>(
     shared: &Shared<C>,
-    ws: &mut WebSocket<TcpStream>,
+    ws: &mut Conn<TcpStream>,
     session: &mut Session<C>,
     clock: &C,
 ) -> String {
     loop {
-        let msg = match ws.read() {
-            Ok(m) => m,
-            Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => {
-                return "closed".into();
+        let frame = match ws.read() {
+            Ok(Message::Binary(b)) => b,
+            Ok(Message::Text(_)) => {
+                let why = "robottt-serve: a text frame; observations are binary msgpack frames";
+                close_with_error(ws, CLOSE_ERROR, why, true);
+                return format!("error, closed with 1011: {why}");
             }
-            Err(tungstenite::Error::Capacity(e)) => {
+            Ok(Message::Close(_)) => return "closed by the client".into(),
+            Err(WsError::Eof) => return "closed".into(),
+            Err(e @ WsError::TooLarge { .. }) => {
                 let why = format!(
-                    "robottt-serve: message too large ({e}); the limit is \
-                     openpi_max_message_mib"
+                    "robottt-serve: message too large ({e}); the limit is openpi_max_message_mib"
                 );
-                close_with_error(ws, &why, false);
+                close_with_error(ws, CLOSE_ERROR, &why, false);
                 return format!("error, closed with 1011: {e}");
+            }
+            Err(e @ WsError::Protocol(_)) => {
+                close_with_error(ws, CLOSE_PROTOCOL, &format!("robottt-serve: {e}"), false);
+                return format!("error, closed with 1002: {e}");
             }
             Err(_) if shared.stop.load(Ordering::SeqCst) => {
                 return "closed: the daemon is stopping".into();
             }
             Err(e) => return format!("lost ({e})"),
         };
-        let frame = match msg {
-            Message::Binary(b) => b,
-            Message::Text(_) => {
-                let why = "robottt-serve: a text frame; observations are binary msgpack frames";
-                close_with_error(ws, why, true);
-                return format!("error, closed with 1011: {why}");
-            }
-            // Pings are answered by tungstenite; a close is answered on the flush.
-            Message::Ping(_) | Message::Pong(_) | Message::Frame(_) => continue,
-            Message::Close(_) => {
-                let _ = ws.flush();
-                return "closed by the client".into();
-            }
-        };
         let t_in = clock.now_ns();
         let cpu_in = thread_cpu_ns();
-        let reply = match session.handle(&frame, t_in) {
-            Ok(r) => Message::binary(r.to_vec()),
-            Err(e) => {
-                let why = format!("robottt-serve: {e}");
-                close_with_error(ws, &why, true);
-                return format!("error, closed with 1011: {e}");
-            }
+        // The frame borrows the connection's buffer, the reply the session's.
+        let why = match session.handle(frame, t_in) {
+            Ok(reply) => match ws.send_binary(reply) {
+                Ok(()) => None,
+                Err(e) => return format!("lost while replying ({e})"),
+            },
+            Err(e) => Some(e),
         };
-        if let Err(e) = ws.send(reply) {
-            return format!("lost while replying ({e})");
+        if let Some(e) = why {
+            close_with_error(ws, CLOSE_ERROR, &format!("robottt-serve: {e}"), true);
+            return format!("error, closed with 1011: {e}");
         }
         session.written(
             clock.now_ns().saturating_sub(t_in),
@@ -620,6 +613,8 @@ mod tests {
     use robot_io::payload::ObservationSpec;
     use robot_io::robot::{ActionLayout, RobotModel};
     use std::collections::BTreeMap;
+    use tungstenite::protocol::frame::coding::CloseCode;
+    use tungstenite::{Message, WebSocket};
 
     const URDF: &str = concat!(
         env!("CARGO_MANIFEST_DIR"),
