@@ -115,6 +115,29 @@ def check_step_loss(cache, tmp_path, capsys):
     assert step_loss.main([str(tmp_path)]) == 2  # not a run directory: said, nothing written
 
 
+def check_memory_span(out):
+    """The memory-span diagnostic over the smoke study's store: a record per one-segment
+    run and wait, a table and a plot; a rerun probes nothing again (its cache)."""
+    from robottt.study import memory_span
+
+    runs = memory_span.store_runs(out / "store", ("ttt_mlp",))
+    assert runs and all(td in (8, 16) for _, td, _, _ in runs)
+    args = ["--out", str(out), "--arms", "ttt_mlp", "--delays", "4", "8", "--reps", "1"]
+    assert memory_span.main([*args, "--no-progress"]) == 0
+    recs = json.loads((out / "span.json").read_text())
+    assert len(recs) == 2 * len(runs)
+    for r in recs:
+        assert r["n"] == 4 and r["accuracy"] == r["hits"] / 4 and r["chance"] == 0.25
+        assert sum(map(sum, r["confusion"])) == 4
+    assert (out / "span.png").stat().st_size > 1000
+    assert f"| `ttt_mlp` | {runs[0][1]} | {runs[0][2]} |" in (out / "span.md").read_text()
+    cached = sorted((out / "cache" / "span").iterdir())
+    assert memory_span.main([*args, "--no-progress"]) == 0
+    assert sorted((out / "cache" / "span").iterdir()) == cached
+    assert json.loads((out / "span.json").read_text()) == recs
+    assert memory_span.main(["--out", str(out), "--arms", "kv_attention"]) == 2
+
+
 def read_run(d):
     return json.loads((Path(d) / "run.json").read_text())
 
@@ -143,6 +166,7 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
     if name == "memory-horizon":  # per cue and the touch rate, a table of their own
         assert "touch any pad" in table and "; touched " in table
         check_step_loss(out / "cache", tmp_path, capsys)
+        check_memory_span(out)
     # A rerun trains and evaluates nothing: the same records from the cache.
     capsys.readouterr()
     assert (
