@@ -771,6 +771,98 @@ mod tests {
         assert!(parse_head(b"\x16\x03\x01 tls hello").is_err());
     }
 
+    /// A raw client: the upgrade by hand, then the metadata frame read off.
+    fn raw_client(addr: SocketAddr) -> TcpStream {
+        let mut c = TcpStream::connect(addr).unwrap();
+        c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        c.write_all(
+            b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+              Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
+        )
+        .unwrap();
+        let mut head = Vec::new();
+        let mut b = [0u8; 1];
+        while !head.ends_with(b"\r\n\r\n") {
+            c.read_exact(&mut b).unwrap();
+            head.push(b[0]);
+        }
+        let head = String::from_utf8(head).unwrap();
+        assert!(head.starts_with("HTTP/1.1 101"), "{head}");
+        assert!(
+            head.contains("s3pPLMBiTxaQ9kYGzzhZRbK+xOo="),
+            "RFC 6455's example key"
+        );
+        let mut meta = [0u8; 3];
+        c.read_exact(&mut meta).unwrap();
+        assert_eq!(meta, [0x82, 1, 0x80], "the metadata frame, unmasked");
+        c
+    }
+
+    /// The server's frames until it closes: (opcode, payload).
+    fn server_frames(c: &mut TcpStream) -> Vec<(u8, Vec<u8>)> {
+        let mut all = Vec::new();
+        let _ = c.read_to_end(&mut all);
+        let mut out = Vec::new();
+        let mut at = 0;
+        while at + 2 <= all.len() {
+            let (op, n) = (all[at] & 0x0F, usize::from(all[at + 1] & 0x7F));
+            assert!(n < 126, "short frames only here");
+            out.push((op, all[at + 2..at + 2 + n].to_vec()));
+            at += 2 + n;
+        }
+        out
+    }
+
+    #[test]
+    fn fragments_and_pings_are_served_and_a_protocol_error_closes_with_1002() {
+        use super::super::ws::client_frame;
+        let srv = server(1);
+        let mut c = raw_client(srv.local_addr());
+        // One observation in three fragments with a ping between them: a pong, then the reply.
+        let obs = observation(&[0.25f32; 14]);
+        let m = [3, 1, 4, 1];
+        let mut frames = client_frame(0x02, &obs[..10], m);
+        frames.extend(client_frame(0x89, b"hi", m));
+        frames.extend(client_frame(0x00, &obs[10..40], m));
+        frames.extend(client_frame(0x80, &obs[40..], m));
+        c.write_all(&frames).unwrap();
+        let mut pong = [0u8; 4];
+        c.read_exact(&mut pong).unwrap();
+        assert_eq!(pong, [0x8A, 2, b'h', b'i']);
+        let mut head = [0u8; 2];
+        c.read_exact(&mut head).unwrap();
+        assert_eq!(head[0], 0x82, "a final binary reply");
+        let n = match head[1] {
+            126 => {
+                let mut l = [0u8; 2];
+                c.read_exact(&mut l).unwrap();
+                usize::from(u16::from_be_bytes(l))
+            }
+            n => usize::from(n),
+        };
+        let mut reply = vec![0u8; n];
+        c.read_exact(&mut reply).unwrap();
+        let v = decode(&reply).unwrap();
+        assert!(
+            v.as_map()
+                .unwrap()
+                .iter()
+                .any(|(k, _)| *k == crate::msgpack::Value::Str("actions"))
+        );
+        // An unmasked frame: its reason as text, then close 1002.
+        c.write_all(&[0x82, 1, 0]).unwrap();
+        let got = server_frames(&mut c);
+        assert_eq!(got.len(), 2, "{got:?}");
+        assert_eq!(got[0].0, 0x1);
+        let text = String::from_utf8(got[0].1.clone()).unwrap();
+        assert!(text.contains("an unmasked frame from a client"), "{text}");
+        assert_eq!(
+            (got[1].0, &got[1].1[..2]),
+            (0x8, &1002u16.to_be_bytes()[..])
+        );
+        srv.stop();
+    }
+
     #[test]
     fn slots_are_counted_and_given_back() {
         let active = AtomicUsize::new(0);
