@@ -161,7 +161,7 @@ def main(argv=None) -> int:
                 "chance": r["chance"],
                 "confusion": r["confusion"],
                 "probe_seed": a.seed,
-                "model": str(model),
+                "model": os.path.relpath(model, out),  # relative to the study directory
             }
         )
         if a.no_progress:
