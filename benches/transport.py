@@ -53,6 +53,17 @@ sys.path.insert(0, str(ROOT / "benches"))
 N_CAMS, SIDE, STATE_DIM, HORIZON, ACTION_DIM = 3, 224, 14, 16, 14
 
 
+#: CPUs of every server process (``--pin``); None: the scheduler places them.
+SERVER_CPUS = None
+
+
+def server_popen(cmd, **kw):
+    """A server process, on ``SERVER_CPUS`` when ``--pin`` gave them."""
+    if SERVER_CPUS is not None:
+        kw["preexec_fn"] = lambda: os.sched_setaffinity(0, SERVER_CPUS)
+    return subprocess.Popen(cmd, **kw)
+
+
 def percentiles(ns: np.ndarray) -> dict:
     us = np.asarray(ns, dtype=np.float64) / 1e3
     return {
@@ -158,7 +169,7 @@ def bench_iceoryx2(n: int, warmup: int, spin_us: int, client_spin_us: int) -> tu
     from robottt.client import RobotClient
 
     robot = f"bench-{uuid.uuid4().hex[:8]}"
-    proc = subprocess.Popen(
+    proc = server_popen(
         [
             str(serve_binary()),
             "--policy",
@@ -226,7 +237,7 @@ def bench_iceoryx2(n: int, warmup: int, spin_us: int, client_spin_us: int) -> tu
 def bench_websocket(n: int, warmup: int) -> dict:
     from ws_peer import WsClient
 
-    proc = subprocess.Popen(
+    proc = server_popen(
         [
             sys.executable,
             str(ROOT / "benches" / "ws_peer.py"),
@@ -299,7 +310,7 @@ def start_serve_openpi(tmp: Path) -> tuple:
     args += ["--null-state-dim", str(STATE_DIM), "--null-horizon", str(HORIZON)]
     args += ["--stats-every-s", "0", "--max-velocity", "10", "--max-gripper-step", "1"]
     args += ["--openpi-listen", "127.0.0.1:0", "--config", str(cfg)]
-    proc = subprocess.Popen(
+    proc = server_popen(
         [str(serve_binary()), *args],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
@@ -323,7 +334,7 @@ def start_serve_openpi(tmp: Path) -> tuple:
 
 
 def start_ws_peer() -> tuple:
-    proc = subprocess.Popen(
+    proc = server_popen(
         [sys.executable, str(ROOT / "benches" / "ws_peer.py"), "--port", "0"]
         + ["--horizon", str(HORIZON), "--action-dim", str(ACTION_DIM)],
         stdin=subprocess.DEVNULL,
@@ -462,7 +473,24 @@ def main(argv=None) -> int:
     p.add_argument("--openpi-n", type=int, help="timed requests per openpi server (default: --n)")
     p.add_argument("--no-openpi", action="store_true", help="skip the openpi endpoint's rows")
     p.add_argument("--json", type=Path, help="also write the figures here")
+    p.add_argument(
+        "--pin",
+        metavar="CLIENT:SERVER",
+        help="pin the clients (this process) to CPU CLIENT and every server to CPU SERVER, "
+        "e.g. 0:1, so that placement does not vary between runs",
+    )
     a = p.parse_args(argv)
+    if a.pin:
+        global SERVER_CPUS
+        allowed = sorted(os.sched_getaffinity(0))
+        try:
+            client, server = (int(v) for v in a.pin.split(":"))
+        except ValueError:
+            p.error(f"--pin {a.pin!r}: CLIENT:SERVER, two CPU numbers of {allowed}")
+        if not {client, server} <= set(allowed):
+            p.error(f"--pin {a.pin!r}: this process may run on CPUs {allowed} only")
+        os.sched_setaffinity(0, {client})
+        SERVER_CPUS = {server}
     spins = [v.strip() for v in a.spin_us.split(",")]
     load = os.getloadavg()
     runs = {}
@@ -487,6 +515,7 @@ def main(argv=None) -> int:
         f"transport round trip, 3 x {SIDE}x{SIDE} rgb8 + {STATE_DIM}-D state -> "
         f"{HORIZON}x{ACTION_DIM} f32, "
         f"null policy, n={a.n}, load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
+        + (f", pinned client:server CPUs {a.pin}" if a.pin else "")
     )
     print(f"{'':46s} {'p50':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s} {'cpu/rtt':>9s}  (us)")
     # (cpu/rtt: both processes; on a "server:" row, the server process alone)
@@ -524,6 +553,7 @@ def main(argv=None) -> int:
     if a.json:
         out = {
             "load_average": load,
+            "pin": a.pin,
             "websocket": ws,
             "iceoryx2": {
                 s: {"round_trip": ice, "daemon": d, "ratio": ratio[s]}

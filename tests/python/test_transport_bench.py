@@ -43,3 +43,25 @@ def test_parses_the_rust_clients_lines_as_printed_by_transport_rs():
     )
     assert r["cpu_us_per_rtt"] == pytest.approx(0.78 / 19500 * 1e6)
     assert load_bench().parse_rust_lines("nothing here") == {}
+
+
+@pytest.mark.parametrize("pin", ["x", "0", "0:99999"])
+def test_a_bad_pin_is_refused_before_anything_runs(pin, capsys):
+    with pytest.raises(SystemExit) as e:
+        load_bench().main(["--pin", pin, "--n", "1"])
+    assert e.value.code == 2 and "--pin" in capsys.readouterr().err
+
+
+def test_a_pinned_server_starts_on_its_cpu(monkeypatch):
+    import os
+    import subprocess
+
+    bench = load_bench()
+    cpu = min(os.sched_getaffinity(0))
+    monkeypatch.setattr(bench, "SERVER_CPUS", {cpu})
+    p = bench.server_popen(
+        ["python3", "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert p.communicate(timeout=30)[0].strip() == str([cpu])
