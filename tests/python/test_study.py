@@ -121,7 +121,8 @@ def check_memory_span(out):
     from robottt.study import memory_span
 
     runs = memory_span.store_runs(out / "store", ("ttt_mlp",))
-    assert runs and all(td in (8, 16) for _, td, _, _ in runs)
+    # D = 8, D = 16 and its second seed; the 16-step-segment diagnostic is left out.
+    assert sorted((td, s) for _, td, s, _ in runs) == [(8, 0), (16, 0), (16, 1)]
     args = ["--out", str(out), "--arms", "ttt_mlp", "--delays", "4", "8", "--reps", "1"]
     assert memory_span.main([*args, "--no-progress"]) == 0
     recs = json.loads((out / "span.json").read_text())
