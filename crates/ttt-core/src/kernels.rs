@@ -68,11 +68,13 @@ static THREADS: AtomicUsize = AtomicUsize::new(1);
 pub const PAR_MIN_MACS: usize = 1 << 22;
 
 /// Sets how many threads one product may use (1, the default: the calling thread only).
-/// Process-wide; the threads are rayon's pool, started once on first use, so a step
+/// Process-wide; the helper threads are started here, once (crate::team), so a step
 /// spawns nothing. Results are the same bit for bit: a product is split by output
 /// columns, never along k.
 pub fn set_threads(n: usize) {
-    THREADS.store(n.max(1), Ordering::Relaxed);
+    let n = n.max(1);
+    crate::team::ensure_helpers(n - 1);
+    THREADS.store(n, Ordering::Relaxed);
 }
 
 /// The thread count of [`set_threads`].
@@ -80,15 +82,70 @@ pub fn threads() -> usize {
     THREADS.load(Ordering::Relaxed)
 }
 
-/// faer's parallelism for an `m × k × n` product.
-pub fn par_for(m: usize, k: usize, n: usize) -> faer::Par {
-    let t = threads();
-    if t > 1 && m.saturating_mul(k).saturating_mul(n) >= PAR_MIN_MACS {
-        faer::Par::rayon(t)
-    } else {
-        faer::Par::Seq
+/// faer's `C = α·A·B` (`Accum::Replace`) or `C += α·A·B`, split by output columns across
+/// the [`set_threads`] pool as the kernels' products are ([`split_columns`]); each block is
+/// one sequential faer product. faer's own parallel products allocate on every call
+/// (tests/threads.rs counts them), so the split is ours.
+///
+/// # Shapes: c [m, n], a [m, k], b [k, n]
+pub fn faer_matmul<T: crate::tensor::Real>(
+    c: faer::MatMut<'_, T>,
+    accum: faer::Accum,
+    a: faer::MatRef<'_, T>,
+    b: faer::MatRef<'_, T>,
+    alpha: T,
+) {
+    let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
+    let parts = split_parts(m, k, n);
+    if parts <= 1 {
+        faer::linalg::matmul::matmul(c, accum, a, b, alpha, faer::Par::Seq);
+        return;
     }
+    assert!(
+        c.nrows() == m && c.ncols() == n && b.nrows() == k,
+        "product shapes"
+    );
+    let dst = FaerDst {
+        ptr: c.as_ptr_mut(),
+        m,
+        rs: c.row_stride(),
+        cs: c.col_stride(),
+    };
+    let dst = &dst; // the whole struct (Sync), not its raw fields, goes into the closure
+    split_columns(n, parts, &|j0, j1| {
+        // SAFETY: columns j0..j1 of the caller's unique borrow of C; the blocks are disjoint
+        // and the borrow outlives the join.
+        let block = unsafe {
+            faer::MatMut::from_raw_parts_mut(
+                dst.ptr.wrapping_offset(j0 as isize * dst.cs),
+                dst.m,
+                j1 - j0,
+                dst.rs,
+                dst.cs,
+            )
+        };
+        faer::linalg::matmul::matmul(
+            block,
+            accum,
+            a,
+            b.subcols(j0, j1 - j0),
+            alpha,
+            faer::Par::Seq,
+        );
+    });
 }
+
+/// C of a split faer product, shared by the threads that write its column blocks.
+struct FaerDst<T> {
+    ptr: *mut T,
+    m: usize,
+    rs: isize,
+    cs: isize,
+}
+
+// SAFETY: each thread writes only its own column block (`split_columns` hands a range
+// out once).
+unsafe impl<T> Sync for FaerDst<T> {}
 
 /// Whether the products go through faer rather than the hand-written GEMM kernels.
 ///
@@ -113,6 +170,14 @@ pub fn faer_products() -> bool {
             faer
         }
     }
+}
+
+/// Chooses faer's products (`true`) or the kernels' for the rest of the process, as
+/// `ROBOTTT_GEMM` does at start: for comparing the two paths in one process (tests,
+/// benches). Without a kernel (scalar) it stays faer.
+pub fn use_faer_products(faer: bool) {
+    let faer = faer || isa() == Isa::Scalar;
+    FAER.store(if faer { 1 } else { 2 }, Ordering::Relaxed);
 }
 
 fn detect() -> Isa {
@@ -184,6 +249,115 @@ pub unsafe fn gemm_nn_from(
     alpha: f32,
     src: Option<(*const f32, isize)>,
 ) -> bool {
+    if isa() == Isa::Scalar {
+        return false;
+    }
+    let parts = split_parts(m, k, n);
+    if parts > 1 {
+        let job = Columns {
+            m,
+            k,
+            a,
+            b,
+            brs,
+            c,
+            crs,
+            alpha,
+            src,
+        };
+        // SAFETY: the caller's contract; the ranges are disjoint column blocks of C.
+        split_columns(n, parts, &|j0, j1| unsafe { job.run(j0, j1) });
+        return true;
+    }
+    // SAFETY: the caller's contract.
+    unsafe { gemm_cols(m, n, k, a, b, brs, c, crs, alpha, src) }
+}
+
+/// Columns per unit of a split product: one AVX-512 vector. Each column of C is the same
+/// chain of multiply-adds whichever block it lands in, so a split product is bit for bit
+/// the one-thread product (tests/threads.rs).
+const SPLIT_COLS: usize = 16;
+
+/// Into how many column blocks the kernels split an `m × k × n` product (1: not split).
+fn split_parts(m: usize, k: usize, n: usize) -> usize {
+    let t = threads();
+    if t > 1 && n >= 2 * SPLIT_COLS && m.saturating_mul(k).saturating_mul(n) >= PAR_MIN_MACS {
+        t.min(n / SPLIT_COLS)
+    } else {
+        1
+    }
+}
+
+/// Runs `f(j0, j1)` over the columns `0..n` cut into `parts` contiguous ranges (their ends
+/// at multiples of [`SPLIT_COLS`]) on the calling thread and the helpers of
+/// [`set_threads`] (crate::team), and returns when all are done. Allocates nothing.
+fn split_columns(n: usize, parts: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+    let units = n.div_ceil(SPLIT_COLS);
+    let parts = parts.clamp(1, units.max(1));
+    crate::team::fork(parts, &|p| {
+        let (u0, u1) = (p * units / parts, (p + 1) * units / parts);
+        f(u0 * SPLIT_COLS, (u1 * SPLIT_COLS).min(n));
+    });
+}
+
+/// One product's operands, shared by the threads that compute its column blocks.
+struct Columns {
+    m: usize,
+    k: usize,
+    a: Strided,
+    b: *const f32,
+    brs: isize,
+    c: *mut f32,
+    crs: isize,
+    alpha: f32,
+    src: Option<(*const f32, isize)>,
+}
+
+// SAFETY: the threads only read A, B and S and write disjoint column blocks of C
+// (`split_columns` hands each range out once); the caller's borrow outlives the join.
+unsafe impl Sync for Columns {}
+
+impl Columns {
+    /// Columns `j0..j1` of the product.
+    ///
+    /// # Safety
+    /// As [`gemm_nn_from`], for the operands it was made from; `j1 ≤ n`.
+    unsafe fn run(&self, j0: usize, j1: usize) {
+        // SAFETY: column j0 onwards of B, C and S stay inside the caller's operands.
+        unsafe {
+            gemm_cols(
+                self.m,
+                j1 - j0,
+                self.k,
+                self.a,
+                self.b.add(j0),
+                self.brs,
+                self.c.add(j0),
+                self.crs,
+                self.alpha,
+                self.src.map(|(p, s)| (p.add(j0), s)),
+            );
+        }
+    }
+}
+
+/// [`gemm_nn_from`] on the calling thread alone.
+///
+/// # Safety
+/// As [`gemm_nn_from`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_cols(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided,
+    b: *const f32,
+    brs: isize,
+    c: *mut f32,
+    crs: isize,
+    alpha: f32,
+    src: Option<(*const f32, isize)>,
+) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         let (sp, srs) = src.unwrap_or((std::ptr::null(), 0));
@@ -213,6 +387,56 @@ pub unsafe fn gemm_nn_from(
     {
         let _ = (m, n, k, a, b, brs, c, crs, alpha, src);
         false
+    }
+}
+
+/// A product with a [`PackedMatrix`], shared by the threads that compute its column blocks.
+struct PackedColumns<'a> {
+    packed: &'a PackedMatrix,
+    m: usize,
+    a: Strided,
+    c: *mut f32,
+    crs: isize,
+    alpha: f32,
+    add: bool,
+}
+
+// SAFETY: as for `Columns`: A and the panels are only read, C's column blocks are disjoint.
+unsafe impl Sync for PackedColumns<'_> {}
+
+impl PackedColumns<'_> {
+    /// Columns `j0..j1` of the product, panel by panel (a block may start or end inside a
+    /// panel: a panel's rows are `w` floats apart, read as a strided B).
+    ///
+    /// # Safety
+    /// `c` addresses `m` rows of the packed matrix's `n` columns (row stride `crs`), a unique
+    /// borrow overlapping neither A nor the panels; `j1 ≤ n`.
+    unsafe fn run(&self, j0: usize, j1: usize) {
+        let p = self.packed;
+        for &(pj, w, off) in &p.panels {
+            let (lo, hi) = (j0.max(pj), j1.min(pj + (p.n - pj).min(PANEL)));
+            if lo >= hi {
+                continue;
+            }
+            // SAFETY: the panel holds k rows of w ≥ hi − pj floats; columns lo..hi of C
+            // lie inside the caller's `c`.
+            let done = unsafe {
+                let c = self.c.add(lo);
+                gemm_cols(
+                    self.m,
+                    hi - lo,
+                    p.k,
+                    self.a,
+                    p.data.as_ptr().add(off + (lo - pj)),
+                    w as isize,
+                    c,
+                    self.crs,
+                    self.alpha,
+                    self.add.then_some((c as *const f32, self.crs)),
+                )
+            };
+            debug_assert!(done);
+        }
     }
 }
 
@@ -323,16 +547,14 @@ impl PackedMatrix {
         };
         for &(j0, w, off) in &self.panels {
             let nc = (self.n - j0).min(w);
-            let par = par_for(a.nrows(), self.k, nc);
             let panel =
                 faer::MatRef::from_row_major_slice(&self.data[off..off + self.k * w], self.k, w);
-            faer::linalg::matmul::matmul(
+            faer_matmul(
                 c.as_mut().subcols_mut(j0, nc),
                 accum,
                 a,
                 panel.subcols(0, nc),
                 alpha,
-                par,
             );
         }
         crate::tensor::clear_simd_upper();
@@ -379,27 +601,22 @@ impl PackedMatrix {
                 rs: a.row_stride(),
                 cs: a.col_stride(),
             };
-            let crs = c.row_stride();
-            let cp = c.as_ptr_mut();
-            for &(j0, w, off) in &self.panels {
-                let nc = (self.n - j0).min(PANEL);
-                // SAFETY: the panel holds k rows of w ≥ nc floats; columns j0..j0+nc of C
-                // lie inside `c`, which is a unique borrow (no overlap with a or self).
-                let done = unsafe {
-                    gemm_nn(
-                        m,
-                        nc,
-                        self.k,
-                        sa,
-                        self.data.as_ptr().add(off),
-                        w as isize,
-                        cp.add(j0),
-                        crs,
-                        alpha,
-                        add,
-                    )
-                };
-                debug_assert!(done);
+            let job = PackedColumns {
+                packed: self,
+                m,
+                a: sa,
+                c: c.as_ptr_mut(),
+                crs: c.row_stride(),
+                alpha,
+                add,
+            };
+            let parts = split_parts(m, self.k, self.n);
+            if parts > 1 {
+                // SAFETY: the ranges are disjoint column blocks of C.
+                split_columns(self.n, parts, &|j0, j1| unsafe { job.run(j0, j1) });
+            } else {
+                // SAFETY: all of C's columns.
+                unsafe { job.run(0, self.n) };
             }
             return;
         }
@@ -1018,5 +1235,80 @@ mod tests {
         assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         assert!((r[0] / r[1] - std::f32::consts::E).abs() < 1e-4);
         assert!(r[2] < 1e-30 && r[3] < 1e-30);
+    }
+
+    #[test]
+    fn split_products_equal_the_one_thread_product_bit_for_bit() {
+        if isa() == Isa::Scalar {
+            return; // no kernel: faer's products, split by faer
+        }
+        // n not a multiple of a panel or of SPLIT_COLS; k over several KC blocks.
+        let (m, k, n) = (37, 300, 250);
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.1)
+            .collect();
+        let b: Vec<f32> = (0..k * n)
+            .map(|i| ((i * 5 % 11) as f32 - 5.0) * 0.2)
+            .collect();
+        let s: Vec<f32> = (0..m * n).map(|i| (i % 9) as f32 * 0.3).collect();
+        let sa = Strided {
+            ptr: a.as_ptr(),
+            rs: k as isize,
+            cs: 1,
+        };
+        let packed = PackedMatrix::pack(k, n, &b);
+        for src in [None, Some((s.as_ptr(), n as isize))] {
+            let mut whole = vec![0.0f32; m * n];
+            let job = Columns {
+                m,
+                k,
+                a: sa,
+                b: b.as_ptr(),
+                brs: n as isize,
+                c: whole.as_mut_ptr(),
+                crs: n as isize,
+                alpha: 0.5,
+                src,
+            };
+            // SAFETY: shapes and strides match the buffers.
+            unsafe { job.run(0, n) };
+            for parts in [2, 3, 5] {
+                let mut split = vec![0.0f32; m * n];
+                let job = Columns {
+                    c: split.as_mut_ptr(),
+                    ..job
+                };
+                // SAFETY: as above; the blocks are disjoint.
+                split_columns(n, parts, &|j0, j1| unsafe { job.run(j0, j1) });
+                assert_eq!(whole, split, "plain product in {parts} parts");
+            }
+            // The packed panels, whole and split, with C's old values as the addend.
+            let add = src.is_some();
+            let mut pw = s.clone();
+            let job = PackedColumns {
+                packed: &packed,
+                m,
+                a: sa,
+                c: pw.as_mut_ptr(),
+                crs: n as isize,
+                alpha: 0.5,
+                add,
+            };
+            // SAFETY: C is m × n, row stride n, its own buffer.
+            unsafe { job.run(0, n) };
+            if !add {
+                assert_eq!(whole, pw, "packed and plain products differ");
+            }
+            for parts in [2, 3, 5] {
+                let mut ps = s.clone();
+                let job = PackedColumns {
+                    c: ps.as_mut_ptr(),
+                    ..job
+                };
+                // SAFETY: as above; the blocks are disjoint.
+                split_columns(n, parts, &|j0, j1| unsafe { job.run(j0, j1) });
+                assert_eq!(pw, ps, "packed product in {parts} parts, add={add}");
+            }
+        }
     }
 }

@@ -20,6 +20,7 @@ pub mod linear;
 pub mod mixer;
 pub mod norm;
 pub mod state;
+mod team;
 pub mod tensor;
 #[cfg(test)]
 mod test_util;

@@ -382,8 +382,7 @@ pub fn gemm<T: Real>(
     alpha: T,
 ) {
     if !T::gemm_fast(&mut dst, accum, lhs, rhs, alpha) {
-        let par = crate::kernels::par_for(lhs.nrows(), lhs.ncols(), rhs.ncols());
-        faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, par);
+        crate::kernels::faer_matmul(dst, accum, lhs, rhs, alpha);
     }
     clear_simd_upper();
 }
