@@ -1,9 +1,10 @@
 """Step latency of one checkpoint in the Rust engine, in ONNX Runtime (robottt.onnx_step, CPU,
 IO binding) and in PyTorch eager (inference_mode), interleaved step by step so all three see
-the same machine load. The engine runs one thread; ORT and torch run ``--threads``.
+the same machine load. ORT and torch run ``--threads``, the engine ``--engine-threads``
+(default 1: its own helper threads, docs/benchmarks.md "Two threads").
 
     .venv/bin/python benches/onnx_step.py [--preset small] [--mixer ttt_mlp] [--threads 1]
-        [--steps 200] [--opset 17]
+        [--engine-threads 1] [--steps 200] [--opset 17]
 
 Prints p50/p99 per runtime, the ratios to the engine, the ORT session settings, and how far
 the ORT and torch actions are from the engine's. Figures from a loaded machine mean nothing.
@@ -40,7 +41,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="small")
     ap.add_argument("--mixer", default="ttt_mlp")
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=1, help="ORT's and torch's threads")
+    ap.add_argument("--engine-threads", type=int, default=1, help="the engine's threads")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--opset", type=int, default=17)
     args = ap.parse_args()
@@ -57,6 +59,7 @@ def main() -> None:
         path = Path(d) / "model.safetensors"
         save_policy(policy, path, camera_names=[f"cam{i}" for i in range(cfg.n_cams)])
         eng = _engine.Policy.load(str(path))
+        eng.threads = args.engine_threads
         t0 = time.perf_counter()
         onnx_path = export_step(policy, Path(d) / "step.onnx", opset=args.opset)
         export_s = time.perf_counter() - t0
@@ -92,7 +95,7 @@ def main() -> None:
     so = ort_step.options
     print(
         f"{args.preset} {args.mixer}, {args.steps} steps (+{WARMUP} warm-up), interleaved; "
-        f"engine 1 thread, ORT and torch {args.threads} thread(s)"
+        f"engine {args.engine_threads} thread(s), ORT and torch {args.threads} thread(s)"
     )
     print(
         f"ORT {ort_step.session.get_providers()[0]}, opset {args.opset}, "

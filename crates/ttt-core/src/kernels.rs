@@ -65,7 +65,7 @@ static THREADS: AtomicUsize = AtomicUsize::new(1);
 /// Products of at least this many multiply-adds (m·k·n) are split across the threads of
 /// [`set_threads`]; smaller ones stay on the calling thread, where a hand-off would cost
 /// more than it saves (docs/benchmarks.md, "Two threads").
-pub const PAR_MIN_MACS: usize = 1 << 22;
+pub const PAR_MIN_MACS: usize = 1 << 18;
 
 /// Sets how many threads one product may use (1, the default: the calling thread only).
 /// Process-wide; the helper threads are started here, once (crate::team), so a step
@@ -534,7 +534,7 @@ impl PackedMatrix {
     /// # Shapes: a [m, k], c [m, n]
     pub fn matmul_faer_into(
         &self,
-        mut c: faer::MatMut<'_, f32>,
+        c: faer::MatMut<'_, f32>,
         a: faer::MatRef<'_, f32>,
         alpha: f32,
         add: bool,
@@ -545,17 +545,49 @@ impl PackedMatrix {
         } else {
             faer::Accum::Replace
         };
-        for &(j0, w, off) in &self.panels {
-            let nc = (self.n - j0).min(w);
-            let panel =
-                faer::MatRef::from_row_major_slice(&self.data[off..off + self.k * w], self.k, w);
-            faer_matmul(
-                c.as_mut().subcols_mut(j0, nc),
-                accum,
-                a,
-                panel.subcols(0, nc),
-                alpha,
-            );
+        // One fork for the whole product: each block of columns runs its share of every
+        // panel it overlaps (a panel's rows are `w` floats apart, read in place).
+        let (m, k, n) = (a.nrows(), self.k, self.n);
+        let dst = FaerDst {
+            ptr: c.as_ptr_mut(),
+            m,
+            rs: c.row_stride(),
+            cs: c.col_stride(),
+        };
+        let dst = &dst; // the whole struct (Sync), not its raw fields, goes into the closure
+        let block = |j0: usize, j1: usize| {
+            for &(pj, w, off) in &self.panels {
+                let (lo, hi) = (j0.max(pj), j1.min(pj + (n - pj).min(w)));
+                if lo >= hi {
+                    continue;
+                }
+                let panel = faer::MatRef::from_row_major_slice(&self.data[off..off + k * w], k, w);
+                // SAFETY: columns lo..hi of the caller's unique borrow of C (checked
+                // above); blocks of a split are disjoint and the borrow outlives the fork.
+                let cb = unsafe {
+                    faer::MatMut::from_raw_parts_mut(
+                        dst.ptr.wrapping_offset(lo as isize * dst.cs),
+                        m,
+                        hi - lo,
+                        dst.rs,
+                        dst.cs,
+                    )
+                };
+                faer::linalg::matmul::matmul(
+                    cb,
+                    accum,
+                    a,
+                    panel.subcols(lo - pj, hi - lo),
+                    alpha,
+                    faer::Par::Seq,
+                );
+            }
+        };
+        let parts = split_parts(m, k, n);
+        if parts > 1 {
+            split_columns(n, parts, &block);
+        } else {
+            block(0, n);
         }
         crate::tensor::clear_simd_upper();
     }
