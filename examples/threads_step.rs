@@ -19,9 +19,13 @@ fn arg(args: &[String], name: &str) -> Option<String> {
         .and_then(|i| args.get(i + 1).cloned())
 }
 
-fn list(v: &str, what: &str) -> Vec<usize> {
+/// A comma-separated list of positive integers, or an error naming the flag and the item.
+fn list(v: &str, what: &str) -> Result<Vec<usize>, String> {
     v.split(',')
-        .map(|s| s.trim().parse().unwrap_or_else(|_| panic!("{what}: {s:?}")))
+        .map(|s| match s.trim().parse::<usize>() {
+            Ok(n) if n > 0 => Ok(n),
+            _ => Err(format!("{what}: expected positive integers, got {s:?}")),
+        })
         .collect()
 }
 
@@ -37,12 +41,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let contexts = list(
         &arg(&args, "--contexts").unwrap_or("1024,8192".into()),
         "--contexts",
-    );
+    )?;
     let threads = list(
         &arg(&args, "--threads").unwrap_or("1,2".into()),
         "--threads",
-    );
+    )?;
     let rounds: usize = arg(&args, "--rounds").map_or(Ok(40), |v| v.parse())?;
+    if rounds == 0 {
+        return Err("--rounds must be at least 1".into());
+    }
     let cfg = PolicyConfig::preset("small", mixer).ok_or("no small preset")?;
     let mut p = random_policy(&cfg, 7)?;
     let shape = [cfg.n_cams, cfg.image_size, cfg.image_size, 3];
