@@ -168,6 +168,10 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
         assert "touch any pad" in table and "; touched " in table
         check_step_loss(out / "cache", tmp_path, capsys)
         check_memory_span(out)
+    if name == "perturbation":  # the study's measure, a table of its own
+        assert "Reinstalled (" in table
+        for r in doc["records"]:
+            assert f"({r['reinstalled_count']}/{r['removals']};" in table
     # A rerun trains and evaluates nothing: the same records from the cache.
     capsys.readouterr()
     assert (

@@ -78,7 +78,8 @@ STUDIES = {
     "perturbation": Study(
         "perturbation",
         "Does the policy put back a part that was taken out? assemble, k = 2, perturb; "
-        "the expert acts up to the removal, the policy from there (reinstalled fraction).",
+        "the expert acts up to the removal, the policy from there (whole-task success, and "
+        "the reinstalled fraction).",
         perturbation,
         "perturb",
         ("reinstalled",),
