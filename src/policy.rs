@@ -374,8 +374,9 @@ impl Policy {
     /// Sets how many threads a step's large products may use (1, the default, runs the
     /// step on the calling thread). The setting is process-wide (every policy in the
     /// process), the threads are started once, and the chunks are the same bit for bit
-    /// whatever the count. On the 2-vCPU AMD machine two threads made the step slower
-    /// (docs/benchmarks.md, "Two threads"); 1 to 1024.
+    /// whatever the count. Whether two pay depends on the CPU: on one 2-vCPU machine they
+    /// cut the step by a quarter, on another they slowed it (docs/benchmarks.md, "Two
+    /// threads"); 1 to 1024.
     pub fn set_threads(&mut self, n: usize) -> Result<()> {
         if !(1..=1024).contains(&n) {
             return Err(Error::Setting(format!(
