@@ -107,10 +107,12 @@ def plot(
             )
             pos = [xs.index(x_of(r, x)) + 0.04 * (j - len(arms) / 2) for r in main]
             ys = [r[field] for r in main]
-            if field == "success_rate":
+            # a rate's Wilson interval: ci95 for success, <field>_ci95 for the study's own
+            ci = "ci95" if field == "success_rate" else f"{field}_ci95"
+            if all(ci in r for r in main):
                 err = [
-                    [r[field] - r["ci95"][0] for r in main],
-                    [r["ci95"][1] - r[field] for r in main],
+                    [r[field] - r[ci][0] for r in main],
+                    [r[ci][1] - r[field] for r in main],
                 ]
                 line = ax.errorbar(pos, ys, yerr=err, marker="o", capsize=3, label=arm)
             else:
@@ -128,6 +130,7 @@ def plot(
             for c in sorted({r["chance"] for r in records}):
                 ax.axhline(c, ls="--", color="gray", lw=1)
         ax.set_xticks(range(len(xs)), [str(v) for v in xs])
+        ax.set_xlim(-0.5, len(xs) - 0.5)  # the arms' offsets stay small beside one setting
         ax.set_xlabel(x)
         ax.set_ylabel(field.replace("_", " "))
         if all(r.get(field) is None or 0 <= r[field] <= 1 for r in records):
