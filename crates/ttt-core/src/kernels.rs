@@ -105,25 +105,10 @@ pub fn faer_matmul<T: crate::tensor::Real>(
         c.nrows() == m && c.ncols() == n && b.nrows() == k,
         "product shapes"
     );
-    let dst = FaerDst {
-        ptr: c.as_ptr_mut(),
-        m,
-        rs: c.row_stride(),
-        cs: c.col_stride(),
-    };
-    let dst = &dst; // the whole struct (Sync), not its raw fields, goes into the closure
+    let dst = &FaerDst::new(c); // the whole struct (Sync) goes into the closure
     split_columns(n, parts, &|j0, j1| {
-        // SAFETY: columns j0..j1 of the caller's unique borrow of C; the blocks are disjoint
-        // and the borrow outlives the join.
-        let block = unsafe {
-            faer::MatMut::from_raw_parts_mut(
-                dst.ptr.wrapping_offset(j0 as isize * dst.cs),
-                dst.m,
-                j1 - j0,
-                dst.rs,
-                dst.cs,
-            )
-        };
+        // SAFETY: the blocks of a split are disjoint and the borrow outlives the join.
+        let block = unsafe { dst.cols(j0, j1) };
         faer::linalg::matmul::matmul(
             block,
             accum,
@@ -146,6 +131,35 @@ struct FaerDst<T> {
 // SAFETY: each thread writes only its own column block (`split_columns` hands a range
 // out once).
 unsafe impl<T> Sync for FaerDst<T> {}
+
+impl<T> FaerDst<T> {
+    fn new(c: faer::MatMut<'_, T>) -> Self {
+        FaerDst {
+            ptr: c.as_ptr_mut(),
+            m: c.nrows(),
+            rs: c.row_stride(),
+            cs: c.col_stride(),
+        }
+    }
+
+    /// Columns `j0..j1` of C.
+    ///
+    /// # Safety
+    /// `j0 ≤ j1 ≤` C's column count; no other live view of C overlaps these columns, and
+    /// the borrow `new` took outlives the view.
+    unsafe fn cols<'a>(&self, j0: usize, j1: usize) -> faer::MatMut<'a, T> {
+        // SAFETY: the caller's contract; the view lies inside the C of `new`.
+        unsafe {
+            faer::MatMut::from_raw_parts_mut(
+                self.ptr.wrapping_offset(j0 as isize * self.cs),
+                self.m,
+                j1 - j0,
+                self.rs,
+                self.cs,
+            )
+        }
+    }
+}
 
 /// Whether the products go through faer rather than the hand-written GEMM kernels.
 ///
@@ -266,11 +280,25 @@ pub unsafe fn gemm_nn_from(
             src,
         };
         // SAFETY: the caller's contract; the ranges are disjoint column blocks of C.
-        split_columns(n, parts, &|j0, j1| unsafe { job.run(j0, j1) });
+        split_columns(n, parts, &|j0, j1| {
+            // SAFETY: as above.
+            unsafe { job.run(j0, j1) };
+        });
         return true;
     }
+    let job = Columns {
+        m,
+        k,
+        a,
+        b,
+        brs,
+        c,
+        crs,
+        alpha,
+        src,
+    };
     // SAFETY: the caller's contract.
-    unsafe { gemm_cols(m, n, k, a, b, brs, c, crs, alpha, src) }
+    unsafe { job.run(0, n) }
 }
 
 /// Columns per unit of a split product: one AVX-512 vector. Each column of C is the same
@@ -318,75 +346,50 @@ struct Columns {
 unsafe impl Sync for Columns {}
 
 impl Columns {
-    /// Columns `j0..j1` of the product.
+    /// Columns `j0..j1` of the product on the calling thread; false without a kernel for
+    /// the CPU (nothing written).
     ///
     /// # Safety
     /// As [`gemm_nn_from`], for the operands it was made from; `j1 ≤ n`.
-    unsafe fn run(&self, j0: usize, j1: usize) {
-        // SAFETY: column j0 onwards of B, C and S stay inside the caller's operands.
-        unsafe {
-            gemm_cols(
-                self.m,
-                j1 - j0,
-                self.k,
-                self.a,
-                self.b.add(j0),
-                self.brs,
-                self.c.add(j0),
-                self.crs,
-                self.alpha,
-                self.src.map(|(p, s)| (p.add(j0), s)),
-            );
+    unsafe fn run(&self, j0: usize, j1: usize) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: column j0 onwards of B, C and S stay inside the caller's operands.
+            let (b, c, src) = unsafe {
+                (
+                    self.b.add(j0),
+                    self.c.add(j0),
+                    self.src.map(|(p, s)| (p.add(j0), s)),
+                )
+            };
+            let (sp, srs) = src.unwrap_or((std::ptr::null(), 0));
+            let g = Gemm {
+                k: self.k,
+                a: self.a,
+                b,
+                brs: self.brs,
+                c,
+                crs: self.crs,
+                alpha: self.alpha,
+                add: src.is_some(),
+                src: sp,
+                srs,
+            };
+            match isa() {
+                // SAFETY: the feature is present (isa() checked it); the caller's contract
+                // covers the memory.
+                Isa::Avx512 => unsafe { x86::gemm_avx512(self.m, j1 - j0, &g) },
+                // SAFETY: as above.
+                Isa::Avx2 => unsafe { x86::gemm_avx2(self.m, j1 - j0, &g) },
+                Isa::Scalar => return false,
+            }
+            true
         }
-    }
-}
-
-/// [`gemm_nn_from`] on the calling thread alone.
-///
-/// # Safety
-/// As [`gemm_nn_from`].
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_cols(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: Strided,
-    b: *const f32,
-    brs: isize,
-    c: *mut f32,
-    crs: isize,
-    alpha: f32,
-    src: Option<(*const f32, isize)>,
-) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let (sp, srs) = src.unwrap_or((std::ptr::null(), 0));
-        let g = Gemm {
-            k,
-            a,
-            b,
-            brs,
-            c,
-            crs,
-            alpha,
-            add: src.is_some(),
-            src: sp,
-            srs,
-        };
-        match isa() {
-            // SAFETY: the feature is present (isa() checked it); the caller's contract
-            // covers the memory.
-            Isa::Avx512 => unsafe { x86::gemm_avx512(m, n, &g) },
-            // SAFETY: as above.
-            Isa::Avx2 => unsafe { x86::gemm_avx2(m, n, &g) },
-            Isa::Scalar => return false,
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (j0, j1);
+            false
         }
-        true
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (m, n, k, a, b, brs, c, crs, alpha, src);
-        false
     }
 }
 
@@ -422,18 +425,18 @@ impl PackedColumns<'_> {
             // lie inside the caller's `c`.
             let done = unsafe {
                 let c = self.c.add(lo);
-                gemm_cols(
-                    self.m,
-                    hi - lo,
-                    p.k,
-                    self.a,
-                    p.data.as_ptr().add(off + (lo - pj)),
-                    w as isize,
+                Columns {
+                    m: self.m,
+                    k: p.k,
+                    a: self.a,
+                    b: p.data.as_ptr().add(off + (lo - pj)),
+                    brs: w as isize,
                     c,
-                    self.crs,
-                    self.alpha,
-                    self.add.then_some((c as *const f32, self.crs)),
-                )
+                    crs: self.crs,
+                    alpha: self.alpha,
+                    src: self.add.then_some((c as *const f32, self.crs)),
+                }
+                .run(0, hi - lo)
             };
             debug_assert!(done);
         }
@@ -548,13 +551,7 @@ impl PackedMatrix {
         // One fork for the whole product: each block of columns runs its share of every
         // panel it overlaps (a panel's rows are `w` floats apart, read in place).
         let (m, k, n) = (a.nrows(), self.k, self.n);
-        let dst = FaerDst {
-            ptr: c.as_ptr_mut(),
-            m,
-            rs: c.row_stride(),
-            cs: c.col_stride(),
-        };
-        let dst = &dst; // the whole struct (Sync), not its raw fields, goes into the closure
+        let dst = &FaerDst::new(c); // the whole struct (Sync) goes into the closure
         let block = |j0: usize, j1: usize| {
             for &(pj, w, off) in &self.panels {
                 let (lo, hi) = (j0.max(pj), j1.min(pj + (n - pj).min(w)));
@@ -562,17 +559,9 @@ impl PackedMatrix {
                     continue;
                 }
                 let panel = faer::MatRef::from_row_major_slice(&self.data[off..off + k * w], k, w);
-                // SAFETY: columns lo..hi of the caller's unique borrow of C (checked
-                // above); blocks of a split are disjoint and the borrow outlives the fork.
-                let cb = unsafe {
-                    faer::MatMut::from_raw_parts_mut(
-                        dst.ptr.wrapping_offset(lo as isize * dst.cs),
-                        m,
-                        hi - lo,
-                        dst.rs,
-                        dst.cs,
-                    )
-                };
+                // SAFETY: columns lo..hi of C (its shape checked above); blocks of a split
+                // are disjoint and the borrow outlives the fork.
+                let cb = unsafe { dst.cols(lo, hi) };
                 faer::linalg::matmul::matmul(
                     cb,
                     accum,
@@ -1311,7 +1300,9 @@ mod tests {
                     ..job
                 };
                 // SAFETY: as above; the blocks are disjoint.
-                split_columns(n, parts, &|j0, j1| unsafe { job.run(j0, j1) });
+                split_columns(n, parts, &|j0, j1| {
+                    unsafe { job.run(j0, j1) };
+                });
                 assert_eq!(whole, split, "plain product in {parts} parts");
             }
             // The packed panels, whole and split, with C's old values as the addend.
