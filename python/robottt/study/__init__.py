@@ -66,13 +66,14 @@ STUDIES = {
     ),
     "context-scaling": Study(
         "context-scaling",
-        "Does success rise with the training context T at equal compute? sequence-recall, "
-        "k = 6 at 4 corner pads; ttt_mlp and gdn at every T (success, stages completed).",
+        "Does success rise with the training context T at equal compute? assemble, k = 3 "
+        "at a fixed station (chance 1/6); ttt_mlp and gdn at every T (success, stages "
+        "completed).",
         context_scaling,
         "context",
         ("stage_fraction",),
-        # the expert's episodes: 154-213 steps (docs/studies.md)
-        lambda s: min(int(s["context"]), 180),
+        # the expert's episodes: 261-288 steps (docs/studies.md)
+        lambda s: min(int(s["context"]), 270),
         lambda s: 0,  # acted through
     ),
     "perturbation": Study(

@@ -1,29 +1,36 @@
 """``context-scaling``: does closed-loop success rise with the training context T?
 (docs/studies.md; the paper's scaling figure at a small fraction of its scale)
 
-sequence-recall with k = 6 at a fixed station (a pad per corner, so each stage is one of
-the demo's reaches), the cue and the wait acted through. T is the length over which the state
-is carried in training (windows of T steps from anywhere in an episode; at the largest T
-every window starts at step 0 and holds a whole episode), TBPTT segments of
-``min(segment, T)`` steps: in ``full`` one segment per window, since a cut between the cue
-and the act phase kept memory-horizon's policies from learning the cue (docs/studies.md).
-Equal compute: B·T is the same for every T and so is the number of optimizer steps, so
-every run trains the same sample-steps. Evaluated on whole episodes; the policy's state
-is never reset within one.
+assemble with k = 3 at a fixed station (perturbation's: the parts and sockets of
+``layout_seed`` 2 on each arm's own side, no handover; only the order follows the
+episode seed), the cue and the wait acted through. The scene shows which parts are in,
+not which comes next: that is in the cue, 33 steps long at the start, so a policy that
+has lost it guesses among the parts left (1/6 for the whole order). T is the length over
+which the state is carried in training (windows of T steps from anywhere in an episode;
+at the largest T every window starts at step 0 and holds a whole episode), TBPTT
+segments of ``min(segment, T)`` steps: in ``full`` one segment per window, since a cut
+between the cue and the act phase kept memory-horizon's policies from learning the cue
+(docs/studies.md). Equal compute: B·T is the same for every T and so is the number of
+optimizer steps, so every run trains the same sample-steps. Evaluated on whole episodes;
+the policy's state is never reset within one.
 """
 
 from __future__ import annotations
 
-from robottt.sim.tasks import CORNER_SLOTS
+import math
+
 from robottt.study.plan import Cell, DataSpec, Run
 
-#: The cue and the wait acted through, as in memory-horizon (a watched one did not learn
-#: there: docs/experiments/2026-12-studies.md).
+#: perturbation's station with a third part, the cue and the wait acted through (a
+#: watched one did not learn in memory-horizon: docs/experiments/2026-12-studies.md).
 STATION = {
-    "k": 6,
-    "n_pads": 4,
-    "pad_slots": list(CORNER_SLOTS),
+    "k": 3,
+    "far_prob": 0.0,
+    "layout_seed": 2,
 }
+#: The longest expert episode of the station (the 128 recorded: 261–288 steps, 273 on
+#: average): at the largest T every window holds a whole episode.
+WINDOW = 288
 
 SIZES = {
     "smoke": {
@@ -31,26 +38,26 @@ SIZES = {
         "arms": ("ttt_mlp", "gdn"),
         "headline": ("ttt_mlp",),
         "seeds": (0,),  # the headline seeds are exercised by memory-horizon's smoke
-        "station": {**STATION, "k": 2},
-        "train_episodes": 4,
+        "station": {**STATION, "k": 2, "on_steps": 2, "off_steps": 1, "delay_steps": 2},
+        "train_episodes": 2,
         "steps": 1,
         "batch_by_context": 64,  # B·T
         "segment": 16,
         "compile": False,
-        "eval_episodes": 2,
+        "eval_episodes": 1,
     },
     "full": {
-        "contexts": (32, 128, 256),
+        "contexts": (32, 96, WINDOW),
         "arms": ("ttt_mlp", "gdn"),
         "headline": ("ttt_mlp", "gdn"),
         "seeds": (0, 1, 2),
         "station": STATION,
         "train_episodes": 128,
-        # Four times the optimizer steps at the same compute: the loss falls with optimizer
-        # steps, whatever B·T (experiments/2026-12-studies.md, "optimizer steps").
+        # perturbation's 1200 steps at its B·T: the loss falls with optimizer steps,
+        # whatever B·T (experiments/2026-12-studies.md, "optimizer steps").
         "steps": 1200,
-        "batch_by_context": 512,  # B·T: B = 16, 4, 2
-        "segment": 256,  # one segment per window: memory-horizon's "D = 128, the cut"
+        "batch_by_context": 576,  # B·T: B = 18, 6, 2
+        "segment": WINDOW,  # one segment per window: memory-horizon's "D = 128, the cut"
         "compile": True,
         "eval_episodes": 50,
     },
@@ -58,15 +65,15 @@ SIZES = {
 LR = 2e-3
 
 
-def _chance(k: int, n_pads: int) -> float:
-    """A guessed sequence: the first pad of n, each next one of the n - 1 others."""
-    return 1.0 / (n_pads * (n_pads - 1) ** (k - 1))
+def _chance(k: int) -> float:
+    """A guessed order: each next part one of those left."""
+    return 1.0 / math.factorial(k)
 
 
 def plan(size: dict, eval_seed: int, seeds=None) -> list:
     seeds = tuple(seeds) if seeds else size["seeds"]
     station = size["station"]
-    data = DataSpec("sequence-recall", dict(station), episodes=size["train_episodes"], seed=0)
+    data = DataSpec("assemble", dict(station), episodes=size["train_episodes"], seed=0)
     cells = []
     for arm in size["arms"]:
         for T in size["contexts"]:
@@ -88,11 +95,11 @@ def plan(size: dict, eval_seed: int, seeds=None) -> list:
                     Cell(
                         "context-scaling",
                         run,
-                        "sequence-recall",
+                        "assemble",
                         dict(station),
                         episodes=size["eval_episodes"],
                         seed=eval_seed,
-                        chance=_chance(station["k"], station["n_pads"]),
+                        chance=_chance(station["k"]),
                     )
                 )
     return cells
