@@ -266,26 +266,6 @@ pub unsafe fn gemm_nn_from(
     if isa() == Isa::Scalar {
         return false;
     }
-    let parts = split_parts(m, k, n);
-    if parts > 1 {
-        let job = Columns {
-            m,
-            k,
-            a,
-            b,
-            brs,
-            c,
-            crs,
-            alpha,
-            src,
-        };
-        // SAFETY: the caller's contract; the ranges are disjoint column blocks of C.
-        split_columns(n, parts, &|j0, j1| {
-            // SAFETY: as above.
-            unsafe { job.run(j0, j1) };
-        });
-        return true;
-    }
     let job = Columns {
         m,
         k,
@@ -297,6 +277,15 @@ pub unsafe fn gemm_nn_from(
         alpha,
         src,
     };
+    let parts = split_parts(m, k, n);
+    if parts > 1 {
+        // SAFETY: the caller's contract; the ranges are disjoint column blocks of C.
+        split_columns(n, parts, &|j0, j1| {
+            // SAFETY: as above.
+            unsafe { job.run(j0, j1) };
+        });
+        return true;
+    }
     // SAFETY: the caller's contract.
     unsafe { job.run(0, n) }
 }
