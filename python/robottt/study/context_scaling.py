@@ -19,15 +19,12 @@ from __future__ import annotations
 
 import math
 
+from robottt.study import perturbation
 from robottt.study.plan import Cell, DataSpec, Run
 
 #: perturbation's station with a third part, the cue and the wait acted through (a
 #: watched one did not learn in memory-horizon: docs/experiments/2026-12-studies.md).
-STATION = {
-    "k": 3,
-    "far_prob": 0.0,
-    "layout_seed": 2,
-}
+STATION = {**perturbation.STATION, "k": 3}
 #: The longest expert episode of the station (the 128 recorded: 261–288 steps, 273 on
 #: average): at the largest T every window holds a whole episode.
 WINDOW = 288
