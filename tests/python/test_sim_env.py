@@ -558,6 +558,34 @@ def test_reach_cued_cue_halo_lights_a_disc_during_the_cue_only():
             make("reach-cued", seed=0, render=False, cue_halo=bad)
 
 
+def test_assemble_cue_halo_lights_each_pair_in_its_color_during_the_cue_only():
+    from robottt.sim.tasks import PAIR_COLORS
+
+    kw = {"k": 3, "on_steps": 2, "off_steps": 1, "delay_steps": 2, "far_prob": 0.0}
+    frames = {}
+    for halo in (0.0, 0.07):
+        env = make("assemble", seed=0, cameras=("top",), image_size=32, cue_halo=halo, **kw)
+        env.reset(seed=5, options={"cue": [2, 0, 1]})
+        seq = [env.render()[0].astype(int)]
+        for _ in range(12):
+            env.step(yam.home_action())
+            seq.append(env.render()[0].astype(int))
+        env.close()
+        frames[halo] = seq
+    for n in range(3):  # pair n of the order is lit at steps 3n, 3n + 1 in PAIR_COLORS[n]
+        on, off = frames[0.07][3 * n], frames[0.0][3 * n]
+        disc = np.abs(on - off).sum(-1) > 30
+        assert disc.sum() >= 20  # two discs of several pixels each
+        hue = np.bincount(on[disc].argmax(-1), minlength=3).argmax()
+        assert hue == int(np.argmax(PAIR_COLORS[n][:3]))  # in the pair's color
+        np.testing.assert_array_equal(frames[0.07][3 * n + 2], frames[0.0][3 * n + 2])  # dark
+    for t in range(9, 13):  # after the cue: the same pixels with and without the halo
+        np.testing.assert_array_equal(frames[0.07][t], frames[0.0][t])
+    for bad in (-0.01, 0.25, True):
+        with pytest.raises(ValueError, match="cue_halo"):
+            make("assemble", seed=0, render=False, cue_halo=bad)
+
+
 def test_preroll_of_another_cue_is_shown_but_the_episode_is_judged_on_its_own():
     """``reset(options={"preroll_cue": c})``: the hand demonstrates c; after the pre-roll the
     robot is judged on the episode's own cue, and the touches are recorded in order."""

@@ -69,7 +69,9 @@ def parse_args(argv=None):
         "corners; docs/sim.md)",
     )
     p.add_argument(
-        "--cue-halo", type=float, help="reach-cued: radius (m) of the lit disc around the cued pad"
+        "--cue-halo",
+        type=float,
+        help="reach-cued, assemble: radius (m) of the lit disc around each object the cue lights",
     )
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)

@@ -48,6 +48,16 @@ SOCKET_TOL = 0.022
 HAND_HIDDEN = (0.0, 0.0, -0.5)
 
 
+def _halo_names(task: T.Task) -> dict:
+    """The halo geom of every object a cue may light, by ``(kind, index)``: the pads, the
+    parts and their sockets (not the handover spot)."""
+    names = {("pad", i): f"halo{i}" for i in range(task.n_pads)}
+    for i in range(task.n_parts):
+        names[("part", i)] = f"halo_part{i}"
+        names[("socket", i)] = f"halo_socket{i}"
+    return names
+
+
 def _objects_xml(task: T.Task) -> str:
     out = []
     for i in range(task.n_pads):
@@ -56,12 +66,12 @@ def _objects_xml(task: T.Task) -> str:
             f'size="{T.PAD_RADIUS} {T.PAD_HALF_H}" '
             f'pos="0 0 {T.PAD_HALF_H}" rgba="{" ".join(map(str, T.PAD_DARK))}"/>\n'
         )
-    halo = float(getattr(task, "cue_halo", 0.0))
-    for i in range(
-        task.n_pads if halo > 0 else 0
-    ):  # below the pad, invisible (alpha 0) unless cued
+    halo = float(task.cue_halo)
+    for name in (
+        _halo_names(task).values() if halo > 0 else ()
+    ):  # below its object, alpha 0 unless cued
         out.append(
-            f'    <geom name="halo{i}" class="prop" type="cylinder" size="{halo} 0.0005" '
+            f'    <geom name="{name}" class="prop" type="cylinder" size="{halo} 0.0005" '
             f'pos="0 0 0.0005" rgba="0 0 0 0"/>\n'
         )
     for i in range(task.n_sockets):
@@ -164,9 +174,9 @@ class StationEnv:
         self._site = {s: m.site(f"{s}_ee").id for s in yam.SIDES}
         self._pad_geom = [m.geom(f"pad{i}").id for i in range(task.n_pads)]
         self._halo_geom = (
-            [m.geom(f"halo{i}").id for i in range(task.n_pads)]
-            if getattr(task, "cue_halo", 0)
-            else []
+            {key: m.geom(name).id for key, name in _halo_names(task).items()}
+            if task.cue_halo > 0
+            else {}
         )
         self._socket_geom = [m.geom(f"socket{i}").id for i in range(task.n_sockets)]
         self._part_geom = [m.geom(f"part{i}").id for i in range(task.n_parts)]
@@ -241,8 +251,9 @@ class StationEnv:
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
         for i, gid in enumerate(self._pad_geom):
             self.model.geom_pos[gid, :2] = self.layout.pads[i]
-        for i, gid in enumerate(self._halo_geom):
-            self.model.geom_pos[gid, :2] = self.layout.pads[i]
+        where = {"pad": self.layout.pads, "part": self.layout.parts, "socket": self.layout.sockets}
+        for (kind, i), gid in self._halo_geom.items():  # a part's halo stays at its start
+            self.model.geom_pos[gid, :2] = where[kind][i]
         for i, gid in enumerate(self._socket_geom):
             self.model.geom_pos[gid, :2] = self.layout.sockets[i]
         self._place_parts()
@@ -303,7 +314,7 @@ class StationEnv:
         m = self.model
         for gid in self._pad_geom:
             m.geom_rgba[gid] = T.PAD_DARK
-        for gid in self._halo_geom:
+        for gid in self._halo_geom.values():
             m.geom_rgba[gid] = (0.0, 0.0, 0.0, 0.0)
         for gid in self._socket_geom:
             m.geom_rgba[gid] = T.SOCKET_COLOR
@@ -318,8 +329,8 @@ class StationEnv:
                     kind
                 ][i]
                 m.geom_rgba[gid] = rgba
-                if kind == "pad" and self._halo_geom:
-                    m.geom_rgba[self._halo_geom[i]] = T.HALO_LIT
+                if (kind, i) in self._halo_geom:
+                    m.geom_rgba[self._halo_geom[kind, i]] = rgba
 
     def _apply_ctrl(self, a: np.ndarray) -> None:
         for k, side in enumerate(yam.SIDES):

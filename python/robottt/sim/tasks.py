@@ -25,7 +25,6 @@ SOCKET_HALF = 0.028
 #: Colors (rgba).
 PAD_DARK = (0.30, 0.30, 0.32, 1.0)
 PAD_LIT = (1.00, 0.85, 0.10, 1.0)
-HALO_LIT = PAD_LIT
 PART_COLOR = (0.55, 0.55, 0.58, 1.0)
 SOCKET_COLOR = (0.18, 0.18, 0.20, 1.0)
 HANDOVER_COLOR = (0.70, 0.72, 0.80, 1.0)
@@ -114,6 +113,17 @@ class Task:
     layout_seed = None
     hold_until_go = False
     observe_until_go = False
+    #: Radius (m) of the disc lit around every object the cue lights (0: none).
+    cue_halo = 0.0
+
+    def _set_cue_halo(self, cue_halo) -> None:
+        if (
+            isinstance(cue_halo, bool)
+            or not isinstance(cue_halo, (int, float))
+            or not 0 <= cue_halo <= 0.2
+        ):
+            raise ValueError(f"cue_halo must be a radius in [0, 0.2] m, got {cue_halo!r}")
+        self.cue_halo = float(cue_halo)
 
     def sample(
         self, layout_rng: np.random.Generator, cue_rng: np.random.Generator, cue=None
@@ -227,13 +237,7 @@ class ReachCued(Task):
                 )
             pad_slots = tuple(int(v) for v in slots)
         self.pad_slots = pad_slots
-        if (
-            isinstance(cue_halo, bool)
-            or not isinstance(cue_halo, (int, float))
-            or not 0 <= cue_halo <= 0.2
-        ):
-            raise ValueError(f"cue_halo must be a radius in [0, 0.2] m, got {cue_halo!r}")
-        self.cue_halo = float(cue_halo)
+        self._set_cue_halo(cue_halo)
         self.n_pads = int(n_targets)
         self.cue_steps, self.delay_steps, self.act_steps = (
             int(cue_steps),
@@ -371,6 +375,8 @@ class Assemble(Task):
     ``layout_seed`` (a fixed station: the parts, sockets and handover legs of that seed in
     every episode, only the order follows the episode seed), ``hold_until_go`` (the
     interlock, default True) and ``observe_until_go`` are those of :class:`ReachCued`.
+    ``cue_halo`` (m, default 0) lights a disc of the pair's color under the part and under
+    its socket while they are lit: one part is a pixel or two of a 32 × 32 top camera.
     """
 
     name = "assemble"
@@ -388,8 +394,10 @@ class Assemble(Task):
         layout_seed=None,
         hold_until_go: bool = True,
         observe_until_go: bool = False,
+        cue_halo: float = 0.0,
     ) -> None:
         self._station_options(layout_seed, hold_until_go, observe_until_go)
+        self._set_cue_halo(cue_halo)
         if not 1 <= int(k) <= MAX_PARTS:
             raise ValueError(f"k must be in [1, {MAX_PARTS}], got {k}")
         if int(on_steps) < 1 or int(off_steps) < 0 or int(delay_steps) < 1:
