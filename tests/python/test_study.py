@@ -113,6 +113,19 @@ def check_step_loss(cache, tmp_path, capsys):
     assert cue + parent["setting"]["delay"] in doc["edges"]
     assert png.stat().st_size > 1000 and "steps [" in capsys.readouterr().out
     assert step_loss.main([str(tmp_path)]) == 2  # not a run directory: said, nothing written
+    # The study moved (a clone elsewhere): run.json's paths are found again by name.
+    moved, away = tmp_path / "elsewhere" / "cache", cache.with_name("cache-away")
+    shutil.copytree(cache, moved)
+    cache.rename(away)
+    try:
+        js2 = tmp_path / "moved.json"
+        assert step_loss.main([str(moved / child.name), "--json", str(js2)]) == 0
+        assert json.loads(js2.read_text())["ranges"] == doc["ranges"]
+        shutil.rmtree(moved / read_run(moved / child.name)["train_args"]["data"].split("/")[-1])
+        assert step_loss.main([str(moved / child.name)]) == 2  # its data gone: said
+        assert "not here nor beside the run" in capsys.readouterr().err
+    finally:
+        away.rename(cache)
 
 
 def check_memory_span(out):

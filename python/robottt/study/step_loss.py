@@ -5,9 +5,11 @@ each step, forward only, on the batches the run's first optimizer steps drew.
         [--plot PATH] [--json PATH]
 
 ``RUN`` is a run directory of a study's cache or store (its ``run.json`` names the data and
-the recipe; the data set must be in the cache). The checkpoint scored is ``--init`` (default:
-the run's own ``init``, its parent, so the figures are what the run's first step saw; a
-run with no parent needs ``--init``). The batches are drawn as the run drew them (its seed,
+the recipe; the data set must be in the cache; paths it recorded on the machine that
+trained the run are looked up again by name beside ``RUN`` and in its study's cache, for a
+study cloned or moved elsewhere). The checkpoint scored is ``--init`` (default: the run's
+own ``init``, its parent, so the figures are what the run's first step saw; a run with no
+parent needs ``--init``). The batches are drawn as the run drew them (its seed,
 its sampler, its τ and noise): the first batch's mean is the first logged loss (within a
 fraction of a percent; tests/python/test_study.py). The steps are cut at ``--edges``
 (default, for a memory-horizon run: the cue, the part of the wait its parent's delay
@@ -26,6 +28,29 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 
+def relocated(recorded: str, run_dir: Path) -> Path:
+    """``recorded`` (a data set, or a file of a run, as ``run.json`` names them) if it exists;
+    else the same ``data-*`` or ``run-*`` entry beside ``run_dir`` or in its study's cache."""
+    path = Path(recorded)
+    if path.exists():
+        return path
+    parts = path.parts
+    at = max((i for i, q in enumerate(parts) if q.startswith(("data-", "run-"))), default=None)
+    if at is not None:
+        for base in (run_dir.parent, run_dir.parent.parent / "cache"):
+            if (base / Path(*parts[at:])).exists() or (base / parts[at]).is_dir():
+                return base / Path(*parts[at:])
+    raise ValueError(f"{run_dir}/run.json names {recorded}, which is not here nor beside the run")
+
+
+def _recorded_init(run_dir: Path, init: Optional[str]) -> Optional[Path]:
+    """The checkpoint to score: ``init``, or the run's own parent found again here."""
+    if init is not None:
+        return Path(init)
+    rec = json.loads((run_dir / "run.json").read_text())["train_args"].get("init")
+    return None if rec is None else relocated(rec, run_dir)
+
+
 def per_step_loss(run_dir: Path, init: Optional[str] = None, batches: int = 1) -> tuple:
     """``(loss, n)``, each ``[batches, T]``: the mean loss at each step of ``init`` (default:
     the run's ``init``) on ``run_dir``'s first ``batches`` training batches, and how many
@@ -41,10 +66,10 @@ def per_step_loss(run_dir: Path, init: Optional[str] = None, batches: int = 1) -
 
     meta = json.loads((run_dir / "run.json").read_text())
     targs = dict(meta["train_args"])
-    ckpt = init or targs.get("init")
+    ckpt = _recorded_init(run_dir, init)
     if ckpt is None:
         raise ValueError(f"{run_dir} has no parent: name the checkpoint to score with --init")
-    ckpt = Path(ckpt)
+    targs["data"] = str(relocated(targs["data"], run_dir))
     if not ckpt.exists() and (ckpt.parent / "model.safetensors").exists():
         ckpt = ckpt.parent / "model.safetensors"  # a parent's ckpt.pt is not stored; its export is
     targs["init"] = str(ckpt)
@@ -89,7 +114,8 @@ def default_edges(run_dir: Path, init: Optional[str], T: int) -> List[int]:
         return sorted({T * k // 4 for k in range(1, 4)})
     cue = STATION["cue_steps"]
     edges = [cue, cue + int(delay)]
-    parent = Path(init or meta["train_args"].get("init") or "").parent / "run.json"
+    scored = _recorded_init(run_dir, init)
+    parent = (scored.parent if scored is not None else run_dir / "none") / "run.json"
     if parent.is_file():
         parent_delay = json.loads(parent.read_text()).get("setting", {}).get("delay")
         if parent_delay is not None and parent_delay < delay:
@@ -138,9 +164,9 @@ def _title(run_dir: Path, init: Optional[str]) -> str:
         meta = json.loads((d / "run.json").read_text()) if (d / "run.json").is_file() else None
         return f"{meta['arm']} {json.dumps(meta['setting'])}" if meta else str(d)
 
-    meta = json.loads((run_dir / "run.json").read_text())
-    scored = Path(init or meta["train_args"].get("init") or "").parent
-    return f"{name(scored)} on the first batch of {name(run_dir)} ({run_dir.name})"
+    scored = _recorded_init(run_dir, init)
+    what = name(scored.parent) if scored is not None else "?"
+    return f"{what} on the first batch of {name(run_dir)} ({run_dir.name})"
 
 
 def main(argv: Optional[list] = None) -> int:
