@@ -3,7 +3,7 @@
 
 assemble with k = 3 at a fixed station (perturbation's: the parts and sockets of
 ``layout_seed`` 2 on each arm's own side, no handover; only the order follows the
-episode seed), the cue and the wait acted through, each lit pair with a 7 cm disc of its
+episode seed), the cue and the wait acted through, each lit pair with a 12 cm disc of its
 color under the part and the socket (``cue_halo``). The scene shows which parts are in,
 not which comes next: that is in the cue, 33 steps long at the start, so a policy that
 has lost it guesses among the parts left (1/6 for the whole order). T is the length over
@@ -25,8 +25,8 @@ from robottt.study.plan import Cell, DataSpec, Run
 
 #: perturbation's station with a third part, the cue and the wait acted through (a
 #: watched one did not learn in memory-horizon: docs/experiments/2026-12-studies.md), and
-#: the cue's pairs lit with a 7 cm disc each: without it no pilot followed the cue.
-STATION = {**perturbation.STATION, "k": 3, "cue_halo": 0.07}
+#: the cue's pairs lit with a 12 cm disc each (without one, or with 7 cm, no pilot followed it).
+STATION = {**perturbation.STATION, "k": 3, "cue_halo": 0.12}
 #: The longest expert episode of the station (the 128 recorded: 261–288 steps, 273 on
 #: average): at the largest T every window holds a whole episode.
 WINDOW = 288
