@@ -179,7 +179,8 @@ def test_resume_continues_identically(tmp_path):
     train(_cfg(tmp_path / "full"))
     first = train(_cfg(tmp_path / "cut", stop_after=2))
     assert first["step"] == 2
-    assert load_checkpoint(tmp_path / "cut" / "ckpt.pt")["step"] == 2
+    ck = load_checkpoint(tmp_path / "cut" / "ckpt.pt")
+    assert ck["step"] == 2 and 0 < ck["elapsed_s"] <= first["seconds"]
     with pytest.raises(ValueError, match="segment: checkpoint 4, now 2"):
         train(_cfg(tmp_path / "cut", resume=True, segment=2))
     second = train(_cfg(tmp_path / "cut", resume=True))
@@ -191,6 +192,10 @@ def test_resume_continues_identically(tmp_path):
     la = [r["loss"] for r in read_jsonl(tmp_path / "full" / "metrics.jsonl")]
     lb = [r["loss"] for r in read_jsonl(tmp_path / "cut" / "metrics.jsonl")]
     assert len(la) == 4 and la == lb
+    # the training time counts on across the resume
+    elapsed = [r["elapsed_s"] for r in read_jsonl(tmp_path / "cut" / "metrics.jsonl")]
+    assert elapsed == sorted(elapsed) and elapsed[2] > ck["elapsed_s"]
+    assert second["seconds"] >= elapsed[-1]
 
 
 @pytest.mark.slow

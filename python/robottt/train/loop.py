@@ -265,6 +265,8 @@ class _Run:
     data_rng: np.random.Generator
     forcing_gen: torch.Generator
     step: int
+    #: Training seconds before this process, summed over the processes that resumed it.
+    elapsed_s: float = 0.0
 
     def payload(self, cfg: TrainConfig) -> dict:
         """The resumable checkpoint (docs/training.md, "Outputs")."""
@@ -272,6 +274,7 @@ class _Run:
             "model": {k: v.detach().cpu() for k, v in self.policy.state_dict().items()},
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
+            "elapsed_s": self.elapsed_s,
             "config": self.policy_cfg.to_dict(),
             "normalization": self.normalization,
             "camera_names": list(self.episodes[0].camera_names),
@@ -394,6 +397,7 @@ def _start_run(cfg: TrainConfig, info, resume, PolicyConfig, RoboTTTPolicy) -> _
         policy.load_state_dict(resume["model"])
         run.optimizer.load_state_dict(resume["optimizer"])
         run.step = int(resume["step"])
+        run.elapsed_s = float(resume.get("elapsed_s", 0.0))  # older checkpoints: not kept
         run.data_rng.bit_generator.state = resume["rng"]["data"]
         run.forcing_gen.set_state(resume["rng"]["forcing"])
         torch.set_rng_state(resume["rng"]["torch"])
@@ -505,16 +509,18 @@ def _train(cfg: TrainConfig, info, PolicyConfig, RoboTTTPolicy, tokenize) -> dic
 
         bar = tqdm(total=cfg.steps, initial=run.step, desc="train", dynamic_ncols=True)
 
-    t_start = time.perf_counter()
-    t_last, last_loss, summary_val = t_start, float("nan"), None
+    # Seconds count on from the checkpoint's: a resumed run reports its whole training time.
+    t_start = time.perf_counter() - run.elapsed_s
+    t_last, last_loss, summary_val = time.perf_counter(), float("nan"), None
     while run.step < end:
         rec = _optimizer_step(run, cfg, info, tokenize, rows, autocast)
         last_loss = rec["loss"]
         now = time.perf_counter()
         sps = 1.0 / max(1e-9, now - t_last)
         t_last = now
+        run.elapsed_s = now - t_start
         if info.is_main:
-            metrics.write({"step": run.step, **rec, "steps_per_s": sps, "elapsed_s": now - t_start})
+            metrics.write({"step": run.step, **rec, "steps_per_s": sps, "elapsed_s": run.elapsed_s})
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(
