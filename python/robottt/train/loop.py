@@ -265,7 +265,7 @@ class _Run:
     data_rng: np.random.Generator
     forcing_gen: torch.Generator
     step: int
-    #: Training seconds before this process, summed over the processes that resumed it.
+    #: Training seconds so far, summed over every process that ran it (kept in the checkpoint).
     elapsed_s: float = 0.0
 
     def payload(self, cfg: TrainConfig) -> dict:
