@@ -185,6 +185,12 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
         assert "Reinstalled (" in table
         for r in doc["records"]:
             assert f"({r['reinstalled_count']}/{r['removals']};" in table
+    if name == "context-scaling":  # stages, and the first part by the cue's first part
+        assert "Stages completed (" in table
+        for r in doc["records"]:
+            first = r["first_right_by_part"].values()
+            assert sum(v["episodes"] for v in first) == r["episodes"]
+            assert sum(v["right"] for v in first) == round(r["at_least"][0] * r["episodes"])
     # A rerun trains and evaluates nothing: the same records from the cache.
     capsys.readouterr()
     assert (

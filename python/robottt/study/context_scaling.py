@@ -22,6 +22,7 @@ import math
 
 from robottt.study import perturbation
 from robottt.study.plan import Cell, DataSpec, Run
+from robottt.study.report import grid
 
 #: perturbation's station with a third part, the cue and the wait acted through (a
 #: watched one did not learn in memory-horizon: docs/experiments/2026-12-studies.md), and
@@ -105,14 +106,43 @@ def plan(size: dict, eval_seed: int, seeds=None) -> list:
 
 
 def cell_fields(cell: Cell, res: dict) -> dict:
-    """Stages completed (the mean, and the fraction of episodes with at least s stages)."""
+    """Stages completed (the mean, and the fraction of episodes with at least s stages), and
+    the first stage by the cue's first part: a policy that prefers a part without the cue
+    is right whenever the cue happens to start with it (docs/studies.md, context-scaling)."""
     rows = res["per_episode"]
     k = cell.task_kwargs["k"]
     n = max(len(rows), 1)
+    first: dict = {}
+    for r in rows:
+        f = first.setdefault(int(r["cue"][0]), {"right": 0, "episodes": 0})
+        f["episodes"] += 1
+        f["right"] += int(r["stages_completed"] >= 1)
     return {
         "stages_completed_mean": sum(r["stages_completed"] for r in rows) / n,
         "stage_fraction": sum(r["stages_completed"] for r in rows) / (n * k),
         "at_least": [
             sum(1 for r in rows if r["stages_completed"] >= s) / n for s in range(1, k + 1)
         ],
+        "first_right_by_part": {str(p): first[p] for p in sorted(first)},
     }
+
+
+def extra_markdown(records: list) -> str:
+    """Stages per cell: the mean, the share of episodes with at least 1, 2, ... stages, and
+    the first part right by which part the cue starts with."""
+
+    def fmt(r: dict) -> str:
+        at_least = "/".join(f"{100 * a:.0f}" for a in r["at_least"])
+        first = ", ".join(
+            f"{p}: {v['right']}/{v['episodes']}" for p, v in r["first_right_by_part"].items()
+        )
+        return f"{r['stages_completed_mean']:.2f}; ≥ s stages {at_least}%; first {first}"
+
+    return "\n".join(
+        [
+            "Stages completed (the mean; the share of episodes with at least 1, 2, ... stages; "
+            "the first part placed right, by the cue's first part: right/episodes):",
+            "",
+            *grid(records, "context", fmt),
+        ]
+    )

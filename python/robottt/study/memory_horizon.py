@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 
 from robottt.study.plan import Cell, DataSpec, Run
+from robottt.study.report import grid
 
 #: The cue and the wait are acted through (the interlock holds the arms; the expert's "hold"
 #: is the target): with them watched, the D = 8 stage did not learn the cue
@@ -150,26 +151,15 @@ def cell_fields(cell: Cell, res: dict) -> dict:
 
 def extra_markdown(records: list) -> str:
     """Success per cue (cues 0-3) and the rate of episodes that touch any pad, per cell."""
-    xs = sorted({r["setting"]["delay"] for r in records})
-    lines = [
-        "Per cue (cue: successes/episodes) and the share of episodes that touch any pad:",
-        "",
-        "| arm | seed | " + " | ".join(f"delay = {d}" for d in xs) + " |",
-        "|" + "---|" * (len(xs) + 2),
-    ]
-    rows = {}
-    for r in records:
-        rows.setdefault((r["arm"], r["train_seed"]), {})[r["setting"]["delay"]] = r
-    for (arm, seed), by_d in rows.items():
-        cells = []
-        for d in xs:
-            r = by_d.get(d)
-            if r is None:
-                cells.append("—")
-                continue
-            cues = ", ".join(
-                f"{c}: {v['successes']}/{v['episodes']}" for c, v in r["per_cue"].items()
-            )
-            cells.append(f"{cues}; touched {100 * r['touched_any']:.0f}%")
-        lines.append(f"| `{arm}` | {seed} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+
+    def fmt(r: dict) -> str:
+        cues = ", ".join(f"{c}: {v['successes']}/{v['episodes']}" for c, v in r["per_cue"].items())
+        return f"{cues}; touched {100 * r['touched_any']:.0f}%"
+
+    return "\n".join(
+        [
+            "Per cue (cue: successes/episodes) and the share of episodes that touch any pad:",
+            "",
+            *grid(records, "delay", fmt),
+        ]
+    )

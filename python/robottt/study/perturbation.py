@@ -12,6 +12,7 @@ fraction of those episodes where the removed part is back in its socket at the e
 from __future__ import annotations
 
 from robottt.study.plan import Cell, DataSpec, Run, wilson
+from robottt.study.report import grid
 
 #: The cue and the wait acted through, as in memory-horizon.
 STATION = {
@@ -106,28 +107,19 @@ def cell_fields(cell: Cell, res: dict) -> dict:
 def extra_markdown(records: list) -> str:
     """``reinstalled`` per cell: the removed part back in its socket at the end, of the
     episodes with a removal (the study's measure; the table above is the whole task)."""
-    xs = sorted({r["setting"]["perturb"] for r in records})
-    lines = [
-        "Reinstalled (episodes whose removed part is back in its socket at the end / "
-        "episodes with a removal; 95% Wilson interval):",
-        "",
-        "| arm | seed | " + " | ".join(f"perturb = {p}" for p in xs) + " |",
-        "|" + "---|" * (len(xs) + 2),
-    ]
-    rows: dict = {}
-    for r in records:
-        rows.setdefault((r["arm"], r["train_seed"]), {})[r["setting"]["perturb"]] = r
-    for (arm, seed), by_p in rows.items():
-        cells = []
-        for p in xs:
-            r = by_p.get(p)
-            if r is None:
-                cells.append("—")
-                continue
-            lo, hi = r["reinstalled_ci95"]
-            cells.append(
-                f"{100 * r['reinstalled']:.0f}% ({r['reinstalled_count']}/{r['removals']}; "
-                f"{100 * lo:.0f}–{100 * hi:.0f})"
-            )
-        lines.append(f"| `{arm}` | {seed} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+
+    def fmt(r: dict) -> str:
+        lo, hi = r["reinstalled_ci95"]
+        return (
+            f"{100 * r['reinstalled']:.0f}% ({r['reinstalled_count']}/{r['removals']}; "
+            f"{100 * lo:.0f}–{100 * hi:.0f})"
+        )
+
+    return "\n".join(
+        [
+            "Reinstalled (episodes whose removed part is back in its socket at the end / "
+            "episodes with a removal; 95% Wilson interval):",
+            "",
+            *grid(records, "perturb", fmt),
+        ]
+    )

@@ -49,9 +49,7 @@ def record_of(
     return rec
 
 
-def _fmt(rec: Optional[dict]) -> str:
-    if rec is None:
-        return "—"
+def _fmt(rec: dict) -> str:
     lo, hi = rec["ci95"]
     return (
         f"{100 * rec['success_rate']:.0f}% ({rec['successes']}/{rec['episodes']}; "
@@ -64,8 +62,9 @@ def x_of(rec: dict, x: str):
     return rec[x] if x in rec else rec["setting"][x]
 
 
-def markdown_table(records: Sequence[dict], x: str) -> str:
-    """Rows: arm (and train seed), columns: the setting ``x``; each cell success (k/n; CI)."""
+def grid(records: Sequence[dict], x: str, fmt: Callable[[dict], str]) -> List[str]:
+    """A markdown table's lines: rows arm (and train seed), columns the setting ``x``, each
+    cell ``fmt(record)`` ("—" where a cell has no record)."""
     xs = sorted({x_of(r, x) for r in records})
     rows: Dict[tuple, Dict] = {}
     for r in records:
@@ -73,7 +72,14 @@ def markdown_table(records: Sequence[dict], x: str) -> str:
     head = "| arm | seed | " + " | ".join(f"{x} = {v}" for v in xs) + " |"
     lines = [head, "|" + "---|" * (len(xs) + 2)]
     for (arm, seed), by_x in rows.items():
-        lines.append(f"| `{arm}` | {seed} | " + " | ".join(_fmt(by_x.get(v)) for v in xs) + " |")
+        cells = [fmt(by_x[v]) if v in by_x else "—" for v in xs]
+        lines.append(f"| `{arm}` | {seed} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def markdown_table(records: Sequence[dict], x: str) -> str:
+    """Rows: arm (and train seed), columns: the setting ``x``; each cell success (k/n; CI)."""
+    lines = grid(records, x, _fmt)
     chance = sorted({r["chance"] for r in records})
     lines.append("")
     lines.append(
