@@ -276,6 +276,7 @@ pub unsafe fn gemm_nn_from(
         crs,
         alpha,
         src,
+        then: None,
     };
     let parts = split_parts(m, k, n);
     if parts > 1 {
@@ -328,6 +329,9 @@ struct Columns {
     crs: isize,
     alpha: f32,
     src: Option<(*const f32, isize)>,
+    /// The B read after this one (a packed matrix's next column panel: its first row, row
+    /// stride and columns), for the kernel to prefetch while it finishes this one.
+    then: Option<(*const f32, isize, usize)>,
 }
 
 // SAFETY: the threads only read A, B and S and write disjoint column blocks of C
@@ -363,6 +367,7 @@ impl Columns {
                 add: src.is_some(),
                 src: sp,
                 srs,
+                then: self.then,
             };
             match isa() {
                 // SAFETY: the feature is present (isa() checked it); the caller's contract
@@ -405,11 +410,21 @@ impl PackedColumns<'_> {
     /// borrow overlapping neither A nor the panels; `j1 ≤ n`.
     unsafe fn run(&self, j0: usize, j1: usize) {
         let p = self.packed;
-        for &(pj, w, off) in &p.panels {
+        for (q, &(pj, w, off)) in p.panels.iter().enumerate() {
             let (lo, hi) = (j0.max(pj), j1.min(pj + (p.n - pj).min(PANEL)));
             if lo >= hi {
                 continue;
             }
+            // The next panel, if this range reads it: its first k block is prefetched.
+            let then = p
+                .panels
+                .get(q + 1)
+                .filter(|n| n.0 < j1)
+                .map(|&(nj, nw, noff)| {
+                    // SAFETY: `noff` is that panel's start inside `data`.
+                    let ptr = unsafe { p.data.as_ptr().add(noff) };
+                    (ptr, nw as isize, (j1 - nj).min(nw))
+                });
             // SAFETY: the panel holds k rows of w ≥ hi − pj floats; columns lo..hi of C
             // lie inside the caller's `c`.
             let done = unsafe {
@@ -424,6 +439,7 @@ impl PackedColumns<'_> {
                     crs: self.crs,
                     alpha: self.alpha,
                     src: self.add.then_some((c as *const f32, self.crs)),
+                    then,
                 }
                 .run(0, hi - lo)
             };
@@ -663,6 +679,8 @@ struct Gemm {
     add: bool,
     src: *const f32,
     srs: isize,
+    /// The B read next: first row, row stride, columns (see `Columns::then`).
+    then: Option<(*const f32, isize, usize)>,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -680,14 +698,11 @@ mod x86 {
     /// 4 broadcasts per 24 FMAs (the shape of faer's own f32 microkernel).
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn gemm_avx512(m: usize, n: usize, g: &Gemm) {
-        // Row tiles of 4 × 96 columns, or of 7 × 48 when that wastes fewer rows (m = 21,
-        // the head's tokens, is 3 tiles of 7 but 5¼ of 4).
-        let waste = |r: usize| (m.div_ceil(r) * r - m) as f64 / (m.div_ceil(r) * r) as f64;
-        let tall = waste(7) < waste(4);
-        let (rmax, width) = if tall { (7, 48) } else { (4, 96) };
+        const WIDTH: usize = 96;
+        let tiles = m.div_ceil(4);
         let mut j = 0;
         while j < n {
-            let nc = (n - j).min(width);
+            let nc = (n - j).min(WIDTH);
             let mut masks = [0u16; 6];
             for (v, mk) in masks.iter_mut().enumerate() {
                 *mk = lane_mask16(nc.saturating_sub(16 * v));
@@ -712,9 +727,34 @@ mod x86 {
                         ..*g
                     }
                 };
+                // The k block read next (this panel's next, the next 96 columns' first, or
+                // the next packed panel's first) is prefetched over this block's row tiles,
+                // a few lines each k step: weights that come from L3 or memory (the head's
+                // do, every evaluation) then stream in while this block, in L1, is computed
+                // on; without it the 21-row products ran at a third of their in-cache speed
+                // (docs/benchmarks.md, "Prefetching the weights").
+                let next = if kb + KC < g.k {
+                    let rows = (g.k - kb - KC).min(KC);
+                    Some((
+                        g.b.wrapping_offset((kb + KC) as isize * g.brs)
+                            .wrapping_add(j),
+                        g.brs,
+                        rows,
+                        nc,
+                    ))
+                } else if j + WIDTH < n {
+                    let cols = (n - j - WIDTH).min(WIDTH);
+                    Some((g.b.wrapping_add(j + WIDTH), g.brs, g.k.min(KC), cols))
+                } else {
+                    g.then
+                        .map(|(b, rs, cols)| (b, rs, g.k.min(KC), cols.min(WIDTH)))
+                };
                 let mut i = 0;
                 while i < m {
-                    let mr = (m - i).min(rmax);
+                    let mr = (m - i).min(4);
+                    let ahead = next.map_or(Ahead::NONE, |(base, rs, rows, cols)| {
+                        Ahead::share(base, rs, rows, cols, i / 4, tiles, blk.k)
+                    });
                     // SAFETY: (i, j) is inside C; the tile reads rows i..i+mr, columns
                     // kb..kb+KC of A and rows kb..kb+KC, columns j..j+nc of B (masked beyond
                     // nc), all inside the caller's operands.
@@ -730,30 +770,17 @@ mod x86 {
                         macro_rules! by_rows {
                             ($v:literal) => {
                                 match mr {
-                                    7 => tile512::<7, $v>(&blk, a, b, c, sp, &masks),
-                                    6 => tile512::<6, $v>(&blk, a, b, c, sp, &masks),
-                                    5 => tile512::<5, $v>(&blk, a, b, c, sp, &masks),
-                                    4 => tile512::<4, $v>(&blk, a, b, c, sp, &masks),
-                                    3 => tile512::<3, $v>(&blk, a, b, c, sp, &masks),
-                                    2 => tile512::<2, $v>(&blk, a, b, c, sp, &masks),
-                                    _ => tile512::<1, $v>(&blk, a, b, c, sp, &masks),
-                                }
-                            };
-                        }
-                        macro_rules! by_rows_short {
-                            ($v:literal) => {
-                                match mr {
-                                    4 => tile512::<4, $v>(&blk, a, b, c, sp, &masks),
-                                    3 => tile512::<3, $v>(&blk, a, b, c, sp, &masks),
-                                    2 => tile512::<2, $v>(&blk, a, b, c, sp, &masks),
-                                    _ => tile512::<1, $v>(&blk, a, b, c, sp, &masks),
+                                    4 => tile512::<4, $v>(&blk, a, b, c, sp, &masks, ahead),
+                                    3 => tile512::<3, $v>(&blk, a, b, c, sp, &masks, ahead),
+                                    2 => tile512::<2, $v>(&blk, a, b, c, sp, &masks, ahead),
+                                    _ => tile512::<1, $v>(&blk, a, b, c, sp, &masks, ahead),
                                 }
                             };
                         }
                         match nv {
-                            6 => by_rows_short!(6),
-                            5 => by_rows_short!(5),
-                            4 => by_rows_short!(4),
+                            6 => by_rows!(6),
+                            5 => by_rows!(5),
+                            4 => by_rows!(4),
                             3 => by_rows!(3),
                             2 => by_rows!(2),
                             _ => by_rows!(1),
@@ -763,7 +790,71 @@ mod x86 {
                 }
                 kb += KC;
             }
-            j += width;
+            j += WIDTH;
+        }
+    }
+
+    /// Lines of the next block of B for one row tile to prefetch, `per` each k step.
+    #[derive(Clone, Copy)]
+    struct Ahead {
+        row: *const f32,
+        rs: isize,
+        lpr: usize,
+        col: usize,
+        left: usize,
+        per: usize,
+    }
+
+    impl Ahead {
+        const NONE: Self = Self {
+            row: std::ptr::null(),
+            rs: 0,
+            lpr: 1,
+            col: 0,
+            left: 0,
+            per: 0,
+        };
+
+        /// Row tile `tile`'s share (of `tiles`) of the 64-byte lines of a block of `rows`
+        /// rows × `cols` floats from `base`, rows `rs` floats apart, over `steps` k steps.
+        fn share(
+            base: *const f32,
+            rs: isize,
+            rows: usize,
+            cols: usize,
+            tile: usize,
+            tiles: usize,
+            steps: usize,
+        ) -> Self {
+            let lpr = cols.div_ceil(16).max(1);
+            let lines = rows * lpr;
+            let each = lines.div_ceil(tiles);
+            let (l0, l1) = ((tile * each).min(lines), ((tile + 1) * each).min(lines));
+            Self {
+                row: base.wrapping_offset((l0 / lpr) as isize * rs),
+                rs,
+                lpr,
+                col: l0 % lpr,
+                left: l1 - l0,
+                per: (l1 - l0).div_ceil(steps.max(1)),
+            }
+        }
+
+        /// Prefetch this k step's lines (a hint: the addresses need not be valid).
+        #[inline(always)]
+        fn touch(&mut self) {
+            for _ in 0..self.per.min(self.left) {
+                // SAFETY: a prefetch never faults and reads nothing into the program.
+                unsafe {
+                    _mm_prefetch::<_MM_HINT_T0>(self.row.wrapping_add(16 * self.col) as *const i8)
+                };
+                self.left -= 1;
+                self.col += 1;
+                if self.col == self.lpr {
+                    self.col = 0;
+                    self.row = self.row.wrapping_offset(self.rs);
+                }
+            }
         }
     }
 
@@ -786,13 +877,16 @@ mod x86 {
         c: *mut f32,
         src: *const f32,
         masks: &[__mmask16; 6],
+        pf: Ahead,
     ) {
         let mut acc = [[_mm512_setzero_ps(); V]; R];
         let (ars, acs) = (g.a.rs, g.a.cs);
+        let mut pf = pf;
         // SAFETY (whole body): addresses stay within the caller's operands; masked lanes
         // are neither read nor written.
         unsafe {
             for p in 0..g.k {
+                pf.touch();
                 let bp = b.offset(p as isize * g.brs);
                 let mut bv = [_mm512_setzero_ps(); V];
                 for v in 0..V {
@@ -1085,6 +1179,8 @@ mod tests {
             (21, 64, 64),
             (13, 33, 17),
             (6, 48, 3),
+            // Several k blocks and 96-column panels: the prefetch of the block read next.
+            (21, 200, 150),
         ] {
             let a: Vec<f32> = (0..m * k)
                 .map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.1)
@@ -1160,7 +1256,7 @@ mod tests {
             return;
         }
         // k = 150 spans three k blocks; S is neither zero nor C.
-        for &(m, n, k) in &[(21, 70, 150), (5, 16, 3)] {
+        for &(m, n, k) in &[(21, 70, 150), (5, 16, 3), (9, 250, 130)] {
             let a: Vec<f32> = (0..m * k)
                 .map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.05)
                 .collect();
@@ -1279,6 +1375,7 @@ mod tests {
                 crs: n as isize,
                 alpha: 0.5,
                 src,
+                then: None,
             };
             // SAFETY: shapes and strides match the buffers.
             unsafe { job.run(0, n) };
