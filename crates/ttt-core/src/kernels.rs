@@ -276,6 +276,7 @@ pub unsafe fn gemm_nn_from(
         crs,
         alpha,
         src,
+        stream: false,
         then: None,
     };
     let parts = split_parts(m, k, n);
@@ -329,8 +330,11 @@ struct Columns {
     crs: isize,
     alpha: f32,
     src: Option<(*const f32, isize)>,
+    /// Whether B is a packed matrix's panel (weights, read from L3 or memory at each use):
+    /// the kernel then prefetches the k block it reads next.
+    stream: bool,
     /// The B read after this one (a packed matrix's next column panel: its first row, row
-    /// stride and columns), for the kernel to prefetch while it finishes this one.
+    /// stride and columns), prefetched while this one is finished.
     then: Option<(*const f32, isize, usize)>,
 }
 
@@ -367,6 +371,7 @@ impl Columns {
                 add: src.is_some(),
                 src: sp,
                 srs,
+                stream: self.stream,
                 then: self.then,
             };
             match isa() {
@@ -439,6 +444,7 @@ impl PackedColumns<'_> {
                     crs: self.crs,
                     alpha: self.alpha,
                     src: self.add.then_some((c as *const f32, self.crs)),
+                    stream: true,
                     then,
                 }
                 .run(0, hi - lo)
@@ -679,7 +685,8 @@ struct Gemm {
     add: bool,
     src: *const f32,
     srs: isize,
-    /// The B read next: first row, row stride, columns (see `Columns::then`).
+    /// See `Columns::stream` and `Columns::then`.
+    stream: bool,
     then: Option<(*const f32, isize, usize)>,
 }
 
@@ -698,11 +705,16 @@ mod x86 {
     /// 4 broadcasts per 24 FMAs (the shape of faer's own f32 microkernel).
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn gemm_avx512(m: usize, n: usize, g: &Gemm) {
-        const WIDTH: usize = 96;
-        let tiles = m.div_ceil(4);
+        // Row tiles of 4 × 96 columns, or, for a B in cache, of 7 × 48 when that wastes
+        // fewer rows (m = 21, the head's tokens, is 3 tiles of 7 but 5¼ of 4). A streamed
+        // B (weights) keeps whole 96-column rows: half-rows defeated the prefetch.
+        let waste = |r: usize| (m.div_ceil(r) * r - m) as f64 / (m.div_ceil(r) * r) as f64;
+        let tall = !g.stream && waste(7) < waste(4);
+        let (rmax, width) = if tall { (7, 48) } else { (4, 96) };
+        let tiles = m.div_ceil(rmax);
         let mut j = 0;
         while j < n {
-            let nc = (n - j).min(WIDTH);
+            let nc = (n - j).min(width);
             let mut masks = [0u16; 6];
             for (v, mk) in masks.iter_mut().enumerate() {
                 *mk = lane_mask16(nc.saturating_sub(16 * v));
@@ -727,34 +739,33 @@ mod x86 {
                         ..*g
                     }
                 };
-                // The k block read next (this panel's next, the next 96 columns' first, or
-                // the next packed panel's first) is prefetched over this block's row tiles,
-                // a few lines each k step: weights that come from L3 or memory (the head's
-                // do, every evaluation) then stream in while this block, in L1, is computed
-                // on; without it the 21-row products ran at a third of their in-cache speed
-                // (docs/benchmarks.md, "Prefetching the weights").
-                let next = if kb + KC < g.k {
+                // Weights come from L3 or memory at each use (the head's ~23 MB, every
+                // evaluation): the k block read next (this panel's next, the next 96
+                // columns' first, or the next packed panel's first) is prefetched a few
+                // lines each k step of this block's row tiles, so that it streams in while
+                // this block, in L1, is computed on. Without it the 21-row products ran at
+                // a third of their in-cache speed (docs/benchmarks.md, "Prefetching").
+                let next = if !g.stream {
+                    None
+                } else if kb + KC < g.k {
                     let rows = (g.k - kb - KC).min(KC);
-                    Some((
-                        g.b.wrapping_offset((kb + KC) as isize * g.brs)
-                            .wrapping_add(j),
-                        g.brs,
-                        rows,
-                        nc,
-                    ))
-                } else if j + WIDTH < n {
-                    let cols = (n - j - WIDTH).min(WIDTH);
-                    Some((g.b.wrapping_add(j + WIDTH), g.brs, g.k.min(KC), cols))
+                    let base = g.b.wrapping_offset((kb + KC) as isize * g.brs);
+                    Some((base.wrapping_add(j), g.brs, rows, nc))
+                } else if j + width < n {
+                    let cols = (n - j - width).min(width);
+                    Some((g.b.wrapping_add(j + width), g.brs, g.k.min(KC), cols))
                 } else {
                     g.then
-                        .map(|(b, rs, cols)| (b, rs, g.k.min(KC), cols.min(WIDTH)))
+                        .map(|(b, rs, cols)| (b, rs, g.k.min(KC), cols.min(width)))
                 };
+                // One cursor over the block, a few lines each k step of every row tile in
+                // turn, until the block is covered.
+                let mut ahead = next.map_or(Ahead::NONE, |(base, rs, rows, cols)| {
+                    Ahead::new(base, rs, rows, cols, tiles * blk.k)
+                });
                 let mut i = 0;
                 while i < m {
-                    let mr = (m - i).min(4);
-                    let ahead = next.map_or(Ahead::NONE, |(base, rs, rows, cols)| {
-                        Ahead::share(base, rs, rows, cols, i / 4, tiles, blk.k)
-                    });
+                    let mr = (m - i).min(rmax);
                     // SAFETY: (i, j) is inside C; the tile reads rows i..i+mr, columns
                     // kb..kb+KC of A and rows kb..kb+KC, columns j..j+nc of B (masked beyond
                     // nc), all inside the caller's operands.
@@ -768,33 +779,50 @@ mod x86 {
                             c
                         };
                         macro_rules! by_rows {
-                            ($v:literal) => {
+                            ($v:literal, $pf:literal) => {
                                 match mr {
-                                    4 => tile512::<4, $v>(&blk, a, b, c, sp, &masks, ahead),
-                                    3 => tile512::<3, $v>(&blk, a, b, c, sp, &masks, ahead),
-                                    2 => tile512::<2, $v>(&blk, a, b, c, sp, &masks, ahead),
-                                    _ => tile512::<1, $v>(&blk, a, b, c, sp, &masks, ahead),
+                                    7 => tile512::<7, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                    6 => tile512::<6, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                    5 => tile512::<5, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                    _ => by_rows_short!($v, $pf),
                                 }
                             };
                         }
-                        match nv {
-                            6 => by_rows!(6),
-                            5 => by_rows!(5),
-                            4 => by_rows!(4),
-                            3 => by_rows!(3),
-                            2 => by_rows!(2),
-                            _ => by_rows!(1),
+                        macro_rules! by_rows_short {
+                            ($v:literal, $pf:literal) => {
+                                match mr {
+                                    4 => tile512::<4, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                    3 => tile512::<3, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                    2 => tile512::<2, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                    _ => tile512::<1, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                }
+                            };
+                        }
+                        // A streamed B has row tiles of at most 4 (above).
+                        match (nv, g.stream) {
+                            (6, true) => by_rows_short!(6, true),
+                            (5, true) => by_rows_short!(5, true),
+                            (4, true) => by_rows_short!(4, true),
+                            (3, true) => by_rows_short!(3, true),
+                            (2, true) => by_rows_short!(2, true),
+                            (_, true) => by_rows_short!(1, true),
+                            (6, false) => by_rows_short!(6, false),
+                            (5, false) => by_rows_short!(5, false),
+                            (4, false) => by_rows_short!(4, false),
+                            (3, false) => by_rows!(3, false),
+                            (2, false) => by_rows!(2, false),
+                            (_, false) => by_rows!(1, false),
                         }
                     }
                     i += mr;
                 }
                 kb += KC;
             }
-            j += WIDTH;
+            j += width;
         }
     }
 
-    /// Lines of the next block of B for one row tile to prefetch, `per` each k step.
+    /// A cursor over the lines of the block of B read next: `per` prefetched each k step.
     #[derive(Clone, Copy)]
     struct Ahead {
         row: *const f32,
@@ -815,28 +843,18 @@ mod x86 {
             per: 0,
         };
 
-        /// Row tile `tile`'s share (of `tiles`) of the 64-byte lines of a block of `rows`
-        /// rows × `cols` floats from `base`, rows `rs` floats apart, over `steps` k steps.
-        fn share(
-            base: *const f32,
-            rs: isize,
-            rows: usize,
-            cols: usize,
-            tile: usize,
-            tiles: usize,
-            steps: usize,
-        ) -> Self {
+        /// The 64-byte lines of a block of `rows` rows × `cols` floats from `base`, rows `rs`
+        /// floats apart, spread over `steps` k steps.
+        fn new(base: *const f32, rs: isize, rows: usize, cols: usize, steps: usize) -> Self {
             let lpr = cols.div_ceil(16).max(1);
             let lines = rows * lpr;
-            let each = lines.div_ceil(tiles);
-            let (l0, l1) = ((tile * each).min(lines), ((tile + 1) * each).min(lines));
             Self {
-                row: base.wrapping_offset((l0 / lpr) as isize * rs),
+                row: base,
                 rs,
                 lpr,
-                col: l0 % lpr,
-                left: l1 - l0,
-                per: (l1 - l0).div_ceil(steps.max(1)),
+                col: 0,
+                left: lines,
+                per: lines.div_ceil(steps.max(1)),
             }
         }
 
@@ -870,23 +888,26 @@ mod x86 {
     /// `R` rows × `V` vectors of C from row pointer `a`, panel `b`, tile `c`.
     #[inline]
     #[target_feature(enable = "avx512f")]
-    unsafe fn tile512<const R: usize, const V: usize>(
+    unsafe fn tile512<const R: usize, const V: usize, const PF: bool>(
         g: &Gemm,
         a: *const f32,
         b: *const f32,
         c: *mut f32,
         src: *const f32,
         masks: &[__mmask16; 6],
-        pf: Ahead,
+        ahead: &mut Ahead,
     ) {
         let mut acc = [[_mm512_setzero_ps(); V]; R];
         let (ars, acs) = (g.a.rs, g.a.cs);
-        let mut pf = pf;
+        // A local copy in registers through the loop, written back for the next tile.
+        let mut pf = *ahead;
         // SAFETY (whole body): addresses stay within the caller's operands; masked lanes
         // are neither read nor written.
         unsafe {
             for p in 0..g.k {
-                pf.touch();
+                if PF {
+                    pf.touch();
+                }
                 let bp = b.offset(p as isize * g.brs);
                 let mut bv = [_mm512_setzero_ps(); V];
                 for v in 0..V {
@@ -899,6 +920,9 @@ mod x86 {
                         acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
                     }
                 }
+            }
+            if PF {
+                *ahead = pf;
             }
             let al = _mm512_set1_ps(g.alpha);
             for r in 0..R {
@@ -1375,6 +1399,7 @@ mod tests {
                 crs: n as isize,
                 alpha: 0.5,
                 src,
+                stream: false,
                 then: None,
             };
             // SAFETY: shapes and strides match the buffers.
