@@ -4,8 +4,8 @@
 //! full step, so that the machine's drift hits every pair alike (docs/benchmarks.md,
 //! "Two threads").
 //!
-//! `cargo run --release --example threads_step -- [--mixer ttt_mlp] [--contexts 1024,8192]
-//! [--rounds 40] [--threads 1,2]`
+//! `cargo run --release --example threads_step -- [--preset small] [--mixer ttt_mlp]
+//! [--contexts 1024,8192] [--rounds 40] [--threads 1,2]`
 #![allow(clippy::print_stdout)]
 
 use std::time::Instant;
@@ -50,7 +50,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if rounds == 0 {
         return Err("--rounds must be at least 1".into());
     }
-    let cfg = PolicyConfig::preset("small", mixer).ok_or("no small preset")?;
+    let preset = arg(&args, "--preset").unwrap_or("small".into());
+    let cfg = PolicyConfig::preset(&preset, mixer)
+        .ok_or_else(|| format!("--preset: no preset {preset:?} (tiny, small, base)"))?;
     let mut p = random_policy(&cfg, 7)?;
     let shape = [cfg.n_cams, cfg.image_size, cfg.image_size, 3];
     let frames: Vec<Vec<u8>> = (0..16)
@@ -106,22 +108,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     println!(
-        "small {mixer}, {rounds} interleaved rounds (2 warm-up rounds dropped), ms per full step"
+        "{preset} {mixer}, {rounds} interleaved rounds (2 warm-up rounds dropped), ms per full \
+         step; GFLOP/s at the p50 (PolicyConfig::step_flops)"
     );
     println!(
-        "{:>8} {:>8} {:>8} {:>8} {:>8} {:>14}",
-        "context", "threads", "p50", "p99", "max", "p50 / 1 thread"
+        "{:>8} {:>8} {:>8} {:>8} {:>8} {:>14} {:>10} {:>8}",
+        "context", "threads", "p50", "p99", "max", "p50 / 1 thread", "GFLOP", "GFLOP/s"
     );
     for (ci, &ctx) in contexts.iter().enumerate() {
         let base = pct(&ms[ci][0], 0.5);
+        let gflop = cfg.step_flops(instruction.len(), ctx as u64).total() / 1e9;
         for (ti, &n) in threads.iter().enumerate() {
             let v = &ms[ci][ti];
             println!(
-                "{ctx:>8} {n:>8} {:>8.1} {:>8.1} {:>8.1} {:>14.2}",
+                "{ctx:>8} {n:>8} {:>8.1} {:>8.1} {:>8.1} {:>14.2} {gflop:>10.3} {:>8.1}",
                 pct(v, 0.5),
                 pct(v, 0.99),
                 pct(v, 1.0),
-                pct(v, 0.5) / base
+                pct(v, 0.5) / base,
+                gflop / pct(v, 0.5) * 1e3
             );
         }
     }

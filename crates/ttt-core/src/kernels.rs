@@ -739,25 +739,7 @@ mod x86 {
                         ..*g
                     }
                 };
-                // Weights come from L3 or memory at each use (the head's ~23 MB, every
-                // evaluation): the k block read next (this panel's next, the next 96
-                // columns' first, or the next packed panel's first) is prefetched a few
-                // lines each k step of this block's row tiles, so that it streams in while
-                // this block, in L1, is computed on. Without it the 21-row products ran at
-                // a third of their in-cache speed (docs/benchmarks.md, "Prefetching").
-                let next = if !g.stream {
-                    None
-                } else if kb + KC < g.k {
-                    let rows = (g.k - kb - KC).min(KC);
-                    let base = g.b.wrapping_offset((kb + KC) as isize * g.brs);
-                    Some((base.wrapping_add(j), g.brs, rows, nc))
-                } else if j + width < n {
-                    let cols = (n - j - width).min(width);
-                    Some((g.b.wrapping_add(j + width), g.brs, g.k.min(KC), cols))
-                } else {
-                    g.then
-                        .map(|(b, rs, cols)| (b, rs, g.k.min(KC), cols.min(width)))
-                };
+                let next = ahead_block(g, kb, j, nc, n, width);
                 // One cursor over the block, a few lines each k step of every row tile in
                 // turn, until the block is covered.
                 let mut ahead = next.map_or(Ahead::NONE, |(base, rs, rows, cols)| {
@@ -781,9 +763,15 @@ mod x86 {
                         macro_rules! by_rows {
                             ($v:literal, $pf:literal) => {
                                 match mr {
-                                    7 => tile512::<7, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
-                                    6 => tile512::<6, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
-                                    5 => tile512::<5, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                    7 => {
+                                        tile512::<7, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
+                                    }
+                                    6 => {
+                                        tile512::<6, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
+                                    }
+                                    5 => {
+                                        tile512::<5, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
+                                    }
                                     _ => by_rows_short!($v, $pf),
                                 }
                             };
@@ -791,10 +779,18 @@ mod x86 {
                         macro_rules! by_rows_short {
                             ($v:literal, $pf:literal) => {
                                 match mr {
-                                    4 => tile512::<4, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
-                                    3 => tile512::<3, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
-                                    2 => tile512::<2, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
-                                    _ => tile512::<1, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead),
+                                    4 => {
+                                        tile512::<4, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
+                                    }
+                                    3 => {
+                                        tile512::<3, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
+                                    }
+                                    2 => {
+                                        tile512::<2, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
+                                    }
+                                    _ => {
+                                        tile512::<1, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
+                                    }
                                 }
                             };
                         }
@@ -819,6 +815,36 @@ mod x86 {
                 kb += KC;
             }
             j += width;
+        }
+    }
+
+    /// The k block of a streamed B read after block `kb` of columns `j..j + nc`: this
+    /// panel's next, the next `width` columns' first, or the next packed panel's first (as
+    /// first row, row stride, rows and columns). Weights come from L3 or memory at each use
+    /// (the head's ~23 MB, every evaluation), so that block is prefetched a few lines each k
+    /// step of this block's row tiles and streams in while this block, in L1, is computed
+    /// on. Without it the 21-row products ran at a third of their in-cache speed
+    /// (docs/benchmarks.md, "Prefetching the weights").
+    fn ahead_block(
+        g: &Gemm,
+        kb: usize,
+        j: usize,
+        nc: usize,
+        n: usize,
+        width: usize,
+    ) -> Option<(*const f32, isize, usize, usize)> {
+        if !g.stream {
+            None
+        } else if kb + KC < g.k {
+            let rows = (g.k - kb - KC).min(KC);
+            let base = g.b.wrapping_offset((kb + KC) as isize * g.brs);
+            Some((base.wrapping_add(j), g.brs, rows, nc))
+        } else if j + width < n {
+            let cols = (n - j - width).min(width);
+            Some((g.b.wrapping_add(j + width), g.brs, g.k.min(KC), cols))
+        } else {
+            g.then
+                .map(|(b, rs, cols)| (b, rs, g.k.min(KC), cols.min(width)))
         }
     }
 
