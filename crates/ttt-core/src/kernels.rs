@@ -760,54 +760,10 @@ mod x86 {
                         } else {
                             c
                         };
-                        macro_rules! by_rows {
-                            ($v:literal, $pf:literal) => {
-                                match mr {
-                                    7 => {
-                                        tile512::<7, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
-                                    }
-                                    6 => {
-                                        tile512::<6, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
-                                    }
-                                    5 => {
-                                        tile512::<5, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
-                                    }
-                                    _ => by_rows_short!($v, $pf),
-                                }
-                            };
-                        }
-                        macro_rules! by_rows_short {
-                            ($v:literal, $pf:literal) => {
-                                match mr {
-                                    4 => {
-                                        tile512::<4, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
-                                    }
-                                    3 => {
-                                        tile512::<3, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
-                                    }
-                                    2 => {
-                                        tile512::<2, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
-                                    }
-                                    _ => {
-                                        tile512::<1, $v, $pf>(&blk, a, b, c, sp, &masks, &mut ahead)
-                                    }
-                                }
-                            };
-                        }
-                        // A streamed B has row tiles of at most 4 (above).
-                        match (nv, g.stream) {
-                            (6, true) => by_rows_short!(6, true),
-                            (5, true) => by_rows_short!(5, true),
-                            (4, true) => by_rows_short!(4, true),
-                            (3, true) => by_rows_short!(3, true),
-                            (2, true) => by_rows_short!(2, true),
-                            (_, true) => by_rows_short!(1, true),
-                            (6, false) => by_rows_short!(6, false),
-                            (5, false) => by_rows_short!(5, false),
-                            (4, false) => by_rows_short!(4, false),
-                            (3, false) => by_rows!(3, false),
-                            (2, false) => by_rows!(2, false),
-                            (_, false) => by_rows!(1, false),
+                        if g.stream {
+                            tile512_of::<true>(mr, nv, &blk, a, b, c, sp, &masks, &mut ahead);
+                        } else {
+                            tile512_of::<false>(mr, nv, &blk, a, b, c, sp, &masks, &mut ahead);
                         }
                     }
                     i += mr;
@@ -908,6 +864,42 @@ mod x86 {
             0xffff
         } else {
             ((1u32 << n) - 1) as u16
+        }
+    }
+
+    /// The [`tile512`] of `mr` rows × `nv` vectors (`mr` ≤ 4 where `nv` > 3).
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile512_of<const PF: bool>(
+        mr: usize,
+        nv: usize,
+        g: &Gemm,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        src: *const f32,
+        masks: &[__mmask16; 6],
+        ahead: &mut Ahead,
+    ) {
+        macro_rules! rows {
+            ($($r:literal)|*; $v:literal) => {
+                match mr {
+                    $($r => tile512::<$r, $v, PF>(g, a, b, c, src, masks, ahead),)*
+                    _ => tile512::<1, $v, PF>(g, a, b, c, src, masks, ahead),
+                }
+            };
+        }
+        // SAFETY: the caller's contract for the tile (gemm_avx512).
+        unsafe {
+            match nv {
+                6 => rows!(4 | 3 | 2; 6),
+                5 => rows!(4 | 3 | 2; 5),
+                4 => rows!(4 | 3 | 2; 4),
+                3 => rows!(7 | 6 | 5 | 4 | 3 | 2; 3),
+                2 => rows!(7 | 6 | 5 | 4 | 3 | 2; 2),
+                _ => rows!(7 | 6 | 5 | 4 | 3 | 2; 1),
+            }
         }
     }
 
