@@ -7,7 +7,8 @@
 //! compute `C = α·A·B (+ C)` with `A` at any strides (its elements are broadcast one at a
 //! time) and `B` either row-major in place or a [`PackedMatrix`] (the weights, packed once
 //! at load into column panels of [`PANEL`]). Register tiles: AVX-512, 4 rows × 6 vectors
-//! (96 columns) or 7 × 3 when that wastes fewer rows; AVX2, 6 rows × 2 vectors.
+//! (96 columns), the k block read next prefetched while one is computed on; AVX2, 6 rows ×
+//! 2 vectors.
 //!
 //! On AVX2 the products go through faer instead ([`faer_products`]): measured on AMD Zen 3,
 //! faer wins on every shape there even with the packing it does itself.
@@ -276,7 +277,6 @@ pub unsafe fn gemm_nn_from(
         crs,
         alpha,
         src,
-        stream: false,
         then: None,
     };
     let parts = split_parts(m, k, n);
@@ -330,9 +330,6 @@ struct Columns {
     crs: isize,
     alpha: f32,
     src: Option<(*const f32, isize)>,
-    /// Whether B is a packed matrix's panel (weights, read from L3 or memory at each use):
-    /// the kernel then prefetches the k block it reads next.
-    stream: bool,
     /// The B read after this one (a packed matrix's next column panel: its first row, row
     /// stride and columns), prefetched while this one is finished.
     then: Option<(*const f32, isize, usize)>,
@@ -371,7 +368,6 @@ impl Columns {
                 add: src.is_some(),
                 src: sp,
                 srs,
-                stream: self.stream,
                 then: self.then,
             };
             match isa() {
@@ -444,7 +440,6 @@ impl PackedColumns<'_> {
                     crs: self.crs,
                     alpha: self.alpha,
                     src: self.add.then_some((c as *const f32, self.crs)),
-                    stream: true,
                     then,
                 }
                 .run(0, hi - lo)
@@ -685,8 +680,7 @@ struct Gemm {
     add: bool,
     src: *const f32,
     srs: isize,
-    /// See `Columns::stream` and `Columns::then`.
-    stream: bool,
+    /// See `Columns::then`.
     then: Option<(*const f32, isize, usize)>,
 }
 
@@ -700,21 +694,19 @@ mod x86 {
     const MR: usize = 6;
     /// Depth of a k block (AVX-512).
     const KC: usize = 64;
+    /// Columns of a register tile (AVX-512): whole 96-column rows of a panel. (Tiles of 7 ×
+    /// 48 waste no rows at m = 21, the head's tokens, and ran faster with B in cache, but
+    /// their half-rows defeated the prefetch: in the step, whole rows won.)
+    const WIDTH: usize = 96;
 
     /// Column panels of 96 (six zmm), row tiles of up to 4: 24 accumulators, 6 loads and
     /// 4 broadcasts per 24 FMAs (the shape of faer's own f32 microkernel).
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn gemm_avx512(m: usize, n: usize, g: &Gemm) {
-        // Row tiles of 4 × 96 columns, or, for a B in cache, of 7 × 48 when that wastes
-        // fewer rows (m = 21, the head's tokens, is 3 tiles of 7 but 5¼ of 4). A streamed
-        // B (weights) keeps whole 96-column rows: half-rows defeated the prefetch.
-        let waste = |r: usize| (m.div_ceil(r) * r - m) as f64 / (m.div_ceil(r) * r) as f64;
-        let tall = !g.stream && waste(7) < waste(4);
-        let (rmax, width) = if tall { (7, 48) } else { (4, 96) };
-        let tiles = m.div_ceil(rmax);
+        let tiles = m.div_ceil(4);
         let mut j = 0;
         while j < n {
-            let nc = (n - j).min(width);
+            let nc = (n - j).min(WIDTH);
             let mut masks = [0u16; 6];
             for (v, mk) in masks.iter_mut().enumerate() {
                 *mk = lane_mask16(nc.saturating_sub(16 * v));
@@ -739,7 +731,7 @@ mod x86 {
                         ..*g
                     }
                 };
-                let next = ahead_block(g, kb, j, nc, n, width);
+                let next = ahead_block(g, kb, j, nc, n);
                 // One cursor over the block, a few lines each k step of every row tile in
                 // turn, until the block is covered.
                 let mut ahead = next.map_or(Ahead::NONE, |(base, rs, rows, cols)| {
@@ -747,7 +739,7 @@ mod x86 {
                 });
                 let mut i = 0;
                 while i < m {
-                    let mr = (m - i).min(rmax);
+                    let mr = (m - i).min(4);
                     // SAFETY: (i, j) is inside C; the tile reads rows i..i+mr, columns
                     // kb..kb+KC of A and rows kb..kb+KC, columns j..j+nc of B (masked beyond
                     // nc), all inside the caller's operands.
@@ -760,26 +752,22 @@ mod x86 {
                         } else {
                             c
                         };
-                        if g.stream {
-                            tile512_of::<true>(mr, nv, &blk, a, b, c, sp, &masks, &mut ahead);
-                        } else {
-                            tile512_of::<false>(mr, nv, &blk, a, b, c, sp, &masks, &mut ahead);
-                        }
+                        tile512_of(mr, nv, &blk, a, b, c, sp, &masks, &mut ahead);
                     }
                     i += mr;
                 }
                 kb += KC;
             }
-            j += width;
+            j += WIDTH;
         }
     }
 
-    /// The k block of a streamed B read after block `kb` of columns `j..j + nc`: this
-    /// panel's next, the next `width` columns' first, or the next packed panel's first (as
-    /// first row, row stride, rows and columns). Weights come from L3 or memory at each use
-    /// (the head's ~23 MB, every evaluation), so that block is prefetched a few lines each k
-    /// step of this block's row tiles and streams in while this block, in L1, is computed
-    /// on. Without it the 21-row products ran at a third of their in-cache speed
+    /// The k block of B read after block `kb` of columns `j..j + nc`: this panel's next,
+    /// the next 96 columns' first, or the next packed panel's first (as first row, row
+    /// stride, rows and columns). B comes from L3 or memory at most uses (the head's ~23 MB
+    /// of weights, every evaluation), so that block is prefetched a few lines each k step
+    /// of this block's row tiles and streams in while this block, in L1, is computed on.
+    /// Without it the 21-row products ran at a third of their in-cache speed
     /// (docs/benchmarks.md, "Prefetching the weights").
     fn ahead_block(
         g: &Gemm,
@@ -787,20 +775,17 @@ mod x86 {
         j: usize,
         nc: usize,
         n: usize,
-        width: usize,
     ) -> Option<(*const f32, isize, usize, usize)> {
-        if !g.stream {
-            None
-        } else if kb + KC < g.k {
+        if kb + KC < g.k {
             let rows = (g.k - kb - KC).min(KC);
             let base = g.b.wrapping_offset((kb + KC) as isize * g.brs);
             Some((base.wrapping_add(j), g.brs, rows, nc))
-        } else if j + width < n {
-            let cols = (n - j - width).min(width);
-            Some((g.b.wrapping_add(j + width), g.brs, g.k.min(KC), cols))
+        } else if j + WIDTH < n {
+            let cols = (n - j - WIDTH).min(WIDTH);
+            Some((g.b.wrapping_add(j + WIDTH), g.brs, g.k.min(KC), cols))
         } else {
             g.then
-                .map(|(b, rs, cols)| (b, rs, g.k.min(KC), cols.min(width)))
+                .map(|(b, rs, cols)| (b, rs, g.k.min(KC), cols.min(WIDTH)))
         }
     }
 
@@ -867,11 +852,11 @@ mod x86 {
         }
     }
 
-    /// The [`tile512`] of `mr` rows × `nv` vectors (`mr` ≤ 4 where `nv` > 3).
+    /// The [`tile512`] of `mr` ≤ 4 rows × `nv` vectors.
     #[inline]
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f")]
-    unsafe fn tile512_of<const PF: bool>(
+    unsafe fn tile512_of(
         mr: usize,
         nv: usize,
         g: &Gemm,
@@ -883,22 +868,24 @@ mod x86 {
         ahead: &mut Ahead,
     ) {
         macro_rules! rows {
-            ($($r:literal)|*; $v:literal) => {
+            ($v:literal) => {
                 match mr {
-                    $($r => tile512::<$r, $v, PF>(g, a, b, c, src, masks, ahead),)*
-                    _ => tile512::<1, $v, PF>(g, a, b, c, src, masks, ahead),
+                    4 => tile512::<4, $v>(g, a, b, c, src, masks, ahead),
+                    3 => tile512::<3, $v>(g, a, b, c, src, masks, ahead),
+                    2 => tile512::<2, $v>(g, a, b, c, src, masks, ahead),
+                    _ => tile512::<1, $v>(g, a, b, c, src, masks, ahead),
                 }
             };
         }
         // SAFETY: the caller's contract for the tile (gemm_avx512).
         unsafe {
             match nv {
-                6 => rows!(4 | 3 | 2; 6),
-                5 => rows!(4 | 3 | 2; 5),
-                4 => rows!(4 | 3 | 2; 4),
-                3 => rows!(7 | 6 | 5 | 4 | 3 | 2; 3),
-                2 => rows!(7 | 6 | 5 | 4 | 3 | 2; 2),
-                _ => rows!(7 | 6 | 5 | 4 | 3 | 2; 1),
+                6 => rows!(6),
+                5 => rows!(5),
+                4 => rows!(4),
+                3 => rows!(3),
+                2 => rows!(2),
+                _ => rows!(1),
             }
         }
     }
@@ -906,7 +893,7 @@ mod x86 {
     /// `R` rows × `V` vectors of C from row pointer `a`, panel `b`, tile `c`.
     #[inline]
     #[target_feature(enable = "avx512f")]
-    unsafe fn tile512<const R: usize, const V: usize, const PF: bool>(
+    unsafe fn tile512<const R: usize, const V: usize>(
         g: &Gemm,
         a: *const f32,
         b: *const f32,
@@ -923,9 +910,7 @@ mod x86 {
         // are neither read nor written.
         unsafe {
             for p in 0..g.k {
-                if PF {
-                    pf.touch();
-                }
+                pf.touch();
                 let bp = b.offset(p as isize * g.brs);
                 let mut bv = [_mm512_setzero_ps(); V];
                 for v in 0..V {
@@ -939,9 +924,7 @@ mod x86 {
                     }
                 }
             }
-            if PF {
-                *ahead = pf;
-            }
+            *ahead = pf;
             let al = _mm512_set1_ps(g.alpha);
             for r in 0..R {
                 let cr = c.offset(r as isize * g.crs);
@@ -1417,7 +1400,6 @@ mod tests {
                 crs: n as isize,
                 alpha: 0.5,
                 src,
-                stream: false,
                 then: None,
             };
             // SAFETY: shapes and strides match the buffers.
