@@ -5,12 +5,17 @@
 //! "Two threads").
 //!
 //! `cargo run --release --example threads_step -- [--preset small] [--mixer ttt_mlp]
-//! [--contexts 1024,8192] [--rounds 40] [--threads 1,2]`
+//! [--contexts 1024,8192] [--rounds 40] [--threads 1,2] [--prefetch on[,off]]`
+//!
+//! `--prefetch on,off` adds the kernel without its prefetching to every round
+//! (`kernels::use_prefetch`), for the before/after of docs/benchmarks.md "Prefetching the
+//! weights".
 #![allow(clippy::print_stdout)]
 
 use std::time::Instant;
 
 use robottt::checkpoint::random_policy;
+use robottt::ttt_core::kernels;
 use robottt::{Frame, MixerKind, Observation, PolicyConfig, TensorRef};
 
 fn arg(args: &[String], name: &str) -> Option<String> {
@@ -46,6 +51,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         &arg(&args, "--threads").unwrap_or("1,2".into()),
         "--threads",
     )?;
+    let prefetch = arg(&args, "--prefetch")
+        .unwrap_or("on".into())
+        .split(',')
+        .map(|v| match v.trim() {
+            "on" => Ok(true),
+            "off" => Ok(false),
+            other => Err(format!("--prefetch: expected on or off, got {other:?}")),
+        })
+        .collect::<Result<Vec<bool>, String>>()?;
+    // Every (threads, prefetch) pair is one column of the interleaved rounds.
+    let variants: Vec<(usize, bool)> = threads
+        .iter()
+        .flat_map(|&n| prefetch.iter().map(move |&f| (n, f)))
+        .collect();
     let rounds: usize = arg(&args, "--rounds").map_or(Ok(40), |v| v.parse())?;
     if rounds == 0 {
         return Err("--rounds must be at least 1".into());
@@ -86,12 +105,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
         snapshots.push(p.state());
     }
-    let mut ms = vec![vec![Vec::with_capacity(rounds); threads.len()]; contexts.len()];
+    let mut ms = vec![vec![Vec::with_capacity(rounds); variants.len()]; contexts.len()];
     for r in 0..rounds + 2 {
         for (ci, snap) in snapshots.iter().enumerate() {
-            for (ti, &n) in threads.iter().enumerate() {
+            for (ti, &(n, f)) in variants.iter().enumerate() {
                 p.restore(snap)?;
                 p.set_threads(n)?;
+                kernels::use_prefetch(f);
                 let obs = Observation {
                     images: TensorRef::new(&frames[(r + ci) % frames.len()], &shape),
                     state: TensorRef::vector(&q),
@@ -112,16 +132,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
          step; GFLOP/s at the p50 (PolicyConfig::step_flops)"
     );
     println!(
-        "{:>8} {:>8} {:>8} {:>8} {:>8} {:>14} {:>10} {:>8}",
-        "context", "threads", "p50", "p99", "max", "p50 / 1 thread", "GFLOP", "GFLOP/s"
+        "{:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>14} {:>10} {:>8}",
+        "context", "threads", "prefetch", "p50", "p99", "max", "p50 / first", "GFLOP", "GFLOP/s"
     );
     for (ci, &ctx) in contexts.iter().enumerate() {
         let base = pct(&ms[ci][0], 0.5);
         let gflop = cfg.step_flops(instruction.len(), ctx as u64).total() / 1e9;
-        for (ti, &n) in threads.iter().enumerate() {
+        for (ti, &(n, f)) in variants.iter().enumerate() {
             let v = &ms[ci][ti];
+            let f = if f { "on" } else { "off" };
             println!(
-                "{ctx:>8} {n:>8} {:>8.1} {:>8.1} {:>8.1} {:>14.2} {gflop:>10.3} {:>8.1}",
+                "{ctx:>8} {n:>8} {f:>8} {:>8.1} {:>8.1} {:>8.1} {:>14.2} {gflop:>10.3} {:>8.1}",
                 pct(v, 0.5),
                 pct(v, 0.99),
                 pct(v, 1.0),

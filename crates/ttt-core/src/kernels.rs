@@ -17,7 +17,7 @@
 //! compiled three times (AVX-512F / AVX2+FMA / baseline) so LLVM vectorizes them; `exp`
 //! is a range-reduced polynomial (relative error < 2e-7 on the range used; tests below).
 
-use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
 
 /// The vector instruction set the kernels use on this CPU.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -193,6 +193,21 @@ pub fn faer_products() -> bool {
 pub fn use_faer_products(faer: bool) {
     let faer = faer || isa() == Isa::Scalar;
     FAER.store(if faer { 1 } else { 2 }, Ordering::Relaxed);
+}
+
+static PREFETCH: AtomicBool = AtomicBool::new(true);
+
+/// Whether the AVX-512 kernel prefetches the block of B it reads next (on by default:
+/// docs/benchmarks.md, "Prefetching the weights").
+pub fn prefetch() -> bool {
+    PREFETCH.load(Ordering::Relaxed)
+}
+
+/// Turns the kernel's prefetching on or off for the rest of the process: for comparing
+/// the two in one process (`examples/threads_step.rs --prefetch on,off`). Results are the
+/// same bit for bit either way.
+pub fn use_prefetch(on: bool) {
+    PREFETCH.store(on, Ordering::Relaxed);
 }
 
 fn detect() -> Isa {
@@ -731,7 +746,9 @@ mod x86 {
                         ..*g
                     }
                 };
-                let next = ahead_block(g, kb, j, nc, n);
+                let next = super::prefetch()
+                    .then(|| ahead_block(g, kb, j, nc, n))
+                    .flatten();
                 // One cursor over the block, a few lines each k step of every row tile in
                 // turn, until the block is covered.
                 let mut ahead = next.map_or(Ahead::NONE, |(base, rs, rows, cols)| {
