@@ -40,6 +40,17 @@ fn pct(xs: &[f64], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
+/// A comma-separated list of `on` / `off`, or an error naming `--prefetch` and the item.
+fn switches(v: &str) -> Result<Vec<bool>, String> {
+    v.split(',')
+        .map(|v| match v.trim() {
+            "on" => Ok(true),
+            "off" => Ok(false),
+            other => Err(format!("--prefetch: expected on or off, got {other:?}")),
+        })
+        .collect()
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let mixer: MixerKind = arg(&args, "--mixer").unwrap_or("ttt_mlp".into()).parse()?;
@@ -51,15 +62,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         &arg(&args, "--threads").unwrap_or("1,2".into()),
         "--threads",
     )?;
-    let prefetch = arg(&args, "--prefetch")
-        .unwrap_or("on".into())
-        .split(',')
-        .map(|v| match v.trim() {
-            "on" => Ok(true),
-            "off" => Ok(false),
-            other => Err(format!("--prefetch: expected on or off, got {other:?}")),
-        })
-        .collect::<Result<Vec<bool>, String>>()?;
+    let prefetch = switches(&arg(&args, "--prefetch").unwrap_or("on".into()))?;
     // Every (threads, prefetch) pair is one column of the interleaved rounds.
     let variants: Vec<(usize, bool)> = threads
         .iter()
@@ -131,25 +134,40 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "{preset} {mixer}, {rounds} interleaved rounds (2 warm-up rounds dropped), ms per full \
          step; GFLOP/s at the p50 (PolicyConfig::step_flops)"
     );
+    let gflop: Vec<f64> = contexts
+        .iter()
+        .map(|&c| cfg.step_flops(instruction.len(), c as u64).total() / 1e9)
+        .collect();
+    print_table(&contexts, &variants, &ms, &gflop);
+    Ok(())
+}
+
+/// One row per (context, threads, prefetch): p50, p99, max, p50 against the context's first
+/// variant, and GFLOP/s at the p50.
+fn print_table(
+    contexts: &[usize],
+    variants: &[(usize, bool)],
+    ms: &[Vec<Vec<f64>>],
+    gflop: &[f64],
+) {
     println!(
         "{:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>14} {:>10} {:>8}",
         "context", "threads", "prefetch", "p50", "p99", "max", "p50 / first", "GFLOP", "GFLOP/s"
     );
     for (ci, &ctx) in contexts.iter().enumerate() {
         let base = pct(&ms[ci][0], 0.5);
-        let gflop = cfg.step_flops(instruction.len(), ctx as u64).total() / 1e9;
         for (ti, &(n, f)) in variants.iter().enumerate() {
             let v = &ms[ci][ti];
             let f = if f { "on" } else { "off" };
             println!(
-                "{ctx:>8} {n:>8} {f:>8} {:>8.1} {:>8.1} {:>8.1} {:>14.2} {gflop:>10.3} {:>8.1}",
+                "{ctx:>8} {n:>8} {f:>8} {:>8.1} {:>8.1} {:>8.1} {:>14.2} {:>10.3} {:>8.1}",
                 pct(v, 0.5),
                 pct(v, 0.99),
                 pct(v, 1.0),
                 pct(v, 0.5) / base,
-                gflop / pct(v, 0.5) * 1e3
+                gflop[ci],
+                gflop[ci] / pct(v, 0.5) * 1e3
             );
         }
     }
-    Ok(())
 }
