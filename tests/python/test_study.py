@@ -226,7 +226,7 @@ def test_smoke_study_writes_a_table_json_and_plot_that_agree(name, tmp_path, cap
     shutil.rmtree(out / "cache")
     capsys.readouterr()
     assert main([name, "--size", "smoke", "--out", str(out), "--no-progress", "--no-train"]) == 0
-    assert "stored runs and evaluations copied" in capsys.readouterr().out
+    assert "stored or parked runs and evaluations copied" in capsys.readouterr().out
     fourth = json.loads((out / "results.json").read_text())
     assert fourth["cells_missing"] == 0
     assert [r["successes"] for r in fourth["records"]] == [r["successes"] for r in doc["records"]]
@@ -251,3 +251,50 @@ def test_video_imitation_holds_out_configurations_from_training():
         assert len(c.seeds) == c.episodes == 50 and min(c.seeds) >= 100_000
     control = [c for c in cells if c.arm_name == "ttt_mlp_other_video"]
     assert len(control) == 1 and control[0].extra == {"preroll": "other"}
+
+
+def test_a_parked_run_resumes_elsewhere_to_the_weights_of_an_uninterrupted_one(tmp_path):
+    """A run cut off with its machine (parked, the cache then lost) resumes from the store
+    on a fresh cache and ends with the same weights, bit for bit, as one never stopped."""
+    from robottt.study import stages
+    from robottt.train import loop
+    from robottt.train.metrics import read_jsonl
+    from safetensors.torch import load_file
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    cs = STUDIES["context-scaling"].module
+    base = cs.plan(cs.SIZES["smoke"], 0)[0].run
+    run = Run(base.arm, base.setting, 0, base.data, {**base.recipe, "steps": 4, "warmup": 1})
+    first, fresh, whole, store = (tmp_path / x for x in ("first", "fresh", "whole", "store"))
+    stages.record_data(first, [run.data], 1, False)
+    for cache in (fresh, whole):
+        shutil.copytree(stages.data_dir(first, run.data), stages.data_dir(cache, run.data))
+    # The first machine trains two steps of four, checkpointing each, and goes away.
+    d = stages._write_run_json(first, run)
+    cut = loop.TrainConfig(
+        out=str(d),
+        threads=1,
+        progress=False,
+        resume=True,
+        stop_after=2,
+        **stages._targs(first, run, 1),
+    )
+    loop.train(cut)
+    assert stages.park(first, store, [run]) == [(d.name, 2)]
+    assert stages.park(first, store, [run]) == []  # nothing newer than what is parked
+    assert (stages.park_dir(store, d.name) / "ckpt.pt").exists()
+    # A fresh machine: the parked checkpoint comes in with the store and resumes at step 3.
+    assert stages.hydrate(store, fresh) == 1
+    stages.train_runs(fresh, [run], 1, False, store)
+    assert stages.run_done(fresh, run) and (store / d.name / "model.safetensors").exists()
+    assert not stages.park_dir(store, d.name).exists()  # finished: its parked copy is gone
+    steps = [r["step"] for r in read_jsonl(stages.run_dir(fresh, run) / "metrics.jsonl")]
+    assert steps == sorted(set(steps)) and steps[-1] == 4
+    assert len(read_run(stages.run_dir(fresh, run))["starts"]) == 2
+    assert "starting fresh" not in (stages.run_dir(fresh, run) / "train.log").read_text()
+    stages.train_runs(whole, [run], 1, False, None)
+    resumed = load_file(stages.run_dir(fresh, run) / "model.safetensors")
+    never_stopped = load_file(stages.run_dir(whole, run) / "model.safetensors")
+    assert resumed.keys() == never_stopped.keys()
+    for k, v in resumed.items():
+        assert v.equal(never_stopped[k]), k

@@ -8,7 +8,9 @@ held-out evaluation seeds. ``--only SELECTOR ...`` trains only the runs of the c
 selects (and their parents): ``ARM``, ``ARM/KEY=VALUE`` (a setting) or ``ARM/KEY=VALUE/sSEED``
 (a training seed), e.g. ``--only gdn/delay=256/s1``; every cell already trained is
 evaluated and reported as usual. Finished runs and evaluations are copied into the store
-(``--store``, default ``<out>/store``), and a rerun on a fresh checkout starts from it.
+(``--store``, default ``<out>/store``), and a rerun on a fresh checkout starts from it;
+runs still training are parked there every ten minutes, and ``--park`` (from another
+shell, e.g. before the machine goes away) parks them now: a rerun elsewhere resumes them.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from robottt.study.stages import (
     evaluate_cells,
     git_commit,
     hydrate,
+    park,
+    park_dir,
     record_data,
     run_dir,
     run_done,
@@ -66,6 +70,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         nargs="+",
         metavar="SELECTOR",
         help="train only these cells' runs: ARM, ARM/KEY=VALUE or ARM/KEY=VALUE/sSEED",
+    )
+    ap.add_argument(
+        "--park",
+        action="store_true",
+        help="copy the checkpoints of the runs in training into the store and exit "
+        "(a rerun on another machine resumes them)",
     )
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
@@ -146,6 +156,8 @@ def main(argv=None) -> int:
         f"training ({core_h / a.workers:.1f} h on {a.workers} cores); cache {cache}",
         flush=True,
     )
+    if a.park:
+        return park_now(cache, store, cells)
     if a.estimate:
         for arm, setting, seed, n, h in rows:
             print(
@@ -168,7 +180,7 @@ def main(argv=None) -> int:
     try:
         cache.mkdir(parents=True, exist_ok=True)
         if n := hydrate(store, cache):
-            print(f"== {n} stored runs and evaluations copied from {store}", flush=True)
+            print(f"== {n} stored or parked runs and evaluations copied from {store}", flush=True)
         if not a.no_train:
             print("== record", flush=True)
             recorded = [r.data for r in runs if isinstance(r.data, DataSpec)]
@@ -205,6 +217,19 @@ def main(argv=None) -> int:
         f"{len(records)}/{len(cells)} cells in {time.perf_counter() - t0:.0f} s; "
         + ", ".join(str(p) for p in paths.values())
     )
+    return 0
+
+
+def park_now(cache: Path, store, cells) -> int:
+    """``--park``: the runs in training into the store, from any shell; the exit status."""
+    if store is None:
+        print("robottt.study: error: --park needs the store (not --no-store)", file=sys.stderr)
+        return 2
+    parked = park(cache, store, _ordered([c.run for c in cells]))
+    for name, step in parked:
+        print(f"parked {name} at step {step} in {park_dir(store, name)}")
+    if not parked:
+        print("nothing to park: no unfinished run with a checkpoint newer than its parked one")
     return 0
 
 

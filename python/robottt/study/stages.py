@@ -12,7 +12,11 @@ Layout under the cache directory (``<out>/cache`` unless given):
 The **store** (``<out>/store`` unless given) keeps what a study cannot cheaply redo, finished
 runs (``STORE_FILES``) and evaluations, in the same layout: committed with the results, it
 carries a study's training from one machine to the next (a rerun copies it into the cache
-and trains only what it lacks). Data sets are not stored: they are recorded again in minutes.
+and trains only what it lacks). A run still training is **parked** there too, every
+``PARK_EVERY_S`` and on ``--park`` (``partial/run-<arm>-<key>/``: its checkpoint and
+metrics, ``PARK_FILES``), so that a rerun on another machine resumes it from that
+checkpoint; a finished run's parked copy is removed. Data sets are not stored: they are
+recorded again in minutes.
 """
 
 from __future__ import annotations
@@ -164,8 +168,81 @@ def record_rollouts(cache: Path, spec: RolloutSpec, workers: int, progress: bool
 STORE_FILES = ("summary.json", "run.json", "metrics.jsonl", "model.safetensors")
 
 
+#: What an unfinished run resumes from on another machine: ckpt.pt holds the model, the
+#: optimizer, the step and every RNG (docs/checkpoint.md); the rest is its record so far.
+PARK_FILES = ("run.json", "metrics.jsonl", "metrics.csv", "ckpt.pt")
+#: Seconds between parkings of the runs in training (at most this much training is lost
+#: with a machine that goes away).
+PARK_EVERY_S = 600.0
+
+
+def park_dir(store: Path, name: str) -> Path:
+    return store / "partial" / name
+
+
+def _parked_step(d: Path) -> int:
+    """The step of the checkpoint parked in ``d`` (-1: none)."""
+    f = d / "parked.json"
+    return int(json.loads(f.read_text())["step"]) if f.exists() else -1
+
+
+def _ckpt_step(path: Path) -> int:
+    from robottt.train.checkpoint import load_checkpoint
+
+    return int(load_checkpoint(path)["step"]) if path.exists() else -1
+
+
+def park(cache: Path, store: Optional[Path], runs: Sequence[Run]) -> List[tuple]:
+    """Copies every unfinished run's checkpoint that is newer than its parked one into the
+    store (``partial/``); returns (run directory name, step) of those parked."""
+    if store is None:
+        return []
+    parked = []
+    for run in runs:
+        src = run_dir(cache, run)
+        if run_done(cache, run) or not (src / "ckpt.pt").exists():
+            continue
+        dst = park_dir(store, src.name)
+        dst.mkdir(parents=True, exist_ok=True)
+        # The checkpoint first, its step read from the copy: the trainer replaces ckpt.pt
+        # atomically, so the copy is one whole checkpoint, whichever.
+        tmp = dst / "ckpt.pt.tmp"
+        shutil.copy2(src / "ckpt.pt", tmp)
+        step = _ckpt_step(tmp)
+        if step <= _parked_step(dst):
+            tmp.unlink()
+            continue
+        for f in PARK_FILES[:-1]:
+            if (src / f).exists():
+                shutil.copy2(src / f, dst / f)
+        os.replace(tmp, dst / "ckpt.pt")
+        (dst / "parked.json").write_text(json.dumps({"step": step, "at": time.time()}) + "\n")
+        parked.append((src.name, step))
+    return parked
+
+
+def _unpark(store: Path, cache: Path) -> int:
+    """Parked runs into ``cache`` where the cache holds no later checkpoint; returns how many."""
+    n = 0
+    for src in sorted((store / "partial").glob("run-*")):
+        dst = cache / src.name
+        if _dir_done(store / src.name):  # finished since it was parked
+            shutil.rmtree(src, ignore_errors=True)
+            continue
+        step = _parked_step(src)
+        if _dir_done(dst) or step < 0 or step <= _ckpt_step(dst / "ckpt.pt"):
+            continue
+        dst.mkdir(parents=True, exist_ok=True)
+        for f in PARK_FILES:
+            if (src / f).exists():
+                shutil.copy2(src / f, dst / f)
+        n += 1
+    return n
+
+
 def hydrate(store: Optional[Path], cache: Path) -> int:
-    """Copies into ``cache`` the stored runs and evaluations it lacks; returns how many."""
+    """Copies into ``cache`` the stored runs and evaluations it lacks, and the parked runs
+    whose checkpoint is later than the cache's; returns how many."""
     if store is None or not store.is_dir():
         return 0
     n = 0
@@ -184,17 +261,18 @@ def hydrate(store: Optional[Path], cache: Path) -> int:
         if not (cache / src.name).exists():
             shutil.copy2(src, cache / src.name)
             n += 1
-    return n
+    return n + _unpark(store, cache)
 
 
 def _publish_run(cache: Path, store: Optional[Path], run: Run) -> None:
-    """A finished run's ``STORE_FILES`` into the store."""
+    """A finished run's ``STORE_FILES`` into the store, its parked copy removed."""
     if store is None:
         return
     src, dst = run_dir(cache, run), store / run_dir(cache, run).name
     dst.mkdir(parents=True, exist_ok=True)
     for f in STORE_FILES:
         shutil.copy2(src / f, dst / f)
+    shutil.rmtree(park_dir(store, src.name), ignore_errors=True)
 
 
 def sync_store(cache: Path, store: Optional[Path], runs: Sequence[Run]) -> int:
@@ -229,7 +307,12 @@ def _ready(cache: Path, run: Run) -> bool:
 
 
 def run_done(cache: Path, run: Run) -> bool:
-    return _dir_done(run_dir(cache, run))
+    """Trained to its last step (a trainer stopped short, ``stop_after``, exports too)."""
+    d = run_dir(cache, run)
+    if not _dir_done(d):
+        return False
+    step = json.loads((d / "summary.json").read_text()).get("step")
+    return step is None or step >= run.recipe["steps"]
 
 
 def _dir_done(d: Path) -> bool:
@@ -270,17 +353,38 @@ def _write_run_json(cache: Path, run: Run) -> Path:
     return d
 
 
-def _train_here(cache: Path, run: Run) -> None:
-    """One run in this process (its output to ``train.log``), resumable like the others."""
+def _park_quietly(cache: Path, store: Optional[Path], runs: Sequence[Run]) -> None:
+    """``park``, a failure only reported: training goes on without it."""
+    try:
+        for name, step in park(cache, store, runs):
+            print(f"robottt.study: parked {name} at step {step}", flush=True)
+    except (OSError, ValueError) as e:
+        print(f"robottt.study: warning: could not park runs: {e}", flush=True)
+
+
+def _train_here(cache: Path, run: Run, store: Optional[Path], progress: bool) -> None:
+    """One run in this process (its output to ``train.log``), resumable like the others,
+    parked every ``PARK_EVERY_S`` by a helper thread and copied into ``store`` when done."""
     import contextlib
+    import threading
 
     import torch
 
     from robottt.train import loop
 
+    if isinstance(run.data, RolloutSpec):
+        record_rollouts(cache, run.data, 1, progress)
     d = _write_run_json(cache, run)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    stop = threading.Event()
+
+    def parker() -> None:
+        while not stop.wait(PARK_EVERY_S):
+            _park_quietly(cache, store, [run])
+
+    helper = threading.Thread(target=parker, name="robottt-park", daemon=True)
+    helper.start()
     try:
         with open(d / "train.log", "a", buffering=1) as log, contextlib.redirect_stdout(log):
             with contextlib.redirect_stderr(log):
@@ -290,7 +394,10 @@ def _train_here(cache: Path, run: Run) -> None:
                     )
                 )
     finally:
+        stop.set()
+        helper.join()
         torch.set_num_threads(threads)
+    _publish_run(cache, store, run)
 
 
 def _targs(cache: Path, run: Run, ckpt_every: int) -> dict:
@@ -315,15 +422,13 @@ def train_runs(
         return
     if workers == 1:  # one at a time, in this process (no process start per run)
         for run in tqdm(todo, desc="runs", unit="run", disable=not progress):
-            if isinstance(run.data, RolloutSpec):
-                record_rollouts(cache, run.data, workers, progress)
-            _train_here(cache, run)
-            _publish_run(cache, store, run)
+            _train_here(cache, run, store, progress)
         return
     ctx = mp.get_context("spawn")
     active: Dict[Run, tuple] = {}
     total = tqdm(total=len(todo), desc="runs done", unit="run", disable=not progress, position=0)
     slots = list(range(1, workers + 1))
+    parked_at = time.monotonic()
     while todo or active:
         for run in [r for r in todo if _ready(cache, r)]:
             if len(active) >= workers:
@@ -353,6 +458,9 @@ def train_runs(
         if not active:
             raise RuntimeError("runs wait for parents that are not in the plan")
         time.sleep(2.0)
+        if time.monotonic() - parked_at >= PARK_EVERY_S:
+            _park_quietly(cache, store, list(active))
+            parked_at = time.monotonic()
         for run, (proc, bar, pos) in list(active.items()):
             recs = read_jsonl(run_dir(cache, run) / "metrics.jsonl")
             if recs and recs[-1]["step"] != bar.n:
