@@ -230,7 +230,7 @@ def _unpark(store: Path, cache: Path) -> int:
             shutil.rmtree(src, ignore_errors=True)
             continue
         step = _parked_step(src)
-        if _dir_done(dst) or step < 0 or step <= _ckpt_step(dst / "ckpt.pt"):
+        if step < 0 or step <= max(_ckpt_step(dst / "ckpt.pt"), _summary_step(dst)):
             continue
         dst.mkdir(parents=True, exist_ok=True)
         for f in PARK_FILES:
@@ -309,10 +309,16 @@ def _ready(cache: Path, run: Run) -> bool:
 def run_done(cache: Path, run: Run) -> bool:
     """Trained to its last step (a trainer stopped short, ``stop_after``, exports too)."""
     d = run_dir(cache, run)
-    if not _dir_done(d):
-        return False
-    step = json.loads((d / "summary.json").read_text()).get("step")
-    return step is None or step >= run.recipe["steps"]
+    return _dir_done(d) and _summary_step(d) >= run.recipe["steps"]
+
+
+def _summary_step(d: Path) -> float:
+    """The step of the export in ``d`` (-1: none; inf: a summary that does not say)."""
+    f = d / "summary.json"
+    if not f.exists():
+        return -1
+    step = json.loads(f.read_text()).get("step")
+    return float("inf") if step is None else step
 
 
 def _dir_done(d: Path) -> bool:
