@@ -621,3 +621,39 @@ def test_preroll_of_another_cue_is_shown_but_the_episode_is_judged_on_its_own():
     with pytest.raises(ValueError, match="needs the video_preroll variant"):
         plain = make("sequence-recall", seed=0, render=False, **kw)
         plain.reset(seed=3, options={"preroll_cue": [0, 1]})
+
+
+def test_sequence_recall_touch_light_lights_the_pads_the_hand_touches_in_the_preroll_only():
+    from robottt.sim.tasks import CORNER_SLOTS, PAD_LIT
+
+    kw = {"k": 3, "n_pads": 4, "pad_slots": CORNER_SLOTS, "cue_halo": 0.12}
+    seen = {}
+    for light in (False, True):
+        env = make(
+            "sequence-recall", seed=0, cameras=("top",), image_size=32, video_preroll=True,
+            touch_light=light, **kw,
+        )  # fmt: skip
+        obs, info = env.reset(seed=7)
+        lit_steps, frames = {}, []
+        while True:
+            obs, _, term, trunc, info = env.step(env.expert_action())
+            lit = [i for i in range(4) if tuple(env.model.geom_rgba[env._pad_geom[i]]) == PAD_LIT]
+            on = [i for i in range(4) if env._inside.get(("hand", i), False)]
+            if env.phase == "preroll":
+                assert lit == (on if light else []), (env.t, lit, on)
+                for i in lit:
+                    lit_steps[i] = lit_steps.get(i, 0) + 1
+            else:
+                assert lit == []  # the robot's own touches light nothing
+            frames.append(obs["images"][0].astype(int))
+            if term or trunc:
+                break
+        seen[light] = (lit_steps, frames, env.layout.cue)
+        env.close()
+    lit_steps, frames, cue = seen[True]
+    assert sorted(lit_steps) == sorted(set(cue)) and min(lit_steps.values()) >= 2
+    assert seen[False][0] == {}
+    # The light is in the images: the two renders differ during the pre-roll's touches.
+    assert any((np.abs(a - b).sum(-1) > 60).sum() > 4 for a, b in zip(frames, seen[False][1]))
+    with pytest.raises(ValueError, match="touch_light"):
+        make("sequence-recall", seed=0, render=False, touch_light=1)

@@ -331,6 +331,12 @@ class StationEnv:
                 m.geom_rgba[gid] = rgba
                 if (kind, i) in self._halo_geom:
                     m.geom_rgba[self._halo_geom[kind, i]] = rgba
+        if self.phase == "preroll" and self.task.touch_light:
+            for (who, i), inside in self._inside.items():
+                if who == "hand" and inside:
+                    m.geom_rgba[self._pad_geom[i]] = T.PAD_LIT
+                    if ("pad", i) in self._halo_geom:
+                        m.geom_rgba[self._halo_geom["pad", i]] = T.PAD_LIT
 
     def _apply_ctrl(self, a: np.ndarray) -> None:
         for k, side in enumerate(yam.SIDES):

@@ -115,6 +115,8 @@ class Task:
     observe_until_go = False
     #: Radius (m) of the disc lit around every object the cue lights (0: none).
     cue_halo = 0.0
+    #: Whether the video pre-roll lights a pad while the hand touches it (and its disc).
+    touch_light = False
 
     def _set_cue_halo(self, cue_halo) -> None:
         if (
@@ -269,7 +271,11 @@ class SequenceRecall(Task):
     ``layout_seed`` (a fixed station: the pads of that seed in every episode, only the
     sequence follows the episode seed), ``pad_slots`` (a fixed station at these slots,
     the first half on the left, e.g. ``CORNER_SLOTS``), ``hold_until_go`` (the interlock,
-    default True) and ``observe_until_go`` (a watched wait) are those of :class:`ReachCued`.
+    default True), ``observe_until_go`` (a watched wait) and ``cue_halo`` are those of
+    :class:`ReachCued`. ``touch_light`` (default False; the ``video_preroll`` variant): a
+    pad the hand touches in the pre-roll is lit, with its ``cue_halo`` disc, while the hand
+    is on it, as a lit cue would be: seen from above at 32 × 32 the hand is a few pixels and
+    its touch a small descent (docs/studies.md, video-imitation).
     """
 
     name = "sequence-recall"
@@ -287,8 +293,14 @@ class SequenceRecall(Task):
         hold_until_go: bool = True,
         observe_until_go: bool = False,
         pad_slots=None,
+        cue_halo: float = 0.0,
+        touch_light: bool = False,
     ) -> None:
         self._station_options(layout_seed, hold_until_go, observe_until_go)
+        self._set_cue_halo(cue_halo)
+        if not isinstance(touch_light, bool):
+            raise ValueError(f"touch_light must be True or False, got {touch_light!r}")
+        self.touch_light = touch_light
         if not 1 <= int(k) <= MAX_SEQUENCE:
             raise ValueError(f"k must be in [1, {MAX_SEQUENCE}], got {k}")
         if (

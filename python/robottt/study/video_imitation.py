@@ -2,14 +2,15 @@
 (docs/studies.md)
 
 sequence-recall with k = 3 at a fixed station (a pad per corner) in the ``video_preroll``
-variant: a floating hand touches k pads in an order (the pre-roll, context-only: no action
-loss), then the robot must touch the same pads in the same order, with no lit cue. A
-*configuration* is that ordered tuple. The configurations are split once, seeded, in code,
-before any training: a quarter (rounded up) is held out, and the training episodes are
-drawn only from the others. Each arm is evaluated on held-out and on seen configurations;
-the control evaluates ``ttt_mlp`` with the pre-roll of *another* configuration
-(``ttt_mlp_other_video``): its success on the episode's own configuration must fall to
-chance, and ``video_followed`` says how often it did the video's instead.
+variant: a floating hand touches k pads in an order, each pad lit while touched (the
+pre-roll, context-only: no action loss), then the robot must touch the same pads in the
+same order, with no lit cue. A *configuration* is that ordered tuple. The configurations
+are split once, seeded, in code, before any training: a quarter (rounded up) is held out,
+and the training episodes are drawn only from the others. Each arm is evaluated on
+held-out and on seen configurations; the control evaluates ``ttt_mlp`` with the pre-roll
+of *another* configuration (``ttt_mlp_other_video``): its success on the episode's own
+configuration must fall to chance, and ``video_followed`` says how often it did the
+video's instead.
 """
 
 from __future__ import annotations
@@ -23,7 +24,15 @@ import numpy as np
 from robottt.sim.tasks import CORNER_SLOTS, TASKS
 from robottt.study.plan import Cell, DataSpec, Run
 
-STATION = {"k": 3, "n_pads": 4, "pad_slots": list(CORNER_SLOTS)}
+#: The hand's touches lit, each pad with a 12 cm disc (``touch_light``): at 32 × 32 from
+#: above the hand is a few pixels, and no pilot learned from it unlit (docs/studies.md).
+STATION = {
+    "k": 3,
+    "n_pads": 4,
+    "pad_slots": list(CORNER_SLOTS),
+    "touch_light": True,
+    "cue_halo": 0.12,
+}
 #: The seed of the configuration split (fixed before any training) and the held-out share.
 SPLIT_SEED, HELD_OUT = 20261217, 0.25
 #: The longest expert episode with its pre-roll (measured 130-177 steps) and a margin.
