@@ -31,9 +31,7 @@ use std::time::{Duration, Instant};
 
 use criterion::{BenchmarkId, Criterion, SamplingMode};
 use robottt::checkpoint::random_policy;
-use robottt::ttt_core::faer::{self, Accum, Par};
-use robottt::ttt_core::kernels::PackedMatrix;
-use robottt::ttt_core::{Matrix, kernels};
+use robottt::ttt_core::{kernels, ledger};
 use robottt::{Frame, MixerKind, Observation, Policy, PolicyConfig, TensorRef};
 use serde_json::json;
 
@@ -132,42 +130,6 @@ fn out_dir() -> PathBuf {
     target.join("latency_vs_context")
 }
 
-/// Best GFLOP/s of a 512³ f32 product on one thread, by faer and by the engine's packed
-/// kernel: this machine's GEMM peak as the engine can reach it.
-fn gemm_peak() -> (f64, f64) {
-    let n = 512;
-    let a = Matrix::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 13) as f32 * 0.01);
-    let b = Matrix::<f32>::from_fn(n, n, |i, j| ((i * 5 + j) % 11) as f32 * 0.01);
-    let packed = PackedMatrix::pack(n, n, b.data());
-    let mut c = Matrix::<f32>::zeros(n, n);
-    let flops = 2.0 * (n * n * n) as f64;
-    let best = |f: &mut dyn FnMut()| {
-        let mut best = f64::INFINITY;
-        for _ in 0..40 {
-            let t = Instant::now();
-            f();
-            best = best.min(t.elapsed().as_secs_f64());
-        }
-        flops / best / 1e9
-    };
-    let faer_gf = best(&mut || {
-        faer::linalg::matmul::matmul(
-            c.as_mut(),
-            Accum::Replace,
-            a.as_ref(),
-            b.as_ref(),
-            1.0,
-            Par::Seq,
-        );
-        black_box(&c);
-    });
-    let engine_gf = best(&mut || {
-        packed.matmul_into(c.as_mut(), a.as_ref(), 1.0, false);
-        black_box(&c);
-    });
-    (faer_gf, engine_gf)
-}
-
 fn cpu_name() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
@@ -204,7 +166,7 @@ fn main() {
     let dir = out_dir();
     std::fs::create_dir_all(&dir).expect("create the results directory");
 
-    let (faer_gf, engine_gf) = gemm_peak();
+    let (faer_gf, engine_gf) = ledger::gemm_peak();
     let machine = json!({
         "gemm_peak_gflops": faer_gf.max(engine_gf),
         "gemm_faer_gflops": faer_gf,

@@ -312,10 +312,16 @@ pub unsafe fn gemm_nn_from(
 /// the one-thread product (tests/threads.rs).
 const SPLIT_COLS: usize = 16;
 
+/// Whether an `m × k × n` product is split when [`set_threads`] has more than one thread:
+/// at least [`PAR_MIN_MACS`] multiply-adds and two column blocks.
+pub fn splittable(m: usize, k: usize, n: usize) -> bool {
+    n >= 2 * SPLIT_COLS && m.saturating_mul(k).saturating_mul(n) >= PAR_MIN_MACS
+}
+
 /// Into how many column blocks the kernels split an `m × k × n` product (1: not split).
 fn split_parts(m: usize, k: usize, n: usize) -> usize {
     let t = threads();
-    if t > 1 && n >= 2 * SPLIT_COLS && m.saturating_mul(k).saturating_mul(n) >= PAR_MIN_MACS {
+    if t > 1 && splittable(m, k, n) {
         t.min(n / SPLIT_COLS)
     } else {
         1
@@ -612,6 +618,7 @@ impl PackedMatrix {
         alpha: f32,
         add: bool,
     ) {
+        let _entry = crate::ledger::Entry::new(a.nrows(), self.k, self.n);
         // Each path checks the shapes; without a kernel the layout is one plain panel.
         if faer_products() {
             self.matmul_faer_into(c, a, alpha, add);

@@ -16,6 +16,7 @@ pub mod gdn;
 pub mod init;
 pub mod kernels;
 pub mod kv_attention;
+pub mod ledger;
 pub mod linear;
 pub mod mixer;
 pub mod norm;

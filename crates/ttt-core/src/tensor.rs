@@ -381,6 +381,7 @@ pub fn gemm<T: Real>(
     rhs: MatRef<'_, T>,
     alpha: T,
 ) {
+    let _entry = crate::ledger::Entry::new(lhs.nrows(), lhs.ncols(), rhs.ncols());
     if !T::gemm_fast(&mut dst, accum, lhs, rhs, alpha) {
         crate::kernels::faer_matmul(dst, accum, lhs, rhs, alpha);
     }
@@ -398,6 +399,7 @@ pub fn gemm_from<T: Real>(
     rhs: MatRef<'_, T>,
     alpha: T,
 ) {
+    let _entry = crate::ledger::Entry::new(lhs.nrows(), lhs.ncols(), rhs.ncols());
     if !T::gemm_from_fast(&mut dst, src, lhs, rhs, alpha) {
         dst.copy_from(src);
         faer::linalg::matmul::matmul(dst, Accum::Add, lhs, rhs, alpha, Par::Seq);
